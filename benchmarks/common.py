@@ -151,7 +151,12 @@ def _peer_envs(task: str):
     return make(), make(), None  # Brax's own training wrappers
 
 
-def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, **overrides) -> dict:
+class _PeerOutOfTime(Exception):
+    pass
+
+
+def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_wall_s: float | None = None,
+                  **overrides) -> dict:
     """Brax's own PPO or SAC trainer with MuJoCo Playground's tuned config, in this process.
 
     Args:
@@ -159,6 +164,8 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, **ove
       task: ``dmc:<Name>`` (Playground env) or ``brax:<name>`` (Brax env, MJX
         backend; hyper-parameters from :func:`peer_params`).
       num_timesteps: env steps to train for.
+      max_wall_s: stop Brax's trainer at the first progress callback after this many
+        seconds (the curve so far is kept and ``stopped_early`` is set).
       overrides: replace entries of the tuned config (e.g. ``num_evals``, ``num_envs``).
 
     Returns:
@@ -192,16 +199,23 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, **ove
             curve.append((int(step), float(metrics["eval/episode_reward"]), wall))
         ret = float(metrics.get("eval/episode_reward", float("nan")))
         print(f"[brax_{algo} {task}] step={step} return={ret:.1f} wall={wall:.0f}s", flush=True)
+        if max_wall_s is not None and wall > max_wall_s and step < num_timesteps:
+            raise _PeerOutOfTime
 
     env, eval_env, wrap_env_fn = _peer_envs(task)
-    peer.train(
-        environment=env,
-        eval_env=eval_env,
-        wrap_env_fn=wrap_env_fn,
-        network_factory=functools.partial(make_networks, **network_kwargs),
-        progress_fn=on_progress,
-        **params,
-    )
+    stopped_early = False
+    try:
+        peer.train(
+            environment=env,
+            eval_env=eval_env,
+            wrap_env_fn=wrap_env_fn,
+            network_factory=functools.partial(make_networks, **network_kwargs),
+            progress_fn=on_progress,
+            **params,
+        )
+    except _PeerOutOfTime:
+        stopped_early = True
+        print(f"[brax_{algo} {task}] stopped: past max_wall_s={max_wall_s:.0f}", flush=True)
     return {
         "algo": f"brax_{algo}",
         "task": task,
@@ -213,6 +227,7 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, **ove
         "progress": progress,
         **steady_rate(progress),
         "wall_s": time.perf_counter() - start,
+        "stopped_early": stopped_early,
     }
 
 
@@ -228,11 +243,14 @@ def run_brax_ppo(task: str, num_timesteps: int, seed: int = 0, **overrides) -> d
 
 def run_ours(algo: str, task: str, num_envs: int, total_env_steps: int, seed: int = 0,
              overrides: dict | None = None, eval_every: int | None = None,
-             eval_num_envs: int = 16, config=None) -> dict:
+             eval_num_envs: int = 16, config=None, max_wall_s: float | None = None) -> dict:
     """Trains one of our algorithms through its Trainer, recording compile time,
     steady-state env steps/sec (excluding evaluation) and the eval curve.
 
-    ``config`` (a built Config) takes the place of ``overrides`` (Config field values)."""
+    ``config`` (a built Config) takes the place of ``overrides`` (Config field values).
+    ``max_wall_s`` stops training (after a last evaluation) once that many seconds have
+    passed since ``init``; the result then says ``stopped_early: True``, so one slow
+    run cannot eat a whole device call."""
     from mpo_jax.agents.registry import get_algorithm
     from mpo_jax.envs import make_env
 
@@ -251,15 +269,20 @@ def run_ours(algo: str, task: str, num_envs: int, total_env_steps: int, seed: in
     compile_s = None
     next_eval = 0
     eval_every = eval_every or max(total_env_steps // 10, trainer.env_steps_per_chunk)
+    stopped_early = False
     while True:
         steps = int(state.env_steps)
-        if steps >= next_eval or steps >= total_env_steps:
+        out_of_time = max_wall_s is not None and time.perf_counter() - start > max_wall_s
+        if out_of_time and steps < total_env_steps:
+            stopped_early = True
+            print(f"[{algo} {task}] stopping at step={steps}: past max_wall_s={max_wall_s:.0f}", flush=True)
+        if steps >= next_eval or steps >= total_env_steps or stopped_early:
             eval_key, k = jax.random.split(eval_key)
             m = jax.device_get(trainer.evaluate(state, k))
             curve.append((steps, float(m["eval/return_mean"]), time.perf_counter() - start))
             print(f"[{algo} {task}] step={steps} return={curve[-1][1]:.1f} wall={curve[-1][2]:.0f}s", flush=True)
             next_eval += eval_every
-        if steps >= total_env_steps:
+        if steps >= total_env_steps or stopped_early:
             break
         (state, metrics), dt = timed(lambda: trainer.train_chunk(state))
         if compile_s is None:
@@ -281,6 +304,7 @@ def run_ours(algo: str, task: str, num_envs: int, total_env_steps: int, seed: in
         "train_sps": float(np.median(chunk_rates)) if chunk_rates else float("nan"),
         "curve": curve,
         "wall_s": time.perf_counter() - start,
+        "stopped_early": stopped_early,
         "last_metrics": {k: float(v) for k, v in jax.device_get(metrics).items()},
     }
 

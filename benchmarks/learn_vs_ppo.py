@@ -1,10 +1,14 @@
 """On-policy algorithms (V-MPO, TRPO) against Brax's PPO (Playground's tuned DMC config), one process.
 
 Ours runs at PPO's batch shape: the same ``num_envs`` and ``unroll_length`` as the
-tuned config (2048 envs, unroll 30 for the DMC tasks) unless overridden.
+tuned config (2048 envs, unroll 30 for the DMC tasks) unless overridden. Several
+algorithms share one PPO run per task; ``--ceiling`` adds the raw vmapped env rate
+(random actions) at the same ``num_envs``, so one call gives the benchmark table's
+ceiling, ours and peer columns.
 
-    python -m benchmarks.learn_vs_ppo --algo vmpo --envs dmc:CartpoleSwingup,dmc:CheetahRun \\
-        --steps 20000000 --out results/vmpo_vs_ppo.json [--skip-peer] [--set key=value ...]
+    python -m benchmarks.learn_vs_ppo --algo vmpo,trpo --envs dmc:CartpoleSwingup,dmc:CheetahRun \\
+        --steps 20000000 --out results/vmpo_vs_ppo.json [--ceiling] [--skip-peer] \\
+        [--max-wall-s 150] [--set [algo:]key=value ...]
 """
 
 from __future__ import annotations
@@ -18,35 +22,59 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", default="dmc:CartpoleSwingup,dmc:CheetahRun,dmc:WalkerWalk")
     p.add_argument("--steps", type=int, default=20_000_000)
-    p.add_argument("--algo", default="vmpo")
+    p.add_argument("--algo", default="vmpo", help="comma-separated on-policy algorithms (vmpo, trpo, npg)")
     p.add_argument("--num-envs", type=int, default=None, help="default: the PPO config's num_envs")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--skip-peer", action="store_true")
-    p.add_argument("--set", action="append", default=[])
+    p.add_argument("--ceiling", action="store_true", help="also measure the raw env step rate at num_envs")
+    p.add_argument("--max-wall-s", type=float, default=None,
+                   help="per run (ours and the peer): stop after this many seconds, keeping the curve so far")
+    p.add_argument("--set", action="append", default=[], help="[algo:]key=value")
     p.add_argument("--out", default="learn_ppo.json")
     args = p.parse_args(argv)
 
     from mpo_jax.agents.registry import get_algorithm
     from mpo_jax.configs import apply_overrides, config_to_dict
 
-    alg = get_algorithm(args.algo)
+    algos = [a for a in args.algo.split(",") if a]
+    off = [a for a in algos if a in common.OFF_POLICY]
+    if off:
+        raise SystemExit(f"--algo {','.join(off)}: off-policy; learn_vs_ppo compares on-policy algorithms "
+                         "(vmpo, trpo, npg); use benchmarks.learn_vs_sac for mpo")
+    per_algo = common.split_sets(args.set, algos)
+    configs = {}  # built before anything compiles, so a bad --set fails at once
+    for a in algos:
+        configs[a] = apply_overrides(get_algorithm(a).config_cls(), per_algo[a])
     results = []
     for task in args.envs.split(","):
-        num_envs, sets = common.matched_setup(args.algo, task, args.set, args.num_envs)
-        overrides = config_to_dict(apply_overrides(alg.config_cls(), sets))
-        ours = common.run_ours(args.algo, task, num_envs, args.steps, seed=args.seed,
-                               overrides=overrides, eval_every=max(args.steps // 8, 1))
-        ours["device"] = common.device_name()
-        results.append(ours)
-        common.write_json(args.out, results)
+        num_envs = None
+        if args.ceiling:
+            num_envs, _ = common.matched_setup(algos[0], task, [], args.num_envs)
+            ceiling = common.raw_env_rate(task, num_envs, seed=args.seed)
+            results.append({"algo": "ceiling", "device": common.device_name(), **ceiling})
+            print(f"[ceiling {task}] {ceiling['raw_sps']:,.0f} env steps/s at {num_envs} envs", flush=True)
+            common.write_json(args.out, results)
+        for a in algos:
+            num_envs, sets = common.matched_setup(a, task, per_algo[a], args.num_envs)
+            overrides = config_to_dict(apply_overrides(configs[a], sets))
+            ours = common.run_ours(a, task, num_envs, args.steps, seed=args.seed, overrides=overrides,
+                                   eval_every=max(args.steps // 8, 1), max_wall_s=args.max_wall_s)
+            ours["device"] = common.device_name()
+            results.append(ours)
+            common.write_json(args.out, results)
         if not args.skip_peer:
-            peer = common.run_brax_ppo(task, args.steps, seed=args.seed,
+            peer = common.run_brax_ppo(task, args.steps, seed=args.seed, max_wall_s=args.max_wall_s,
                                       **common.ppo_epoch_overrides(task, args.steps, 9))
             peer["device"] = common.device_name()
             results.append(peer)
             common.write_json(args.out, results)
 
-    common.print_comparison(results, args.algo, "brax_ppo")
+    runs = [r for r in results if r["algo"] != "ceiling"]
+    for a in algos:
+        common.print_comparison([r for r in runs if r["algo"] in (a, "brax_ppo")], a, "brax_ppo")
+    for c in (r for r in results if r["algo"] == "ceiling"):
+        print(f"ceiling {c['task']}: {c['raw_sps']:,.0f} env steps/s at {c['num_envs']} envs")
+
 
 if __name__ == "__main__":
     main()

@@ -23,6 +23,8 @@ def main(argv=None):
     p.add_argument("--num-envs", type=int, default=128)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--skip-sac", action="store_true")
+    p.add_argument("--max-wall-s", type=float, default=None,
+                   help="per run (ours and SAC): stop after this many seconds, keeping the curve so far")
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--out", default="learn.json")
     args = p.parse_args(argv)
@@ -35,12 +37,13 @@ def main(argv=None):
     results = []
     for task in args.envs.split(","):
         ours = common.run_ours(args.algo, task, args.num_envs, args.steps, seed=args.seed,
-                               overrides=overrides, eval_every=max(args.steps // 8, 1))
+                               overrides=overrides, eval_every=max(args.steps // 8, 1),
+                               max_wall_s=args.max_wall_s)
         ours["device"] = common.device_name()
         results.append(ours)
         common.write_json(args.out, results)
         if not args.skip_sac:
-            sac = common.run_brax_sac(task, args.steps, seed=args.seed, num_evals=9)
+            sac = common.run_brax_sac(task, args.steps, seed=args.seed, num_evals=9, max_wall_s=args.max_wall_s)
             sac["device"] = common.device_name()
             results.append(sac)
             common.write_json(args.out, results)

@@ -55,7 +55,11 @@ def _check_sequences(*arrays: Array) -> None:
     chex.assert_equal_shape(arrays)
 
 
-@jax.jit
+# Sequences up to this length are unrolled into straight-line code (see ``unroll``).
+MAX_FULL_UNROLL = 32
+
+
+@functools.partial(jax.jit, static_argnames="unroll")
 def retrace_targets(
     r_t: Array,
     discount_t: Array,
@@ -65,6 +69,7 @@ def retrace_targets(
     log_rhos_t: Array,
     gamma: Numeric,
     lambda_: Numeric = 1.0,
+    unroll: int | bool | None = None,
 ) -> Array:
     """Retrace(lambda) targets for ``Q(x_t, a_t)`` (Munos et al. 2016).
 
@@ -106,6 +111,11 @@ def retrace_targets(
       log_rhos_t: ``[T, B]`` ``log pi(a_t|x_t) - log mu(a_t|x_t)``.
       gamma: scalar discount factor.
       lambda_: scalar trace coefficient in ``[0, 1]``.
+      unroll: passed to ``lax.scan``. ``None`` (default) unrolls sequences of up to
+        ``MAX_FULL_UNROLL`` steps completely and loops over longer ones: inside an
+        SGD step of MPO (T = 8) a loop costs a device-side loop iteration per step
+        for a handful of elementwise ops, while the unrolled form fuses into a few
+        kernels. The result is the same either way.
 
     Returns:
       ``[T, B]`` stop-gradiented targets ``G_t``.
@@ -128,11 +138,14 @@ def retrace_targets(
         g = r + gamma * d * (v + nd * correction_tp1)
         return c * (g - q), g
 
+    if unroll is None:
+        unroll = r_t.shape[0] <= MAX_FULL_UNROLL
     _, targets = jax.lax.scan(
         step,
         jnp.zeros_like(r_t[0]),
         (r_t, discount_t, not_done_t, v_tp1, q_t, c_t),
         reverse=True,
+        unroll=unroll,
     )
     return sg(targets)
 

@@ -84,6 +84,17 @@ def test_retrace_matches_textbook_reference(gamma, lam):
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("t_len,unroll", [(8, None), (8, 1), (40, None), (40, True), (40, 4)])
+def test_retrace_unrolled_and_looped_forms_match_reference(t_len, unroll):
+    # T = 8 is unrolled by default and T = 40 (> MAX_FULL_UNROLL) looped; every form
+    # must give the textbook targets.
+    assert (t_len <= retrace.MAX_FULL_UNROLL) == (t_len == 8)
+    args = _random_sequences(seed=3, t=t_len, b=4)
+    expected = _ref_retrace(*args, 0.95, 0.9)
+    got = retrace.retrace_targets(*_f32(*args), 0.95, 0.9, unroll=unroll)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
 def test_retrace_lambda_zero_is_one_step_td():
     r, discount, done, q, v, log_rhos = _random_sequences(1)
     got = retrace.retrace_targets(*_f32(r, discount, done, q, v, log_rhos), 0.97, 0.0)

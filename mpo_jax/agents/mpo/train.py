@@ -190,15 +190,20 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         next_obs = normalize(obs_stats, batch.next_obs)  # [L, B, O]
 
         # Target networks: pi_old for the E-step and importance weights, Q' for targets.
-        target_mean_t, target_std_t = policy_apply(target_params.policy, obs)
+        # obs and next_obs go through each target network in ONE call (stacked on a
+        # leading axis): at 512 rows an SGD step is bound by kernel count, not FLOPs.
+        seq_len = obs.shape[0]
+        both_mean, both_std = policy_apply(target_params.policy, jnp.concatenate([obs, next_obs], 0))
+        target_mean_t, target_std_t = both_mean[:seq_len], both_std[:seq_len]  # pi_old(.|x_t)
+        target_mean, target_std = both_mean[seq_len:], both_std[seq_len:]  # pi_old(.|x'_t), [L, B, D]
         log_rhos = gaussian_log_prob(batch.action, target_mean_t, target_std_t) - batch.behaviour_log_prob
-        q_target_t = critic_apply(target_params.critic, obs, batch.action)  # [L, B]
-        target_mean, target_std = policy_apply(target_params.policy, next_obs)  # [L, B, D]
         sample = lambda k, m, s: gaussian_sample(k, m, s, (num_samples,))
         sampled = dp.sample_global(sample, key, target_mean, target_std, in_axis=1, out_axis=2)  # [N, L, B, D]
-        tiled_next_obs = jnp.broadcast_to(next_obs, (num_samples,) + next_obs.shape)
-        q_sampled = critic_apply(target_params.critic, tiled_next_obs, sampled)  # [N, L, B]
-        q_sampled = jax.lax.stop_gradient(q_sampled)
+        # Q'(x_t, a_t) and Q'(x'_t, a~pi_old) for the N samples: rows [1 + N, L, B].
+        q_obs = jnp.concatenate([obs[None], jnp.broadcast_to(next_obs, (num_samples,) + next_obs.shape)], 0)
+        q_act = jnp.concatenate([batch.action[None], sampled], 0)
+        q_all = jax.lax.stop_gradient(critic_apply(target_params.critic, q_obs, q_act))
+        q_target_t, q_sampled = q_all[0], q_all[1:]  # [L, B], [N, L, B]
         v_tp1 = jnp.mean(q_sampled, axis=0)  # E_{a~pi_old} Q'(x'_t, a)
 
         # Critic: regress Q(x_t, a_t) on Retrace targets.
