@@ -8,7 +8,7 @@ ceiling, ours and peer columns.
 
     python -m benchmarks.learn_vs_ppo --algo vmpo,trpo --envs dmc:CartpoleSwingup,dmc:CheetahRun \\
         --steps 20000000 --out results/vmpo_vs_ppo.json [--ceiling] [--skip-peer] \\
-        [--max-wall-s 150] [--set [algo:]key=value ...]
+        [--max-wall-s 90 --peer-max-wall-s 200] [--set [algo:]key=value ...]
 """
 
 from __future__ import annotations
@@ -28,7 +28,10 @@ def main(argv=None):
     p.add_argument("--skip-peer", action="store_true")
     p.add_argument("--ceiling", action="store_true", help="also measure the raw env step rate at num_envs")
     p.add_argument("--max-wall-s", type=float, default=None,
-                   help="per run (ours and the peer): stop after this many seconds, keeping the curve so far")
+                   help="per run of ours: stop after this many seconds, keeping the curve so far")
+    p.add_argument("--peer-max-wall-s", type=float, default=None,
+                   help="the same for Brax PPO, whose first epoch includes its 1.5-3 min compile "
+                        "(default: --max-wall-s)")
     p.add_argument("--set", action="append", default=[], help="[algo:]key=value")
     p.add_argument("--out", default="learn_ppo.json")
     args = p.parse_args(argv)
@@ -63,7 +66,8 @@ def main(argv=None):
             results.append(ours)
             common.write_json(args.out, results)
         if not args.skip_peer:
-            peer = common.run_brax_ppo(task, args.steps, seed=args.seed, max_wall_s=args.max_wall_s,
+            peer = common.run_brax_ppo(task, args.steps, seed=args.seed,
+                                      max_wall_s=args.peer_max_wall_s or args.max_wall_s,
                                       **common.ppo_epoch_overrides(task, args.steps, 9))
             peer["device"] = common.device_name()
             results.append(peer)

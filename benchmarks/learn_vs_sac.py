@@ -24,7 +24,9 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--skip-sac", action="store_true")
     p.add_argument("--max-wall-s", type=float, default=None,
-                   help="per run (ours and SAC): stop after this many seconds, keeping the curve so far")
+                   help="per run of ours: stop after this many seconds, keeping the curve so far")
+    p.add_argument("--peer-max-wall-s", type=float, default=None,
+                   help="the same for Brax SAC (default: --max-wall-s)")
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--out", default="learn.json")
     args = p.parse_args(argv)
@@ -43,7 +45,8 @@ def main(argv=None):
         results.append(ours)
         common.write_json(args.out, results)
         if not args.skip_sac:
-            sac = common.run_brax_sac(task, args.steps, seed=args.seed, num_evals=9, max_wall_s=args.max_wall_s)
+            sac = common.run_brax_sac(task, args.steps, seed=args.seed, num_evals=9,
+                                      max_wall_s=args.peer_max_wall_s or args.max_wall_s)
             sac["device"] = common.device_name()
             results.append(sac)
             common.write_json(args.out, results)
