@@ -27,14 +27,14 @@ class VMPOConfig:
     # Batch shape (static).
     unroll_length: int = 32  # steps per env per iteration (Brax PPO tuned: 30; paper: 40 for control)
     n_step: int = 0  # bootstrap horizon; 0 = the rest of the unroll (paper: n-step targets, n = unroll)
-    num_epochs: int = 2  # passes over each batch
-    num_minibatches: int = 4  # the top-k selection is per minibatch
+    num_epochs: int = 16  # passes over each batch (Brax PPO tuned: 16); 2 learnt 3x slower per env step (RESULTS.md)
+    num_minibatches: int = 8  # the top-k selection is per minibatch
     iterations_per_chunk: int = 10
 
     # Learning (floats, may be traced).
     discount: float = 0.99
     reward_scale: float = 1.0
-    learning_rate: float = 3e-4  # paper: 1e-4 (Adam); 3e-4 at our smaller batch
+    learning_rate: float = 1e-3  # Brax PPO tuned: 1e-3; paper: 1e-4 at billions of env steps
     dual_learning_rate: float = 1e-2
     grad_norm_clip: float = 40.0
     value_loss_scale: float = 0.5
