@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# The GPU runs that issues 2-5 still need, cut into calls of at most ~9.5 minutes each
+# (the device tool's limit is 10 minutes per command).
+#
+#   bash benchmarks/gpu_calls.sh cartpole   # V-MPO + TRPO + Brax PPO + ceiling, dmc:CartpoleSwingup, 20M steps
+#   bash benchmarks/gpu_calls.sh cheetah    # the same on dmc:CheetahRun at 5M steps
+#   bash benchmarks/gpu_calls.sh walker     # the same on dmc:WalkerWalk at 5M steps
+#   bash benchmarks/gpu_calls.sh sac        # MPO vs Brax SAC on dmc:CartpoleSwingup + MPO cost breakdown
+#
+# Results go to $OUT (the device tool's output folder) or ./results. Each step has its
+# own `timeout` and wall limit, and each script writes its JSON after every run, so a
+# call cut short still returns what finished. Start the device command with the wheel
+# install line from ../shared/device/README.md and carry .whl.
+set -uo pipefail
+out=${OUT:-results}
+mkdir -p "$out"
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || true
+t0=$(date +%s)
+quiet() { grep -v -i warn "$1" | grep -v '^\[' | tail -"${2:-14}"; }
+
+on_policy() {  # task steps ours_wall peer_wall step_timeout
+  local task=$1
+  timeout "$5" python3 -m benchmarks.learn_vs_ppo --algo vmpo,trpo --envs "dmc:$task" --steps "$2" --ceiling \
+    --max-wall-s "$3" --peer-max-wall-s "$4" --out "$out/ppo_$task.json" >"$out/log_$task.txt" 2>&1
+  quiet "$out/log_$task.txt"
+  echo "== $task done at $(($(date +%s) - t0)) s"
+}
+
+case "${1:-}" in
+  cartpole) on_policy CartpoleSwingup 20000000 70 110 300 ;;
+  cheetah) on_policy CheetahRun 5000000 80 200 420 ;;
+  walker) on_policy WalkerWalk 5000000 80 220 440 ;;
+  sac)
+    timeout 300 python3 -m benchmarks.learn_vs_sac --envs dmc:CartpoleSwingup --steps 400000 \
+      --set init_alpha_std=10 --set epsilon_std=1e-4 --set init_temperature=1 --max-wall-s 100 \
+      --peer-max-wall-s 190 --out "$out/sac_cartpole.json" >"$out/log_sac.txt" 2>&1
+    quiet "$out/log_sac.txt" 8
+    S="python3 -m benchmarks.sps --algos mpo --envs dmc:CheetahRun --num-envs 128 --chunks 2 --peers none"
+    timeout 80 $S --out "$out/sps_mpo.json" >"$out/log_sps.txt" 2>&1
+    timeout 75 $S --skip-ceiling --set num_samples=1 --out "$out/sps_n1.json" >>"$out/log_sps.txt" 2>&1
+    timeout 75 $S --skip-ceiling --set sequence_length=1 --set batch_sequences=512 --out "$out/sps_l1.json" \
+      >>"$out/log_sps.txt" 2>&1
+    grep -E '^dmc|^task' "$out/log_sps.txt"
+    ;;
+  *) echo "usage: $0 cartpole|cheetah|walker|sac" >&2; exit 2 ;;
+esac
+echo "== total $(($(date +%s) - t0)) s"
