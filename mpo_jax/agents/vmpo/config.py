@@ -27,7 +27,7 @@ class VMPOConfig:
     # Batch shape (static).
     unroll_length: int = 32  # steps per env per iteration (Brax PPO tuned: 30; paper: 40 for control)
     n_step: int = 0  # bootstrap horizon; 0 = the rest of the unroll (paper: n-step targets, n = unroll)
-    num_epochs: int = 16  # passes over each batch (Brax PPO tuned: 16); 2 learnt 3x slower per env step (RESULTS.md)
+    num_epochs: int = 16  # passes over each batch (Brax PPO tuned: 16; 2-4 learnt far slower, RESULTS.md)
     num_minibatches: int = 8  # the top-k selection is per minibatch
     iterations_per_chunk: int = 10
 
