@@ -113,9 +113,9 @@ def retrace_targets(
       lambda_: scalar trace coefficient in ``[0, 1]``.
       unroll: passed to ``lax.scan``. ``None`` (default) unrolls sequences of up to
         ``MAX_FULL_UNROLL`` steps completely and loops over longer ones: inside an
-        SGD step of MPO (T = 8) a loop costs a device-side loop iteration per step
-        for a handful of elementwise ops, while the unrolled form fuses into a few
-        kernels. The result is the same either way.
+        SGD step of MPO (T = 8) a loop pays a loop iteration (on a GPU, a round of
+        kernel launches) per step for a handful of elementwise ops, which the
+        unrolled form fuses. The result is the same either way.
 
     Returns:
       ``[T, B]`` stop-gradiented targets ``G_t``.

@@ -191,7 +191,8 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
 
         # Target networks: pi_old for the E-step and importance weights, Q' for targets.
         # obs and next_obs go through each target network in ONE call (stacked on a
-        # leading axis): at 512 rows an SGD step is bound by kernel count, not FLOPs.
+        # leading axis): half the kernel launches, the same numbers. At 512 rows per SGD
+        # step the step is small enough that launches, not FLOPs, should set its time.
         seq_len = obs.shape[0]
         both_mean, both_std = policy_apply(target_params.policy, jnp.concatenate([obs, next_obs], 0))
         target_mean_t, target_std_t = both_mean[:seq_len], both_std[:seq_len]  # pi_old(.|x_t)
