@@ -165,7 +165,8 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
         backend; hyper-parameters from :func:`peer_params`).
       num_timesteps: env steps to train for.
       max_wall_s: stop Brax's trainer at the first progress callback after this many
-        seconds (the curve so far is kept and ``stopped_early`` is set).
+        seconds that follows a training epoch (the curve so far is kept and
+        ``stopped_early`` is set).
       overrides: replace entries of the tuned config (e.g. ``num_evals``, ``num_envs``).
 
     Returns:
@@ -199,7 +200,7 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
             curve.append((int(step), float(metrics["eval/episode_reward"]), wall))
         ret = float(metrics.get("eval/episode_reward", float("nan")))
         print(f"[brax_{algo} {task}] step={step} return={ret:.1f} wall={wall:.0f}s", flush=True)
-        if max_wall_s is not None and wall > max_wall_s and step < num_timesteps:
+        if max_wall_s is not None and wall > max_wall_s and 0 < step < num_timesteps:
             raise _PeerOutOfTime
 
     env, eval_env, wrap_env_fn = _peer_envs(task)
@@ -249,8 +250,9 @@ def run_ours(algo: str, task: str, num_envs: int, total_env_steps: int, seed: in
 
     ``config`` (a built Config) takes the place of ``overrides`` (Config field values).
     ``max_wall_s`` stops training (after a last evaluation) once that many seconds have
-    passed since ``init``; the result then says ``stopped_early: True``, so one slow
-    run cannot eat a whole device call."""
+    passed since ``init`` and at least two chunks have run (the compiled one and one
+    timed one, so ``train_sps`` is defined); the result then says ``stopped_early: True``,
+    so one slow run cannot eat a whole device call."""
     from mpo_jax.agents.registry import get_algorithm
     from mpo_jax.envs import make_env
 
@@ -272,7 +274,8 @@ def run_ours(algo: str, task: str, num_envs: int, total_env_steps: int, seed: in
     stopped_early = False
     while True:
         steps = int(state.env_steps)
-        out_of_time = max_wall_s is not None and time.perf_counter() - start > max_wall_s
+        out_of_time = (max_wall_s is not None and chunk_rates
+                       and time.perf_counter() - start > max_wall_s)
         if out_of_time and steps < total_env_steps:
             stopped_early = True
             print(f"[{algo} {task}] stopping at step={steps}: past max_wall_s={max_wall_s:.0f}", flush=True)

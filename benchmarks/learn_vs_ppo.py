@@ -50,7 +50,6 @@ def main(argv=None):
         configs[a] = apply_overrides(get_algorithm(a).config_cls(), per_algo[a])
     results = []
     for task in args.envs.split(","):
-        num_envs = None
         if args.ceiling:
             num_envs, _ = common.matched_setup(algos[0], task, [], args.num_envs)
             ceiling = common.raw_env_rate(task, num_envs, seed=args.seed)

@@ -203,3 +203,36 @@ def test_learn_smoke_and_aggregate_with_an_earlier_file(tmp_path):
     cheetah_final = json.load(open("benchmarks/learn_cheetah_mpo.json"))[0]["curve"][-1][1] / 1000
     assert e["final"]["iqm"] == pytest.approx(np.mean([final, cheetah_final]))  # n = 2: plain mean
     assert os.path.getsize(tmp_path / "agg_curves.png") > 0 and os.path.getsize(tmp_path / "agg_iqm.png") > 0
+
+
+def test_learn_vs_ppo_runs_several_algorithms_and_stops_at_the_wall_limit(tmp_path):
+    from benchmarks import learn_vs_ppo
+
+    out = tmp_path / "ppo.json"
+    tiny = ["--set", "vmpo:policy_hidden_sizes=(16,)", "--set", "vmpo:value_hidden_sizes=(16,)",
+            "--set", "vmpo:num_epochs=1", "--set", "vmpo:num_minibatches=2", "--set", "vmpo:iterations_per_chunk=2",
+            "--set", "trpo:policy_hidden_sizes=(16,)", "--set", "trpo:value_hidden_sizes=(16,)",
+            "--set", "trpo:iterations_per_chunk=2", "--set", "unroll_length=4"]
+    # max_wall_s=0: each run stops as soon as it has one timed chunk after the compiled one,
+    # and evaluates once more.
+    learn_vs_ppo.main(["--algo", "vmpo,trpo", "--envs", "builtin:pendulum", "--num-envs", "8", "--steps", "10000",
+                       "--skip-peer", "--ceiling", "--max-wall-s", "0", "--out", str(out)] + tiny)
+    saved = json.loads(out.read_text())
+    assert [r["algo"] for r in saved] == ["ceiling", "vmpo", "trpo"]
+    assert saved[0]["num_envs"] == 8 and saved[0]["raw_sps"] > 0
+    for r in saved[1:]:
+        assert r["stopped_early"] is True
+        chunk = 2 * 4 * 8  # iterations x unroll x envs
+        assert [s for s, _, _ in r["curve"]] == [0, 2 * chunk]  # the eval at 0 and the one at the stop
+        assert r["train_sps"] > 0
+        assert r["config"]["unroll_length"] == 4 and r["config"]["policy_hidden_sizes"] == [16]
+
+
+def test_learn_vs_ppo_rejects_off_policy_algorithms_and_bad_sets(tmp_path):
+    from benchmarks import learn_vs_ppo
+
+    with pytest.raises(SystemExit, match="off-policy"):
+        learn_vs_ppo.main(["--algo", "vmpo,mpo", "--envs", "builtin:pendulum", "--out", str(tmp_path / "a.json")])
+    with pytest.raises(ValueError, match="none of vmpo"):
+        learn_vs_ppo.main(["--algo", "vmpo", "--set", "no_such_key=1", "--out", str(tmp_path / "b.json")])
+    assert not any(tmp_path.iterdir())
