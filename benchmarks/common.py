@@ -274,7 +274,7 @@ def run_ours(algo: str, task: str, num_envs: int, total_env_steps: int, seed: in
     stopped_early = False
     while True:
         steps = int(state.env_steps)
-        out_of_time = (max_wall_s is not None and chunk_rates
+        out_of_time = (max_wall_s is not None and len(chunk_rates) > 0
                        and time.perf_counter() - start > max_wall_s)
         if out_of_time and steps < total_env_steps:
             stopped_early = True

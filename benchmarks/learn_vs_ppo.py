@@ -45,9 +45,8 @@ def main(argv=None):
         raise SystemExit(f"--algo {','.join(off)}: off-policy; learn_vs_ppo compares on-policy algorithms "
                          "(vmpo, trpo, npg); use benchmarks.learn_vs_sac for mpo")
     per_algo = common.split_sets(args.set, algos)
-    configs = {}  # built before anything compiles, so a bad --set fails at once
-    for a in algos:
-        configs[a] = apply_overrides(get_algorithm(a).config_cls(), per_algo[a])
+    for a in algos:  # build each config once before anything compiles, so a bad --set fails at once
+        apply_overrides(get_algorithm(a).config_cls(), per_algo[a])
     results = []
     for task in args.envs.split(","):
         if args.ceiling:
@@ -58,7 +57,7 @@ def main(argv=None):
             common.write_json(args.out, results)
         for a in algos:
             num_envs, sets = common.matched_setup(a, task, per_algo[a], args.num_envs)
-            overrides = config_to_dict(apply_overrides(configs[a], sets))
+            overrides = config_to_dict(apply_overrides(get_algorithm(a).config_cls(), sets))
             ours = common.run_ours(a, task, num_envs, args.steps, seed=args.seed, overrides=overrides,
                                    eval_every=max(args.steps // 8, 1), max_wall_s=args.max_wall_s)
             ours["device"] = common.device_name()
