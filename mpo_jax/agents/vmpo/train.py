@@ -67,21 +67,39 @@ class VMPONet(nn.Module):
     init_std: float
     min_std: float
 
-    @nn.compact
-    def __call__(self, obs):
+    def setup(self):
         if self.shared_torso:
-            h_policy = h_value = LayerNormMLP(self.policy_hidden_sizes, self.activation, name="torso")(obs)
+            self.torso = LayerNormMLP(self.policy_hidden_sizes, self.activation)
         else:
-            h_policy = LayerNormMLP(self.policy_hidden_sizes, self.activation, name="policy_torso")(obs)
-            h_value = LayerNormMLP(self.value_hidden_sizes, self.activation, name="value_torso")(obs)
-        value = nn.Dense(1, name="head")(h_value)[..., 0]
+            self.policy_torso = LayerNormMLP(self.policy_hidden_sizes, self.activation)
+            self.value_torso = LayerNormMLP(self.value_hidden_sizes, self.activation)
+        self.head = nn.Dense(1)
         small = nn.initializers.variance_scaling(1e-2, "fan_in", "uniform")
         if self.discrete:
-            return nn.Dense(self.num_outputs, kernel_init=small, name="logits")(h_policy), value
-        mean = jnp.tanh(nn.Dense(self.num_outputs, kernel_init=small, name="mean")(h_policy))
-        pre_std = nn.Dense(self.num_outputs, kernel_init=small, name="std")(h_policy)
-        std = nn.softplus(pre_std) * (self.init_std / nn.softplus(0.0)) + self.min_std
-        return (mean, std), value
+            self.logits = nn.Dense(self.num_outputs, kernel_init=small)
+        else:
+            self.mean = nn.Dense(self.num_outputs, kernel_init=small)
+            self.std = nn.Dense(self.num_outputs, kernel_init=small)
+
+    def _policy_head(self, h):
+        if self.discrete:
+            return self.logits(h)
+        std = nn.softplus(self.std(h)) * (self.init_std / nn.softplus(0.0)) + self.min_std
+        return jnp.tanh(self.mean(h)), std
+
+    def policy(self, obs):
+        """The policy output alone: with separate torsos the value torso is not run
+        (acting and the old policy's KL term need only this)."""
+        return self._policy_head(self.torso(obs) if self.shared_torso else self.policy_torso(obs))
+
+    def value(self, obs):
+        return self.head(self.torso(obs) if self.shared_torso else self.value_torso(obs))[..., 0]
+
+    def __call__(self, obs):
+        if self.shared_torso:
+            h = self.torso(obs)
+            return self._policy_head(h), self.head(h)[..., 0]
+        return self.policy(obs), self.value(obs)
 
 
 class PopArtStats(NamedTuple):
@@ -172,12 +190,13 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         return duals_lib.project(raw, config.dual_floor)
 
     def denormalised_value(params, popart, obs):
-        _, v = net.apply(params, obs)
+        v = net.apply(params, obs, method=VMPONet.value)
         return v * popart.std + popart.mean if config.popart else v
 
     def rollout(state: TrainState, key):
         def act_fn(env_state, step_key):
-            policy_out, _ = net.apply(state.target_params, normalize(env_state.obs_stats, env_state.obs))
+            policy_out = net.apply(state.target_params, normalize(env_state.obs_stats, env_state.obs),
+                                   method=VMPONet.policy)
             action = dp.sample_global(lambda k, out: sample(out, k), step_key, policy_out)
             return action, to_env_action(action), ()
 
@@ -186,8 +205,7 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
     def losses(params, raw_duals, target_params, popart, mb):
         obs, action, targets, adv = mb
         policy_out, value = net.apply(params, obs)
-        old_out, _ = net.apply(target_params, obs)
-        old_out = jax.lax.stop_gradient(old_out)
+        old_out = jax.lax.stop_gradient(net.apply(target_params, obs, method=VMPONet.policy))
         norm_targets = (targets - popart.mean) / popart.std if config.popart else targets
         value_loss, _ = vmpo_losses.value_loss(value, norm_targets, axis_name=axis)
 
@@ -251,8 +269,8 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         obs_stats = env_state.obs_stats
         obs = normalize(obs_stats, data.obs)
         next_obs = normalize(obs_stats, data.next_obs)
-        values = denormalised_value(state.params, state.popart, obs)  # [T, E]
-        v_tp1 = denormalised_value(state.params, state.popart, next_obs)
+        # V(s_t) and V(s_t+1) in one network call: [2, T, E].
+        values, v_tp1 = denormalised_value(state.params, state.popart, jnp.stack([obs, next_obs]))
         targets = retrace_lib.n_step_targets(
             data.reward * config.reward_scale, data.discount, data.done, v_tp1, config.discount, n_step
         )
@@ -319,7 +337,7 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         )
 
     def evaluate(state: TrainState, key):
-        policy_fn = lambda obs: net.apply(state.params, obs)[0]
+        policy_fn = lambda obs: net.apply(state.params, obs, method=VMPONet.policy)
         return evaluate_policy(eval_env, ops, policy_fn, state.env_state.obs_stats, key)
 
     def state_specs(state: TrainState) -> TrainState:
