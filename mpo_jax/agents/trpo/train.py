@@ -126,8 +126,7 @@ def make_trainer(config: TRPOConfig, env: VecEnv, eval_env: VecEnv) -> Trainer:
         obs_stats = env_state.obs_stats
         obs = normalize(obs_stats, data.obs)
         next_obs = normalize(obs_stats, data.next_obs)
-        values = value_net.apply(state.value_params, obs)  # [T, E]
-        v_tp1 = value_net.apply(state.value_params, next_obs)
+        values, v_tp1 = value_net.apply(state.value_params, jnp.stack([obs, next_obs]))  # 2 x [T, E], one call
         adv = trpo_losses.gae_advantages(data.reward * config.reward_scale, data.discount, data.done,
                                          values, v_tp1, config.discount, config.gae_lambda)
         targets = adv + values
