@@ -6,6 +6,9 @@
 #   bash benchmarks/gpu_calls.sh cheetah    # the same on dmc:CheetahRun at 5M steps
 #   bash benchmarks/gpu_calls.sh walker     # the same on dmc:WalkerWalk at 5M steps
 #   bash benchmarks/gpu_calls.sh sac        # MPO vs Brax SAC on dmc:CartpoleSwingup + MPO cost breakdown
+#   bash benchmarks/gpu_calls.sh rates      # short (~5 min): V-MPO/TRPO rates + ceiling on dmc:CheetahRun at
+#                                           # 2048 envs x unroll 30 (no PPO), then the MPO step A/B if .ab_base
+#                                           # holds the old code (carry it)
 #
 # Results go to $OUT (the device tool's output folder) or ./results. Each step has its
 # own `timeout` and wall limit, and each script writes its JSON after every run, so a
@@ -43,6 +46,17 @@ case "${1:-}" in
       >>"$out/log_sps.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_sps.txt"
     ;;
-  *) echo "usage: $0 cartpole|cheetah|walker|sac" >&2; exit 2 ;;
+  rates)
+    timeout 170 python3 -m benchmarks.sps --algos vmpo,trpo --envs dmc:CheetahRun --num-envs 2048 --chunks 2 \
+      --set unroll_length=30 --peers none --out "$out/sps_onpolicy.json" >"$out/log_rates.txt" 2>&1
+    grep -E '^dmc|^task' "$out/log_rates.txt" || quiet "$out/log_rates.txt" 6
+    S="python3 -m benchmarks.sps --algos mpo --envs dmc:CheetahRun --num-envs 128 --chunks 2 --peers none --skip-ceiling"
+    if [ -d .ab_base/mpo_jax ]; then
+      (cd .ab_base && timeout 75 $S --out "$out/sps_mpo_old.json" >"$out/log_ab.txt" 2>&1)
+      timeout 75 $S --out "$out/sps_mpo_new.json" >>"$out/log_ab.txt" 2>&1
+      grep -E '^dmc|^task' "$out/log_ab.txt" || quiet "$out/log_ab.txt" 6
+    fi
+    ;;
+  *) echo "usage: $0 cartpole|cheetah|walker|sac|rates" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"
