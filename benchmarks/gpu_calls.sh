@@ -21,6 +21,7 @@ export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || true
 t0=$(date +%s)
 quiet() { grep -v -i warn "$1" | grep -v '^\[' | tail -"${2:-14}"; }
+MPO_SPS="python3 -m benchmarks.sps --algos mpo --envs dmc:CheetahRun --num-envs 128 --chunks 2 --peers none"
 
 on_policy() {  # task steps ours_wall peer_wall step_timeout
   local task=$1
@@ -39,7 +40,7 @@ case "${1:-}" in
       --set init_alpha_std=10 --set epsilon_std=1e-4 --set init_temperature=1 --max-wall-s 100 \
       --peer-max-wall-s 190 --out "$out/sac_cartpole.json" >"$out/log_sac.txt" 2>&1
     quiet "$out/log_sac.txt" 8
-    S="python3 -m benchmarks.sps --algos mpo --envs dmc:CheetahRun --num-envs 128 --chunks 2 --peers none"
+    S=$MPO_SPS
     timeout 80 $S --out "$out/sps_mpo.json" >"$out/log_sps.txt" 2>&1
     timeout 75 $S --skip-ceiling --set num_samples=1 --out "$out/sps_n1.json" >>"$out/log_sps.txt" 2>&1
     timeout 75 $S --skip-ceiling --set sequence_length=1 --set batch_sequences=512 --out "$out/sps_l1.json" \
@@ -50,7 +51,7 @@ case "${1:-}" in
     timeout 170 python3 -m benchmarks.sps --algos vmpo,trpo --envs dmc:CheetahRun --num-envs 2048 --chunks 2 \
       --set unroll_length=30 --peers none --out "$out/sps_onpolicy.json" >"$out/log_rates.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_rates.txt" || quiet "$out/log_rates.txt" 6
-    S="python3 -m benchmarks.sps --algos mpo --envs dmc:CheetahRun --num-envs 128 --chunks 2 --peers none --skip-ceiling"
+    S="$MPO_SPS --skip-ceiling"
     if [ -d .ab_base/mpo_jax ]; then
       (cd .ab_base && timeout 75 $S --out "$out/sps_mpo_old.json" >"$out/log_ab.txt" 2>&1)
       timeout 75 $S --out "$out/sps_mpo_new.json" >>"$out/log_ab.txt" 2>&1

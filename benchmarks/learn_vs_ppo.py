@@ -45,7 +45,7 @@ def main(argv=None):
         raise SystemExit(f"--algo {','.join(off)}: off-policy; learn_vs_ppo compares on-policy algorithms "
                          "(vmpo, trpo, npg); use benchmarks.learn_vs_sac for mpo")
     per_algo = common.split_sets(args.set, algos)
-    for a in algos:  # build each config once before anything compiles, so a bad --set fails at once
+    for a in algos:  # check every --set before anything compiles, so a bad one fails at once
         apply_overrides(get_algorithm(a).config_cls(), per_algo[a])
     results = []
     for task in args.envs.split(","):
