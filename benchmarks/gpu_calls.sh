@@ -6,8 +6,8 @@
 #   bash benchmarks/gpu_calls.sh cheetah    # the same on dmc:CheetahRun at 5M steps
 #   bash benchmarks/gpu_calls.sh walker     # the same on dmc:WalkerWalk at 5M steps
 #   bash benchmarks/gpu_calls.sh sac        # MPO vs Brax SAC on dmc:CartpoleSwingup + MPO cost breakdown
-#   bash benchmarks/gpu_calls.sh rates      # short (~5 min): V-MPO/TRPO rates + ceiling on dmc:CheetahRun at
-#                                           # 2048 envs x unroll 30 (no PPO), then the MPO step A/B if .ab_base
+#   bash benchmarks/gpu_calls.sh rates      # short (~6 min): V-MPO/TRPO rates + ceiling on dmc:CheetahRun at
+#                                           # 2048 envs x unroll 30 (no PPO), V-MPO with PPO's minibatch size, then the MPO step A/B if .ab_base
 #                                           # holds the old code (carry it)
 #
 # Results go to $OUT (the device tool's output folder) or ./results. Each step has its
@@ -51,6 +51,11 @@ case "${1:-}" in
     timeout 170 python3 -m benchmarks.sps --algos vmpo,trpo --envs dmc:CheetahRun --num-envs 2048 --chunks 2 \
       --set unroll_length=30 --peers none --out "$out/sps_onpolicy.json" >"$out/log_rates.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_rates.txt" || quiet "$out/log_rates.txt" 6
+    # PPO's minibatch at 2048 x 30 is 30,720 samples; V-MPO's default (8 minibatches) is 7,680.
+    timeout 100 python3 -m benchmarks.sps --algos vmpo --envs dmc:CheetahRun --num-envs 2048 --chunks 2 \
+      --set unroll_length=30 --set num_minibatches=2 --skip-ceiling --peers none --out "$out/sps_vmpo_mb2.json" \
+      >"$out/log_mb2.txt" 2>&1
+    grep -E '^dmc|^task' "$out/log_mb2.txt" || quiet "$out/log_mb2.txt" 6
     S="$MPO_SPS --skip-ceiling"
     if [ -d .ab_base/mpo_jax ]; then
       (cd .ab_base && timeout 75 $S --out "$out/sps_mpo_old.json" >"$out/log_ab.txt" 2>&1)
