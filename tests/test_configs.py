@@ -191,9 +191,6 @@ def test_registered_algorithm_configs_round_trip():
     from mpo_jax.agents import registry
 
     for name in registry.available_algorithms():
-        try:
-            algo = registry.get_algorithm(name)
-        except (ImportError, ValueError) as e:  # another engineer's module mid-edit
-            pytest.skip(f"{name}: {e}")
+        algo = registry.get_algorithm(name)
         cfg = algo.config_cls()
         assert config_from_dict(algo.config_cls, json.loads(json.dumps(config_to_dict(cfg)))) == cfg

@@ -43,10 +43,7 @@ def test_register_and_get():
 
 
 def test_mpo_module_contract():
-    try:
-        mpo = registry.get_algorithm("mpo")
-    except (ImportError, ValueError) as e:  # the MPO agent is written by another engineer
-        pytest.skip(f"mpo not importable: {e}")
+    mpo = registry.get_algorithm("mpo")
     assert dataclasses.is_dataclass(mpo.config_cls) and callable(mpo.make_trainer)
     assert mpo.config_cls() == mpo.config_cls()
 

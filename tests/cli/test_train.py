@@ -288,10 +288,7 @@ def test_bare_train_defaults_to_mpo_on_inverted_pendulum(monkeypatch):
     from mpo_jax.cli import driver
     from mpo_jax.cli.errors import UsageError
 
-    try:
-        mpo = registry.get_algorithm("mpo")
-    except (ImportError, ValueError) as e:
-        pytest.skip(f"mpo not importable: {e}")
+    mpo = registry.get_algorithm("mpo")
     seen = []
 
     def stop(task, num_envs, **kwargs):
