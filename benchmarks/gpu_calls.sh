@@ -7,8 +7,8 @@
 #   bash benchmarks/gpu_calls.sh walker     # the same on dmc:WalkerWalk at 5M steps
 #   bash benchmarks/gpu_calls.sh sac        # MPO vs Brax SAC on dmc:CartpoleSwingup + MPO cost breakdown
 #   bash benchmarks/gpu_calls.sh rates      # short (~6 min): V-MPO/TRPO rates + ceiling on dmc:CheetahRun at
-#                                           # 2048 envs x unroll 30 (no PPO), V-MPO with PPO's minibatch size, then the MPO step A/B if .ab_base
-#                                           # holds the old code (carry it)
+#                                           # 2048 envs x unroll 30 (no PPO), V-MPO with PPO's minibatch size,
+#                                           # then the MPO step A/B if .ab_base holds the old code (carry it)
 #
 # Results go to $OUT (the device tool's output folder) or ./results. Each step has its
 # own `timeout` and wall limit, and each script writes its JSON after every run, so a
