@@ -22,6 +22,7 @@ nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || true
 t0=$(date +%s)
 quiet() { grep -v -i warn "$1" | grep -v '^\[' | tail -"${2:-14}"; }
 MPO_SPS="python3 -m benchmarks.sps --algos mpo --envs dmc:CheetahRun --num-envs 128 --chunks 2 --peers none"
+ONPOLICY_SPS="python3 -m benchmarks.sps --envs dmc:CheetahRun --num-envs 2048 --chunks 2 --set unroll_length=30 --peers none"
 
 on_policy() {  # task steps ours_wall peer_wall step_timeout
   local task=$1
@@ -40,7 +41,7 @@ case "${1:-}" in
       --set init_alpha_std=10 --set epsilon_std=1e-4 --set init_temperature=1 --max-wall-s 100 \
       --peer-max-wall-s 190 --out "$out/sac_cartpole.json" >"$out/log_sac.txt" 2>&1
     quiet "$out/log_sac.txt" 8
-    S=$MPO_SPS
+    S=$MPO_SPS  # short name for the three lines below
     timeout 80 $S --out "$out/sps_mpo.json" >"$out/log_sps.txt" 2>&1
     timeout 75 $S --skip-ceiling --set num_samples=1 --out "$out/sps_n1.json" >>"$out/log_sps.txt" 2>&1
     timeout 75 $S --skip-ceiling --set sequence_length=1 --set batch_sequences=512 --out "$out/sps_l1.json" \
@@ -48,12 +49,10 @@ case "${1:-}" in
     grep -E '^dmc|^task' "$out/log_sps.txt"
     ;;
   rates)
-    timeout 170 python3 -m benchmarks.sps --algos vmpo,trpo --envs dmc:CheetahRun --num-envs 2048 --chunks 2 \
-      --set unroll_length=30 --peers none --out "$out/sps_onpolicy.json" >"$out/log_rates.txt" 2>&1
+    timeout 170 $ONPOLICY_SPS --algos vmpo,trpo --out "$out/sps_onpolicy.json" >"$out/log_rates.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_rates.txt" || quiet "$out/log_rates.txt" 6
     # PPO's minibatch at 2048 x 30 is 30,720 samples; V-MPO's default (8 minibatches) is 7,680.
-    timeout 100 python3 -m benchmarks.sps --algos vmpo --envs dmc:CheetahRun --num-envs 2048 --chunks 2 \
-      --set unroll_length=30 --set num_minibatches=2 --skip-ceiling --peers none --out "$out/sps_vmpo_mb2.json" \
+    timeout 100 $ONPOLICY_SPS --algos vmpo --set num_minibatches=2 --skip-ceiling --out "$out/sps_vmpo_mb2.json" \
       >"$out/log_mb2.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_mb2.txt" || quiet "$out/log_mb2.txt" 6
     S="$MPO_SPS --skip-ceiling"
