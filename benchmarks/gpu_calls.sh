@@ -57,9 +57,10 @@ case "${1:-}" in
   rates)
     timeout 170 $ONPOLICY_SPS --algos vmpo,trpo --out "$out/sps_onpolicy.json" >"$out/log_rates.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_rates.txt" || quiet "$out/log_rates.txt" 6
-    # PPO's minibatch at 2048 x 30 is 30,720 samples; V-MPO's default (8 minibatches) is 7,680.
-    timeout 100 $ONPOLICY_SPS --algos vmpo --set num_minibatches=2 --skip-ceiling --out "$out/sps_vmpo_mb2.json" \
-      >"$out/log_mb2.txt" 2>&1
+    # PPO's minibatch at 2048 x 30 is 30,720 samples; V-MPO's default (8 minibatches) is 7,680. The rate and
+    # refresh period are the ones that learnt best with 2 minibatches on the CPU (RESULTS.md, session 6).
+    timeout 100 $ONPOLICY_SPS --algos vmpo --set num_minibatches=2 --set learning_rate=2e-3 --set target_update_period=2 \
+      --skip-ceiling --out "$out/sps_vmpo_mb2.json" >"$out/log_mb2.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_mb2.txt" || quiet "$out/log_mb2.txt" 6
     S="$MPO_SPS --skip-ceiling"
     if [ -d .ab_base/mpo_jax ]; then
