@@ -10,9 +10,13 @@
       learning_curves.png   eval return vs env steps per variant (mean over seeds), per task
 
 Runs whose ``summary.json`` says ``completed`` are skipped when the same sweep is
-started again, and so are failed ones (``nan``, ``error``, ``invalid``) unless
-``retry_failed``; a run that was interrupted continues from its latest checkpoint
-(when its config is still the one the sweep asks for), else it starts afresh.
+started again (unless the sweep's ``steps`` grew beyond what they trained: then they
+continue), and so are failed ones (``nan``, ``error``, ``invalid``) unless
+``retry_failed``, which starts them afresh. A run that was interrupted continues from
+its latest checkpoint to the sweep's ``steps``. A run directory holding checkpoints is
+never deleted: when its config differs from the sweep's (other than in ``steps``), or
+its newest checkpoint cannot be read, the run is reported ``invalid`` with the reason
+and its files stay as they are.
 Every run is validated (``prepare_new_run``) before anything compiles; an invalid
 run is reported as ``invalid`` and the others go on. Runs whose configs differ only
 in seed and vmappable fields form a *batch* trained as one vmapped program
@@ -36,10 +40,16 @@ from mpo_jax.configs import config_to_dict
 from mpo_jax.sweep.spec import RunSpec, Sweep, expand
 from mpo_jax.sweep.vmappable import batch_key
 
-__all__ = ["SweepResult", "execute_unit", "plan_units", "read_status", "run_sweep"]
+__all__ = ["KeptRunError", "SweepResult", "execute_unit", "plan_units", "read_status", "run_sweep"]
 
 FINISHED_OK = ("completed",)
 FAILED = ("nan", "error", "invalid")
+
+
+class KeptRunError(UsageError):
+    """A run directory holding checkpoints that the sweep cannot continue. Unlike other
+    invalid runs, nothing is written into it: the sweep reports it as ``invalid`` in its
+    summary, and the next start checks it again."""
 
 
 @dataclasses.dataclass
@@ -89,35 +99,88 @@ def _prepare(spec: RunSpec, run_dir: Path) -> driver.PreparedRun:
 
 
 def _fresh_dir(run_dir: Path) -> None:
-    """Removes the directory of an unfinished run that is started again from scratch."""
+    """Removes the directory of a run that holds no checkpoint (or a failed run that is
+    retried), so that it starts afresh."""
     if run_dir.exists():
         shutil.rmtree(run_dir)
 
 
-def _same_config(a: driver.PreparedRun, b: driver.PreparedRun) -> bool:
-    return (config_to_dict(a.run_config) == config_to_dict(b.run_config)
-            and config_to_dict(a.algo_config) == config_to_dict(b.algo_config))
+def _has_checkpoint(paths: RunPaths) -> bool:
+    return paths.checkpoints.is_dir() and any(c.name.isdigit() for c in paths.checkpoints.iterdir())
+
+
+def _config_diff(want: driver.PreparedRun, have: driver.PreparedRun) -> list[str]:
+    """``key: have -> want`` for every run or algorithm config field that differs."""
+    out = []
+    for prefix, a, b in (("run.", want.run_config, have.run_config), ("", want.algo_config, have.algo_config)):
+        da, db = config_to_dict(a), config_to_dict(b)
+        out += [f"{prefix}{k}: {db.get(k)!r} -> {da.get(k)!r}" for k in sorted(set(da) | set(db)) if da.get(k) != db.get(k)]
+    return out
 
 
 def _prepare_or_resume(spec: RunSpec, run_dir: Path) -> driver.PreparedRun:
-    """A new run, or - for an unfinished run with a checkpoint and the config the sweep
-    asks for - its continuation from the latest checkpoint. Anything else in
-    ``run_dir`` is removed and the run starts afresh.
+    """The run ``spec`` asks for, prepared in ``run_dir``:
+
+    - nothing there, a run with no checkpoint yet, or a failed run (``nan``, ``error``,
+      ``invalid``; only reached with ``retry_failed``): started afresh;
+    - an interrupted run, or a completed one whose ``total_env_steps`` the sweep raised:
+      continued from its latest checkpoint to the sweep's ``steps``.
 
     Raises:
-      UsageError: the run's config is invalid.
+      UsageError: the config is invalid, or the directory holds checkpoints that cannot
+        be continued (another config, an unreadable newest checkpoint, or already beyond
+        the sweep's ``steps``); the directory is left exactly as it is.
     """
     paths = RunPaths(run_dir)
-    if read_status(run_dir) in (None, "interrupted") and paths.config.is_file() and paths.checkpoints.is_dir():
-        wanted = _prepare(spec, run_dir.with_name(f".{run_dir.name}.check"))  # validates; creates nothing
-        try:
-            resumed = driver.prepare_resume(run_dir)
-        except UsageError:
-            resumed = None
-        if resumed is not None and _same_config(wanted, resumed):
-            return resumed
-    _fresh_dir(run_dir)
-    return _prepare(spec, run_dir)
+    status = read_status(run_dir)
+    wanted = _prepare(spec, run_dir.with_name(f".{run_dir.name}.check"))  # validates; creates nothing
+    if status in FAILED or not (paths.config.is_file() and _has_checkpoint(paths)):
+        _fresh_dir(run_dir)
+        return _prepare(spec, run_dir)
+    keep = "its files are kept; delete the directory (or use another --out) to start this run afresh"
+    try:
+        resumed = driver.prepare_resume(run_dir)
+    except UsageError as e:
+        raise KeptRunError(f"cannot continue {run_dir}: {e}; {keep}") from None
+    done = _start_step(resumed)
+    total = wanted.run_config.total_env_steps
+    if done >= total:
+        raise KeptRunError(f"{run_dir} has a checkpoint at {done} env steps, not below the sweep's steps {total}; {keep}")
+    resumed.run_config = dataclasses.replace(resumed.run_config, total_env_steps=total)
+    diff = _config_diff(wanted, resumed)
+    if diff:
+        raise KeptRunError(f"{run_dir} was trained with another config ({'; '.join(diff)}); {keep}")
+    return resumed
+
+
+def _steps_raised(spec: RunSpec, run_dir: Path) -> bool:
+    """A completed run that trained fewer env steps than the sweep now asks for."""
+    if spec.steps is None or read_status(run_dir) != "completed":
+        return False
+    try:
+        done = json.loads(RunPaths(run_dir).summary.read_text()).get("env_steps")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return False
+    return isinstance(done, int) and done < spec.steps
+
+
+def _unmark_failed(run_dir: Path) -> None:
+    """After a failed batch: a member that holds checkpoints gets an ``interrupted``
+    status in place of the batch's ``error``, so that it continues from its latest
+    checkpoint rather than starting afresh."""
+    paths = RunPaths(run_dir)
+    if read_status(run_dir) == "error" and _has_checkpoint(paths):
+        doc = json.loads(paths.summary.read_text())
+        doc.update(status="interrupted", message=f"its batch failed: {doc.get('message', '')}")
+        write_json(paths.summary, doc)
+
+
+def _report_invalid(run_dir: Path, spec: RunSpec, e: UsageError, log: Callable[[str], None]) -> None:
+    """Logs a run that cannot start; writes its ``invalid`` summary unless the directory
+    holds a run that is kept (:class:`KeptRunError`)."""
+    log(f"{spec.name}: invalid: {e}")
+    if not isinstance(e, KeptRunError):
+        _write_failure(run_dir, spec, "invalid", str(e))
 
 
 def _start_step(p: driver.PreparedRun) -> int:
@@ -163,7 +226,7 @@ def execute_unit(specs: Sequence[RunSpec], out: str | Path, vmap: bool = True,
         try:
             ready.append((spec, _prepare_or_resume(spec, run_dir)))
         except UsageError as e:
-            _write_failure(run_dir, spec, "invalid", str(e))
+            _report_invalid(run_dir, spec, e, log)
             statuses[spec.name] = "invalid"
     if vmap and len(ready) > 1:
         try:
@@ -176,11 +239,11 @@ def execute_unit(specs: Sequence[RunSpec], out: str | Path, vmap: bool = True,
             retry = []
             for spec, _ in ready:
                 run_dir = run_dir_of(out, spec)
-                _fresh_dir(run_dir)
+                _unmark_failed(run_dir)  # the batch's error may not be this run's: continue it where it can
                 try:
-                    retry.append((spec, _prepare(spec, run_dir)))
+                    retry.append((spec, _prepare_or_resume(spec, run_dir)))
                 except UsageError as e2:
-                    _write_failure(run_dir, spec, "invalid", str(e2))
+                    _report_invalid(run_dir, spec, e2, log)
                     statuses[spec.name] = "invalid"
             for spec, p in retry:
                 statuses[spec.name] = _train_sequential(spec, p, log)
@@ -246,16 +309,18 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
     write_json(out / "sweep.json", {"sweep": sweep.to_dict(), "runs": [r.to_dict() for r in runs]})
     skip_states = FINISHED_OK + (() if retry_failed else FAILED)
     skipped, pending = [], []
+    kept: dict[str, str] = {}  # run name -> why its existing directory cannot be continued
     for spec in runs:
         run_dir = run_dir_of(out, spec)
-        if read_status(run_dir) in skip_states:
+        if read_status(run_dir) in skip_states and not _steps_raised(spec, run_dir):
             skipped.append(spec.name)
             continue
         try:
             pending.append((spec, _prepare_or_resume(spec, run_dir)))
         except UsageError as e:
-            log(f"{spec.name}: invalid: {e}")
-            _write_failure(run_dir, spec, "invalid", str(e))
+            _report_invalid(run_dir, spec, e, log)
+            if isinstance(e, KeptRunError):
+                kept[spec.name] = str(e)
     log(f"sweep {sweep.name!r}: {len(runs)} runs, {len(skipped)} already finished, {len(pending)} to train -> {out}")
     units = plan_units(pending, vmap, sweep.max_batch)
     trained: list[str] = []
@@ -282,6 +347,9 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
     except KeyboardInterrupt:
         interrupted = True
     rows = report.collect_rows(out, runs)
+    for row in rows:
+        if row["run"] in kept:
+            row.update(status="invalid", message=kept[row["run"]])
     files = report.write_report(out, rows, title=sweep.name)
     result = SweepResult(out, runs, rows, skipped, trained, files)
     counts = ", ".join(f"{n} {s}" for s, n in sorted(result.counts.items()))

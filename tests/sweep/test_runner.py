@@ -145,3 +145,91 @@ def test_cli_sweep_dry_run_and_exit_codes(tmp_path, capsys):
     assert main(["sweep", str(f), "--out", str(tmp_path / "q")]) == errors.EXIT_SWEEP_FAILED
     assert "did you mean 'learning_rate'" in capsys.readouterr().err
     assert main(["sweep", str(tmp_path / "missing.toml")]) == errors.EXIT_USAGE
+
+
+def _records(run_dir):
+    return [{k: v for k, v in r.items() if not any(w in k for w in ("wall", "sps", "compile", "batch"))}
+            for r in read_metrics(run_dir / "metrics.jsonl")]
+
+
+def _tree_bytes(root):
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_existing_checkpoints_are_continued_or_kept_never_deleted(tmp_path):
+    quiet = lambda _: None
+    sweep = _sweep(seeds=1, steps=32, run={"checkpoint_every_env_steps": 16})
+    out = tmp_path / "s"
+    assert run_sweep(sweep, out, vmap=False, log=quiet).counts == {"completed": 1}
+    (name,) = _rows(out)
+    run_dir = out / "runs" / name
+
+    # Raising the sweep's steps continues the completed run from its last checkpoint, and
+    # gives the curve of a run trained to the new total in one go.
+    longer = dataclasses.replace(sweep, steps=64)
+    result = run_sweep(longer, out, vmap=False, log=quiet)
+    assert result.counts == {"completed": 1} and result.trained == [name]
+    doc = json.loads((run_dir / "config.json").read_text())
+    assert [r["from_checkpoint"].rsplit("/", 1)[-1] for r in doc["resumes"]] == ["32"]
+    assert doc["run"]["total_env_steps"] == 64
+    run_sweep(longer, tmp_path / "ref", vmap=False, log=quiet)
+    assert _records(run_dir) == _records(tmp_path / "ref" / "runs" / name)
+    assert run_sweep(longer, out, vmap=False, log=quiet).skipped == [name]
+
+    # Another base config under the same run name: reported invalid, naming the key; the
+    # directory (summary included) is left byte for byte, and the sweep file put back
+    # continues it.
+    before = _tree_bytes(run_dir)
+    changed = dataclasses.replace(longer, steps=96, algo_overrides={"iterations_per_chunk": 1})
+    seen = []
+    result = run_sweep(changed, out, vmap=False, log=seen.append)
+    assert result.counts == {"invalid": 1} and result.trained == []
+    message = _rows(out)[name]["message"]
+    assert "iterations_per_chunk: 2 -> 1" in message and "files are kept" in message
+    assert any("iterations_per_chunk" in line for line in seen)
+    assert _tree_bytes(run_dir) == before
+    assert run_sweep(changed, out, vmap=False, retry_failed=True, log=quiet).counts == {"invalid": 1}
+    assert _tree_bytes(run_dir) == before
+
+    # An unreadable newest checkpoint: kept and reported, not restarted from scratch.
+    newest = max((run_dir / "checkpoints").iterdir(), key=lambda p: int(p.name) if p.name.isdigit() else -1)
+    for f in newest.rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    before = _tree_bytes(run_dir)
+    longest = dataclasses.replace(longer, steps=96)
+    result = run_sweep(longest, out, vmap=False, log=quiet)
+    assert result.counts == {"invalid": 1}
+    assert "cannot continue" in _rows(out)[name]["message"]
+    assert _tree_bytes(run_dir) == before
+
+
+def test_a_failed_batch_continues_its_members_from_their_checkpoints(tmp_path, monkeypatch):
+    quiet = lambda _: None
+    sweep = _sweep(seeds=2, steps=32, run={"checkpoint_every_env_steps": 16})
+    out = tmp_path / "s"
+    run_sweep(sweep, out, vmap=True, log=quiet)
+    longer = dataclasses.replace(sweep, steps=64)
+    run_sweep(longer, tmp_path / "ref", vmap=True, log=quiet)
+
+    def failing_batch(members, log=None):  # as train_batch does when it raises: every member marked "error"
+        for m in members:
+            doc = json.loads(m.paths.summary.read_text())
+            doc.update(status="error", message="RuntimeError: injected batch failure")
+            m.paths.summary.write_text(json.dumps(doc))
+        raise RuntimeError("injected batch failure")
+
+    monkeypatch.setattr(batched, "train_batch", failing_batch)
+    seen = []
+    result = run_sweep(longer, out, vmap=True, log=seen.append)
+    assert any("training them one by one" in line for line in seen)
+    assert result.counts == {"completed": 2}
+    for name in _rows(out):
+        doc = json.loads((out / "runs" / name / "config.json").read_text())
+        assert [r["from_checkpoint"].rsplit("/", 1)[-1] for r in doc["resumes"]] == ["32"], name
+        # One by one against vmapped: the same numbers up to float32 reduction order.
+        got, want = _records(out / "runs" / name), _records(tmp_path / "ref" / "runs" / name)
+        assert [sorted(r) for r in got] == [sorted(r) for r in want], name
+        assert [r["env_steps"] for r in got] == [16, 32, 48, 64]
+        for g, w in zip(got, want):
+            assert g == pytest.approx(w, rel=1e-5, abs=1e-6), name
