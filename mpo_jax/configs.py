@@ -120,9 +120,12 @@ def _parse_scalar(text: str, tp: Any, key: str) -> Any:
         raise ConfigError(f"{key}: could not parse {text!r} as int")
     if tp is float:
         try:
-            return float(s)
+            value = float(s)
         except ValueError:
             raise ConfigError(f"{key}: could not parse {text!r} as float") from None
+        if not math.isfinite(value):  # no setting means anything at inf or NaN
+            raise ConfigError(f"{key}: {text!r} is not a finite number; allowed: finite floats")
+        return value
     if tp is str:
         return text
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
@@ -346,6 +349,8 @@ def _from_json_value(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, bool):
             raise ConfigError(f"{key}: expected a float, got {value!r}")
         if isinstance(value, (int, float)):
+            if not math.isfinite(value):
+                raise ConfigError(f"{key}: {value!r} is not a finite number; allowed: finite floats")
             return float(value)
         if isinstance(value, str):
             return _parse_scalar(value, float, key)

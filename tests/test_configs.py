@@ -65,6 +65,9 @@ def test_from_dict_unknown_key_lists_allowed_and_close_match():
 def test_from_dict_wrong_type():
     with pytest.raises(ConfigError, match="batch_size: expected an int"):
         config_from_dict(Cfg, {"batch_size": [1]})
+    # json.loads reads Infinity and NaN: an edited config.json must not smuggle them in.
+    with pytest.raises(ConfigError, match="learning_rate: inf is not a finite number"):
+        config_from_dict(Cfg, json.loads('{"learning_rate": Infinity}'))
 
 
 @pytest.mark.parametrize(
@@ -108,6 +111,10 @@ def test_last_override_wins_and_original_untouched():
     "override, message",
     [
         ("learning_rate=abc", "learning_rate: could not parse 'abc' as float"),
+        ("learning_rate=inf", "learning_rate: 'inf' is not a finite number"),
+        ("learning_rate=-Infinity", "learning_rate: '-Infinity' is not a finite number"),
+        ("learning_rate=nan", "learning_rate: 'nan' is not a finite number"),
+        ("clip=inf", "clip: 'inf' is not a finite number"),
         ("batch_size=1.5", "batch_size: could not parse '1.5' as int"),
         ("use_layer_norm=maybe", "use_layer_norm: could not parse 'maybe' as bool"),
         ("net.hidden_sizes=256,x", "net.hidden_sizes: could not parse '256,x' as tuple[int, ...]"),

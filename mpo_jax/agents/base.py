@@ -31,6 +31,8 @@ class Trainer(NamedTuple):
       env_steps_per_chunk: environment steps (agent steps, summed over envs) that
         one ``train_chunk`` call adds to ``state.env_steps``.
       spec: the environment's :class:`mpo_jax.envs.EnvSpec`.
+      init_env_steps: env steps that ``init`` itself collects (``state.env_steps``
+        after ``init``; MPO's replay prefill), so a run's ``total_env_steps`` must exceed it.
       state_sharding: ``None`` for a single-device trainer; for a data-parallel one
         (``devices > 1``, :mod:`mpo_jax.parallel`) a function from an abstract
         state (``jax.eval_shape(init, key)``) to the tree of ``NamedSharding`` its
@@ -43,3 +45,4 @@ class Trainer(NamedTuple):
     env_steps_per_chunk: int
     spec: Any
     state_sharding: Callable[[Any], Any] | None = None
+    init_env_steps: int = 0

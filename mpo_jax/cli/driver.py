@@ -299,14 +299,18 @@ def prepare_new_run(
     preset_name, preset_values = resolve_preset(algorithm, preset)
     base.update(preset_values.get("run", {}))
     base["algo"] = algorithm.name
-    for name, value in (("env", env), ("total_env_steps", steps), ("seed", seed), ("num_envs", num_envs),
-                        ("devices", devices)):
+    flags = (("env", env, "--env"), ("total_env_steps", steps, "--steps"), ("seed", seed, "--seed"),
+             ("num_envs", num_envs, "--num-envs"), ("devices", devices, "--devices"))
+    for name, value, _ in flags:
         if value is not None:
             base[name] = value
     try:
         run = apply_overrides(config_from_dict(RunConfig, base), run_sets)
     except (ConfigError, ValueError) as e:
         raise UsageError(one_line(e)) from None
+    for name, value, flag in flags:
+        if value is not None and getattr(run, name) != value:  # a --set of the same field would silently win
+            raise UsageError(f"{flag} {value} and --set {name}={getattr(run, name)} disagree; give only one of them")
     try:
         algo_config = apply_overrides(algorithm.config_cls(**preset_values.get("algo", {})), algo_sets)
     except (ConfigError, ValueError) as e:
@@ -314,6 +318,12 @@ def prepare_new_run(
     root = Path(out) if out is not None else default_run_dir(algorithm.name, run.env)
     check_new_run_dir(root)
     trainer = _build_trainer(algorithm, algo_config, run)
+    before = int(getattr(trainer, "init_env_steps", 0))
+    if run.total_env_steps <= before:
+        why = (f" (min_replay_size={algo_config.min_replay_size} rounded up to whole unrolls of {run.num_envs} envs)"
+               if hasattr(algo_config, "min_replay_size") else "")
+        raise UsageError(f"total_env_steps={run.total_env_steps} leaves nothing to train: {algorithm.name} collects "
+                         f"{before} env steps{why} before its first update; allowed: total_env_steps > {before}")
     return PreparedRun(paths=RunPaths(root), run_config=run, algorithm=algorithm, algo_config=algo_config, trainer=trainer)
 
 
@@ -370,6 +380,7 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
                 raise UsageError(one_line(e)) from None
     trainer = _build_trainer(algorithm, algo_config, run)
     step, state, host, where = _restore_latest(paths, trainer, run, read_only=False)
+    check_trained_config(host, run, algo_config, paths, where)
     if steps is not None and steps <= step:
         raise UsageError(
             f"--steps {steps} is not beyond the {step} env steps of the latest checkpoint ({where}); "
@@ -379,6 +390,35 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
         paths=paths, run_config=run, algorithm=algorithm, algo_config=algo_config, trainer=trainer,
         resumed=True, state=state, host=host, resume_checkpoint=where, config_doc=doc,
     )
+
+
+# Run fields a resume may change (``--steps``, ``--devices``); every other field of the
+# config a checkpoint was trained with must still be in config.json.
+RESUMABLE_FIELDS = ("total_env_steps", "devices")
+
+
+def trained_config(run: RunConfig, algo_config: Any) -> dict[str, Any]:
+    """The config a checkpoint records (in its host state), less :data:`RESUMABLE_FIELDS`."""
+    return {"run": {k: v for k, v in config_to_dict(run).items() if k not in RESUMABLE_FIELDS},
+            "algo_config": config_to_dict(algo_config)}
+
+
+def check_trained_config(host: Mapping[str, Any], run: RunConfig, algo_config: Any, paths: RunPaths,
+                         where: Path) -> None:
+    """Raises UsageError when ``config.json`` no longer holds the config the checkpoint
+    ``where`` was trained with (a hand edit). Checkpoints that predate the record pass."""
+    saved = host.get("config")
+    if not isinstance(saved, Mapping):
+        return
+    now = json.loads(json.dumps(trained_config(run, algo_config)))  # tuples -> lists, as saved
+    diff = [f"{section}.{k}: {saved.get(section, {}).get(k)!r} -> {now[section].get(k)!r}"
+            for section in ("run", "algo_config")
+            for k in sorted(set(now[section]) | set(saved.get(section, {})))
+            if now[section].get(k) != saved.get(section, {}).get(k)]
+    if diff:
+        raise UsageError(f"{paths.config} differs from the config checkpoint {where} was trained with "
+                         f"({'; '.join(diff)}); restore config.json, or start a new run for another config "
+                         f"(a resume may change only {', '.join(RESUMABLE_FIELDS)}, through --steps/--devices)")
 
 
 def read_counter(state: Any, name: str) -> int | None:
@@ -463,10 +503,16 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
         truncate_metrics(paths.metrics, env_steps)
         last_checkpoint: Path | None = prepared.resume_checkpoint
     else:
-        state = trainer.init(jax.random.PRNGKey(run.seed))
+        try:
+            state = trainer.init(jax.random.PRNGKey(run.seed))
+        except BaseException as e:  # e.g. the first env reset or replay prefill fails: say so in the run dir
+            write_json(paths.summary, {"run_dir": str(paths.root), "algo": run.algo, "env": run.env, "status": "error",
+                                       "message": f"init failed: {type(e).__name__}: {one_line(e)}", "env_steps": 0})
+            raise
         host = {}
         env_steps = read_counter(state, "env_steps") or 0
         last_checkpoint = None
+    host["config"] = trained_config(run, prepared.algo_config)
     host.setdefault("eval_counter", 0)
     host.setdefault("wall_s", 0.0)
     host.setdefault("last_logged_env_steps", None)
@@ -490,9 +536,11 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
             message = f"run already at {env_steps} env steps >= total_env_steps {run.total_env_steps}; nothing to do"
             progress.message(message)
         else:
+            end = env_steps + -(-(run.total_env_steps - env_steps) // per_chunk) * per_chunk
+            rounded = f"; whole chunks end at {end}" if end != run.total_env_steps else ""
             progress.message(
                 f"{'resuming' if prepared.resumed else 'training'} {run.algo} on {run.env} -> {paths.root} "
-                f"({per_chunk} env steps per chunk, from {env_steps} to {run.total_env_steps})"
+                f"({per_chunk} env steps per chunk, from {env_steps} to {run.total_env_steps}{rounded})"
             )
             progress.message("compiling train_chunk ...")
             compile_s = aot_compile(trainer.train_chunk, state)

@@ -74,7 +74,11 @@ def check_new_run_dir(path: Path) -> None:
     if path.exists() and not path.is_dir():
         raise UsageError(f"--out {path} exists and is not a directory; choose another --out")
     if path.is_dir() and any(path.iterdir()):
-        if RunPaths(path).config.exists():
+        paths = RunPaths(path)
+        if paths.config.exists():
+            if not paths.checkpoints.is_dir() or not any(paths.checkpoints.iterdir()):
+                raise UsageError(f"{path} already holds a run that saved no checkpoint (see its summary.json, if "
+                                 "any); delete that directory to use it again, or choose another --out")
             raise UsageError(
                 f"{path} already holds a run; continue it with --resume {path} or choose another --out"
             )
@@ -144,6 +148,10 @@ def read_config(paths: RunPaths) -> tuple[RunConfig, dict[str, Any], dict[str, A
         raise UsageError(f"{paths.config} is not valid JSON ({e})") from None
     if not isinstance(doc, dict) or "run" not in doc or "algo_config" not in doc:
         raise UsageError(f"{paths.config} lacks the 'run' and 'algo_config' sections of an mpo_jax run")
+    version = doc.get("format_version", CONFIG_FORMAT_VERSION)
+    if not (isinstance(version, int) and not isinstance(version, bool) and 1 <= version <= CONFIG_FORMAT_VERSION):
+        raise UsageError(f"{paths.config} has format_version {version!r}; this mpo_jax reads "
+                         f"format_version 1 to {CONFIG_FORMAT_VERSION}")
     try:
         run_config = config_from_dict(RunConfig, doc["run"])
     except (ConfigError, ValueError, TypeError) as e:

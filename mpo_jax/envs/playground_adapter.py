@@ -19,6 +19,22 @@ from mpo_jax.envs.brax_adapter import action_bounds, flat_obs_size
 IMPLS = ("jax", "warp")
 
 
+def check_warp_usable(task: str) -> None:
+    """Raises ValueError unless ``impl="warp"`` can run here: MJX's Warp backend runs
+    MuJoCo Warp kernels (the ``warp-lang`` package) on an NVIDIA GPU. Without this
+    check the first step fails deep inside the rollout with a broadcasting error."""
+    import importlib.util
+
+    problems = []
+    if jax.default_backend() != "gpu":
+        problems.append(f"JAX's backend here is {jax.default_backend()!r}")
+    if importlib.util.find_spec("warp") is None:
+        problems.append("the warp-lang package is not installed")
+    if problems:
+        raise ValueError(f"{task}: impl='warp' needs an NVIDIA GPU and warp-lang, but {' and '.join(problems)}; "
+                         "allowed here: impl=jax (pure MJX, the default)")
+
+
 def dmc_env_names() -> list[str]:
     """Names of the Playground DM Control Suite tasks (imports mujoco_playground)."""
     from mujoco_playground import dm_control_suite
@@ -45,10 +61,12 @@ class PlaygroundTask:
           **config_overrides: extra Playground config overrides (flattened keys,
             e.g. ``ctrl_dt=0.02``).
         """
-        from mujoco_playground import registry
-
         if impl not in IMPLS:
             raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+        if impl == "warp":
+            check_warp_usable(f"dmc:{env_name}")
+        from mujoco_playground import registry
+
         overrides = {"impl": impl, **config_overrides}
         try:
             self.env = registry.load(env_name, config_overrides=overrides)

@@ -134,7 +134,8 @@ def train_batch(members: Sequence[PreparedRun], log: Callable[[str], None] | Non
         iteration = driver.read_counter(_member(state, 0), "iteration")
         hosts = [{} for _ in members]
         last_ckpt = [None] * k
-    for h in hosts:
+    for h, m in zip(hosts, members):
+        h["config"] = driver.trained_config(m.run_config, m.algo_config)
         for name, default in (("eval_counter", 0), ("wall_s", 0.0), ("last_logged_env_steps", None),
                               ("best_eval_return", None), ("last_eval", None)):
             h.setdefault(name, default)

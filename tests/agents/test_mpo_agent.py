@@ -139,3 +139,20 @@ def test_vmap_over_seeds_matches_separate_runs():
         leaves_b = jax.tree.leaves(jax.tree.map(lambda x: x[i], batched.params))
         for a, b in zip(leaves_b, jax.tree.leaves(single.params)):
             np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-5)
+
+
+def test_a_step_budget_the_replay_prefill_uses_up_is_refused(tmp_path):
+    from mpo_jax.cli.driver import prepare_new_run
+    from mpo_jax.cli.errors import UsageError
+
+    trainer = _trainer(MPOConfig(**TINY))
+    state = trainer.init(jax.random.PRNGKey(0))
+    assert trainer.init_env_steps == int(state.env_steps) > 0  # what the driver checks is what init collects
+    out = tmp_path / "run"
+    with pytest.raises(UsageError, match=r"total_env_steps=3000 leaves nothing to train: mpo collects 4000 env "
+                                         r"steps \(min_replay_size=4000 .*allowed: total_env_steps > 4000"):
+        prepare_new_run(algo="mpo", env="builtin:pendulum", steps=3000, num_envs=8, out=out, preset="cpu",
+                        overrides=["min_replay_size=4000"])
+    assert not out.exists()
+    assert prepare_new_run(algo="mpo", env="builtin:pendulum", steps=4001, num_envs=8, out=out, preset="cpu",
+                           overrides=["min_replay_size=4000"]).trainer.init_env_steps == 4000

@@ -166,6 +166,33 @@ def test_existing_run_dir_is_refused(finished_run, capsys, trace_count):
     assert trace_count["n"] == n
 
 
+def test_a_run_whose_init_fails_says_so_and_is_not_mistaken_for_a_resumable_one(tmp_path, capsys):
+    from mpo_jax.cli import driver
+
+    out = tmp_path / "broken"
+    prepared = driver.prepare_new_run(algo="fake", out=out, overrides=INTERVALS)
+
+    def failing_init(key):
+        raise RuntimeError("env reset failed")
+
+    prepared.trainer = prepared.trainer._replace(init=failing_init)
+    with pytest.raises(RuntimeError, match="env reset failed"):
+        driver.train(prepared)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "error" and summary["message"] == "init failed: RuntimeError: env reset failed"
+    assert train(out, 48) == 2
+    err = capsys.readouterr().err
+    assert "already holds a run that saved no checkpoint" in err and "delete that directory" in err
+    assert main(["train", "--resume", str(out), "--no-progress"]) == 2
+    assert "no checkpoints/ directory" in capsys.readouterr().err
+
+
+def test_a_budget_between_chunks_is_rounded_up_and_says_so(tmp_path, capsys):
+    assert train(tmp_path / "r", 2 * PER_CHUNK + 2) == 0
+    assert f"from 0 to {2 * PER_CHUNK + 2}; whole chunks end at {3 * PER_CHUNK})" in capsys.readouterr().out
+    assert records(tmp_path / "r")[-1]["env_steps"] == 3 * PER_CHUNK
+
+
 def test_non_empty_dir_is_refused(tmp_path, capsys):
     (tmp_path / "x").mkdir()
     (tmp_path / "x" / "notes.txt").write_text("keep me")
@@ -214,6 +241,32 @@ def test_mismatched_checkpoint_is_reported(finished_run, tmp_path, capsys):
     assert "does not match" in err and "params.h" in err and "(4,)" in err and "(7,)" in err
 
 
+@pytest.mark.parametrize("edit, message", [
+    (lambda c: c["algo_config"].update(learning_rate=0.5), "algo_config.learning_rate: 0.05 -> 0.5"),
+    (lambda c: c["run"].update(seed=7), "run.seed: 0 -> 7"),
+    (lambda c: c["algo_config"].pop("iterations_per_chunk"), None),  # same as the default: accepted
+    (lambda c: c["algo_config"].pop("unroll_length") and c["algo_config"].update(iterations_per_chunk=2),
+     "algo_config.iterations_per_chunk: 3 -> 2"),
+    (lambda c: c.update(format_version=99), "format_version 99; this mpo_jax reads format_version 1 to 1"),
+])
+def test_hand_edited_config_is_refused_on_resume(finished_run, tmp_path, capsys, trace_count, edit, message):
+    # Edits that keep the state's shapes would otherwise change the curve without a word.
+    run = _copy_run(finished_run, tmp_path / "edited")
+    config = json.loads((run / "config.json").read_text())
+    edit(config)
+    (run / "config.json").write_text(json.dumps(config))
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    n = trace_count["n"]
+    code = main(["train", "--resume", str(run), "--steps", "480", "--no-progress"])
+    err = capsys.readouterr().err
+    if message is None:
+        assert code == 0, err
+        return
+    assert code == 2 and message in err and err.count("\n") == 1, err
+    assert trace_count["n"] == n
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+
+
 def test_missing_checkpoint_is_reported(finished_run, tmp_path, capsys):
     run = _copy_run(finished_run, tmp_path / "nock")
     shutil.rmtree(run / "checkpoints")
@@ -232,6 +285,11 @@ def test_missing_checkpoint_is_reported(finished_run, tmp_path, capsys):
         (["train", "--algo", "fake", "--set", "learning_rte=0.1"], "did you mean 'learning_rate'"),
         (["train", "--algo", "fake", "--set", "learning_rate=abc"], "learning_rate: could not parse 'abc' as float"),
         (["train", "--algo", "fake", "--set", "learning_rate=-1"], "learning_rate=-1.0 is invalid; allowed: > 0"),
+        (["train", "--algo", "fake", "--set", "learning_rate=inf"], "learning_rate: 'inf' is not a finite number"),
+        (["train", "--algo", "fake", "--num-envs", "8", "--set", "num_envs=4"],
+         "--num-envs 8 and --set num_envs=4 disagree; give only one of them"),
+        (["train", "--algo", "fake", "--steps", "96", "--set", "run.total_env_steps=48"],
+         "--steps 96 and --set total_env_steps=48 disagree"),
         (["train", "--algo", "fake", "--num-envs", "0"], "num_envs=0 is invalid; allowed: >= 1"),
         (["train", "--algo", "fake", "--num-envs", "65"], "num_envs=65 exceeds max_envs=64"),
         (["train", "--algo", "fake", "--set", "seed=3"], "ambiguous"),

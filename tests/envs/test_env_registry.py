@@ -50,6 +50,26 @@ def test_bad_arguments(kwargs, pattern):
         make_env("builtin:pendulum", **kwargs)
 
 
+def test_warp_without_a_gpu_fails_at_construction(monkeypatch):
+    import jax
+
+    from mpo_jax.envs import playground_adapter
+
+    # This machine (and CI) has no GPU: the real check refuses with the reason.
+    if jax.default_backend() != "gpu":
+        with pytest.raises(ValueError, match=r"dmc:CartpoleBalance: impl='warp' needs an NVIDIA GPU.*backend here "
+                                             r"is 'cpu'.*allowed here: impl=jax"):
+            make_env("dmc:CartpoleBalance", 2, impl="warp")
+    # Each missing piece is named on its own.
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    import importlib.util
+
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "warp" else object())
+    with pytest.raises(ValueError, match=r"impl='warp' needs an NVIDIA GPU and warp-lang, but the warp-lang "
+                                         r"package is not installed;"):
+        playground_adapter.check_warp_usable("dmc:X")
+
+
 def test_bad_numbers_fail_before_task_lookup():
     # The count is checked before the (possibly slow) name lookup.
     with pytest.raises(ValueError, match="num_envs"):

@@ -385,4 +385,5 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         env_steps_per_chunk=config.iterations_per_chunk * config.unroll_length * num_envs,
         spec=spec,
         state_sharding=dp.state_sharding(state_specs),
+        init_env_steps=prefill_steps * num_envs,
     )
