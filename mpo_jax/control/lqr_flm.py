@@ -61,18 +61,21 @@ class LQRFLMState(NamedTuple):
       controller: the current :class:`kl_lqr.AffineGaussianController`.
       epsilon: ``[]`` the KL bound of the next update.
       previous_sample_cost: ``[]`` mean sample cost of the previous controller (nan at first).
-      predicted_cost: ``[]`` model-predicted cost of the current controller (nan at first).
+      predicted_improvement: ``[]`` how much the last update was predicted to lower the
+        cost: previous minus current controller, both under the previous iteration's
+        fitted dynamics and cost expansion (nan at first, and after a failed update).
     """
 
     controller: kl_lqr.AffineGaussianController
     epsilon: jax.Array
     previous_sample_cost: jax.Array
-    predicted_cost: jax.Array
+    predicted_improvement: jax.Array
 
 
 class LQRFLMMetrics(NamedTuple):
     """``sample_cost`` (mean total cost of this iteration's rollouts), ``kl``, ``eta``,
-    ``predicted_cost`` (of the new controller under the fitted model), ``success``,
+    ``predicted_cost`` (expected total cost of the new controller under the fitted
+    dynamics and the second-order cost expansion, constants included), ``success``,
     ``epsilon`` (the bound used)."""
 
     epsilon: jax.Array
@@ -101,33 +104,32 @@ def initial_state(
         controller=initial_controller(problem.horizon, problem.state_size, problem.action_size, action_std),
         epsilon=jnp.asarray(config.epsilon, jnp.float32),
         previous_sample_cost=nan,
-        predicted_cost=nan,
+        predicted_improvement=nan,
     )
 
 
 def adapt_epsilon(
     epsilon: jax.Array,
-    previous_cost: jax.Array,
-    predicted_cost: jax.Array,
-    actual_cost: jax.Array,
+    predicted_improvement: jax.Array,
+    actual_improvement: jax.Array,
     epsilon_min: float,
     epsilon_max: float,
 ) -> jax.Array:
-    """Step-size rule of Levine & Abbeel (2014), Sec. 4, on sample costs.
+    """Step-size rule of Levine & Abbeel (2014), Sec. 4.
 
-    With predicted improvement ``pi = previous - predicted`` and actual
-    improvement ``ai = previous - actual``, the bound is multiplied by
-    ``pi / (2 max(pi - ai, 1e-4))`` (a model that was right, ``ai ~ pi``, lets the
-    bound grow; one that over-promised shrinks it), the factor clipped to
-    ``[0.1, 10]`` and the bound to ``[epsilon_min, epsilon_max]``. Non-finite
-    inputs (the first iteration) leave ``epsilon`` unchanged.
+    With predicted improvement ``pi`` (old minus new controller, both under the
+    model the update was computed with, so the model's own bias cancels) and
+    actual improvement ``ai`` (old minus new mean sample cost), the bound is
+    multiplied by ``pi / (2 max(pi - ai, 1e-4))`` (a model that was right,
+    ``ai ~ pi``, lets the bound grow; one that over-promised shrinks it), the
+    factor clipped to ``[0.1, 10]`` and the bound to ``[epsilon_min,
+    epsilon_max]``. Non-finite inputs (the first iteration, a failed update) leave
+    ``epsilon`` unchanged.
     """
-    predicted_impr = previous_cost - predicted_cost
-    actual_impr = previous_cost - actual_cost
-    factor = predicted_impr / (2.0 * jnp.maximum(predicted_impr - actual_impr, 1e-4))
-    factor = jnp.clip(factor, 0.1, 10.0)
+    pi, ai = predicted_improvement, actual_improvement
+    factor = jnp.clip(pi / (2.0 * jnp.maximum(pi - ai, 1e-4)), 0.1, 10.0)
     new = jnp.clip(epsilon * factor, epsilon_min, epsilon_max)
-    ok = jnp.isfinite(new) & jnp.isfinite(previous_cost) & jnp.isfinite(predicted_cost)
+    ok = jnp.isfinite(new) & jnp.isfinite(pi) & jnp.isfinite(ai)
     return jnp.where(ok, new, epsilon)
 
 
@@ -143,11 +145,14 @@ def to_linear_gaussian(controller: kl_lqr.AffineGaussianController) -> lg.Linear
 def quadratise_cost(problem: ControlProblem, z_bar: jax.Array, x_final: jax.Array):
     """Second-order expansion of the cost in absolute coordinates around ``z_bar [T, Z]``.
 
-    ``cost(z) ~ 1/2 z^T C z + (g - C z̄)^T z + const`` with ``g, C`` the gradient and
-    Hessian at ``z̄``; likewise the terminal cost around ``x_final [X]``.
+    ``cost(z) ~ 1/2 z^T C z + (g - C z̄)^T z + k`` with ``g, C`` the gradient and
+    Hessian at ``z̄`` and ``k = cost(z̄) - g^T z̄ + 1/2 z̄^T C z̄`` (so the expansion
+    equals the cost at ``z̄``); likewise the terminal cost around ``x_final [X]``.
 
     Returns:
-      ``(C [T, Z, Z], c [T, Z], V_final [X, X], v_final [X])``.
+      ``(C [T, Z, Z], c [T, Z], V_final [X, X], v_final [X], constant [])`` with
+      ``constant`` the sum of the ``k`` over time and the terminal one: what
+      :func:`kl_lqr.expected_cost` leaves out.
     """
     X = problem.state_size
     ts = jnp.arange(z_bar.shape[0])
@@ -155,12 +160,16 @@ def quadratise_cost(problem: ControlProblem, z_bar: jax.Array, x_final: jax.Arra
     def cost_z(z, t):
         return problem.cost(z[:X], z[X:], t)
 
+    value = jax.vmap(cost_z)(z_bar, ts)
     g = jax.vmap(jax.grad(cost_z))(z_bar, ts)
     C = jax.vmap(jax.hessian(cost_z))(z_bar, ts)
     c = g - jnp.einsum("tij,tj->ti", C, z_bar)
     V = jax.hessian(problem.final_cost)(x_final)
-    v = jax.grad(problem.final_cost)(x_final) - V @ x_final
-    return C, c, V, v
+    g_final = jax.grad(problem.final_cost)(x_final)
+    v = g_final - V @ x_final
+    constant = jnp.sum(value - jnp.einsum("ti,ti->t", g, z_bar) + 0.5 * jnp.einsum("ti,tij,tj->t", z_bar, C, z_bar))
+    constant += problem.final_cost(x_final) - g_final @ x_final + 0.5 * x_final @ V @ x_final
+    return C, c, V, v, constant
 
 
 def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConfig()):
@@ -191,29 +200,30 @@ def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConf
         dyn = lg.fit_dynamics_with_prior(samples, gmm, config.prior_strength)
         dyn = dyn._replace(cov=dyn.cov + config.dynamics_noise_floor * jnp.eye(X))
         z_bar = jnp.mean(jnp.concatenate([samples.xs[:, :-1], samples.us], -1), axis=0)
-        C, c, V, v = quadratise_cost(problem, z_bar, jnp.mean(samples.xs[:, -1], axis=0))
+        C, c, V, v, constant = quadratise_cost(problem, z_bar, jnp.mean(samples.xs[:, -1], axis=0))
         mu_x0 = jnp.mean(x0s, axis=0)
         d = x0s - mu_x0
         sigma_x0 = d.T @ d / N + config.dynamics_noise_floor * jnp.eye(X)
         sample_cost_now = jnp.mean(costs)
         if config.adapt_epsilon:
             epsilon = adapt_epsilon(
-                state.epsilon, state.previous_sample_cost, state.predicted_cost, sample_cost_now,
+                state.epsilon, state.predicted_improvement, state.previous_sample_cost - sample_cost_now,
                 config.epsilon_min, config.epsilon_max,
             )
         else:
             epsilon = state.epsilon
         res = kl_lqr.kl_constrained_update(dyn, C, c, controller, mu_x0, sigma_x0, epsilon, V, v)
         new = jax.tree.map(lambda a, b: jnp.where(res.success, a, b), res.controller, controller)
+        old_model_cost = kl_lqr.expected_cost(kl_lqr.forward_marginals(controller, dyn, mu_x0, sigma_x0), C, c, V, v)
         new_state = LQRFLMState(
             controller=new,
             epsilon=epsilon,
             previous_sample_cost=sample_cost_now,
-            predicted_cost=jnp.where(res.success, res.expected_cost, sample_cost_now),
+            predicted_improvement=jnp.where(res.success, old_model_cost - res.expected_cost, jnp.nan),
         )
         metrics = LQRFLMMetrics(
             epsilon=epsilon,
-            sample_cost=sample_cost_now, kl=res.kl, eta=res.eta, predicted_cost=res.expected_cost,
+            sample_cost=sample_cost_now, kl=res.kl, eta=res.eta, predicted_cost=res.expected_cost + constant,
             success=res.success,
         )
         return new_state, metrics

@@ -1,6 +1,7 @@
 """Sample -> fit (GMM prior) -> KL-constrained update on the builtin point mass."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -51,10 +52,51 @@ def test_adaptive_epsilon_runs_and_stays_in_range():
 
 
 def test_adapt_epsilon_rule():
-    # The model predicted 10 and delivered 10: the bound grows (clipped factor).
-    grown = lqr_flm.adapt_epsilon(1.0, 100.0, 90.0, 90.0, 0.01, 100.0)
-    assert float(grown) > 1.0
-    # It predicted 10 but the cost rose: the bound shrinks.
-    shrunk = lqr_flm.adapt_epsilon(1.0, 100.0, 90.0, 105.0, 0.01, 100.0)
-    np.testing.assert_allclose(shrunk, 10.0 / (2 * 15.0), rtol=1e-6)  # pi=10, ai=-5
-    assert float(lqr_flm.adapt_epsilon(1.0, float("nan"), 90.0, 90.0, 0.01, 100.0)) == 1.0
+    # Predicted 10 and delivered 10: the bound grows by the clipped factor 10 / (2 * 1e-4) -> 10.
+    np.testing.assert_allclose(lqr_flm.adapt_epsilon(1.0, 10.0, 10.0, 0.01, 100.0), 10.0)
+    # Predicted 10, delivered 6: factor 10 / (2 * 4).
+    np.testing.assert_allclose(lqr_flm.adapt_epsilon(1.0, 10.0, 6.0, 0.01, 100.0), 10.0 / 8.0, rtol=1e-6)
+    # Predicted 10 but the cost rose by 5: factor 10 / (2 * 15).
+    np.testing.assert_allclose(lqr_flm.adapt_epsilon(1.0, 10.0, -5.0, 0.01, 100.0), 10.0 / 30.0, rtol=1e-6)
+    # Clipped to the range; unchanged on the first iteration or after a failed update (nan).
+    np.testing.assert_allclose(lqr_flm.adapt_epsilon(50.0, 10.0, 10.0, 0.01, 100.0), 100.0)
+    assert float(lqr_flm.adapt_epsilon(1.0, float("nan"), 3.0, 0.01, 100.0)) == 1.0
+    assert float(lqr_flm.adapt_epsilon(1.0, 3.0, float("nan"), 0.01, 100.0)) == 1.0
+
+
+def test_cost_expansion_matches_the_cost_at_the_expansion_point():
+    # A non-quadratic cost (the pendulum's): with its constant the expansion equals the
+    # true cost at z_bar, and a Dirac trajectory there has exactly that expected cost.
+    from mpo_jax.control import kl_lqr
+
+    problem = tasks.pendulum_swingup(horizon=12)
+    X, U = problem.state_size, problem.action_size
+    rng = np.random.default_rng(0)
+    z_bar = jnp.asarray(rng.normal(size=(12, X + U)), jnp.float32)
+    x_final = jnp.asarray(rng.normal(size=(X,)), jnp.float32)
+    C, c, V, v, constant = lqr_flm.quadratise_cost(problem, z_bar, x_final)
+    true = sum(float(problem.cost(z_bar[t, :X], z_bar[t, X:], t)) for t in range(12)) + float(problem.final_cost(x_final))
+    marg = kl_lqr.TrajectoryMarginals(mu_z=z_bar, sigma_z=jnp.zeros((12, X + U, X + U)), mu_x_final=x_final,
+                                      sigma_x_final=jnp.zeros((X, X)))
+    np.testing.assert_allclose(float(kl_lqr.expected_cost(marg, C, c, V, v) + constant), true, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_adaptive_epsilon_does_not_collapse_on_a_non_quadratic_cost():
+    # Pendulum swing-up (cost in 1 - cos theta). Comparing a model cost that leaves out
+    # the expansion's constant with sample costs drove the bound to its floor (0.01)
+    # by the third iteration. Measured within one frame each, the bound grows while
+    # the model predicts well and shrinks when it over-promises.
+    problem = tasks.pendulum_swingup(horizon=50)
+    config = lqr_flm.LQRFLMConfig(epsilon=1.0, adapt_epsilon=True, epsilon_min=0.01, epsilon_max=100.0)
+    step = jax.jit(lqr_flm.make_lqr_flm_step(problem, config))
+    state = lqr_flm.initial_state(problem, 0.3, config)
+    key = jax.random.PRNGKey(0)
+    costs, epsilons = [], []
+    for _ in range(12):
+        key, sub = jax.random.split(key)
+        state, metrics = step(sub, state)
+        costs.append(float(metrics.sample_cost))
+        epsilons.append(float(metrics.epsilon))
+    assert epsilons[1] > 1.0 and min(epsilons) > 0.1, epsilons
+    assert costs[-1] < 0.8 * costs[0], costs
