@@ -6,6 +6,7 @@ import dataclasses
 import functools
 import json
 import os
+import tempfile
 import time
 from typing import Any, Callable
 
@@ -310,6 +311,33 @@ def run_ours(algo: str, task: str, num_envs: int, total_env_steps: int, seed: in
         "stopped_early": stopped_early,
         "last_metrics": {k: float(v) for k, v in jax.device_get(metrics).items()},
     }
+
+
+def add_out_argument(p, default: str) -> None:
+    """``--out`` (a JSON file, refused if it exists) and ``--overwrite``."""
+    p.add_argument("--out", default=default, help=f"results JSON (default {default}; refused if it exists, "
+                                                  "unless --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+
+
+def claim_out(p, path: str, overwrite: bool = False, inputs=(), resume: bool | None = None) -> None:
+    """Checks ``--out`` before any work, with ``p.error`` (exit 2) on a problem: it must
+    not be one of ``inputs``, must not exist unless ``overwrite`` (or ``resume``: the
+    script adds to it; None where the script has no ``--resume``), and its folder must
+    be writable (created if missing)."""
+    if any(os.path.abspath(path) == os.path.abspath(i) for i in inputs):
+        p.error(f"--out {path} is also an input; choose another --out")
+    if os.path.isdir(path):
+        p.error(f"--out {path} is a directory; give a file name")
+    if os.path.exists(path) and not (overwrite or resume):
+        hint = " (or --resume to add to it)" if resume is not None else ""
+        p.error(f"--out {path} exists; pass --overwrite to replace it{hint}, or choose another --out")
+    folder = os.path.dirname(path) or "."
+    try:
+        os.makedirs(folder, exist_ok=True)
+        tempfile.TemporaryFile(dir=folder).close()
+    except OSError as e:
+        p.error(f"--out {path}: cannot write there ({e.strerror or e})")
 
 
 def write_json(path: str, obj: Any) -> None:

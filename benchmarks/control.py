@@ -73,11 +73,12 @@ def lqr_flm_run(task: str, horizon: int, iterations: int, samples: int) -> dict:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="control.json")
+    common.add_out_argument(p, "control.json")
     p.add_argument("--ilqr-iterations", type=int, default=100)
     p.add_argument("--flm-iterations", type=int, default=10)
     p.add_argument("--no-mjx", action="store_true", help="skip the MuJoCo MJX problems")
     args = p.parse_args(argv)
+    common.claim_out(p, args.out, args.overwrite)
     rows = [
         ilqr_run("pendulum_swingup", 100, args.ilqr_iterations, 1),
         ilqr_run("pendulum_swingup", 100, args.ilqr_iterations, 8),

@@ -101,6 +101,7 @@ def _add_aggregate_flags(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_run(args, p) -> list[dict]:
+    common.claim_out(p, args.out, args.overwrite, resume=args.resume)
     algos = [a for a in args.algos.split(",") if a] if args.algos != "none" else []
     peers = [q for q in args.peers.split(",") if q] if args.peers != "none" else []
     envs = [e for e in args.envs.split(",") if e]
@@ -175,6 +176,7 @@ def cmd_run(args, p) -> list[dict]:
 
 
 def cmd_aggregate(args, p) -> dict:
+    common.claim_out(p, args.out, args.overwrite, inputs=args.files)
     try:
         ranges = agg.parse_score_ranges(args.score_range)
         missing = [f for f in args.files if not os.path.exists(f)]
@@ -204,14 +206,14 @@ def main(argv=None):
     r.add_argument("--set", action="append", default=[], help="[algo:]key=value config override of ours")
     r.add_argument("--peer-set", action="append", default=[], help="peer:key=value override of a peer's config")
     r.add_argument("--resume", action="store_true", help="skip (algo, task, seed) already in --out")
-    r.add_argument("--out", default="learn.json")
+    common.add_out_argument(r, "learn.json")
     r.add_argument("--agg-out", default=None, help="aggregate JSON (default: <out>_aggregate.json)")
     _add_aggregate_flags(r)
     a = sub.add_parser("aggregate", help="aggregate JSON files of runs")
     a.add_argument("files", nargs="+")
     a.add_argument("--tasks", default=None, help="only these tasks (comma-separated)")
     a.add_argument("--algos", default=None, help="only these algorithms (comma-separated)")
-    a.add_argument("--out", default="learn_aggregate.json")
+    common.add_out_argument(a, "learn_aggregate.json")
     _add_aggregate_flags(a)
     args = p.parse_args(argv)
     if args.reps < 1 or args.points < 1 or not 0 < args.alpha < 1:

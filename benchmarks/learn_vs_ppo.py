@@ -33,8 +33,9 @@ def main(argv=None):
                    help="the same for Brax PPO, whose first epoch includes its 1.5-3 min compile "
                         "(default: --max-wall-s)")
     p.add_argument("--set", action="append", default=[], help="[algo:]key=value")
-    p.add_argument("--out", default="learn_ppo.json")
+    common.add_out_argument(p, "learn_ppo.json")
     args = p.parse_args(argv)
+    common.claim_out(p, args.out, args.overwrite)
 
     from mpo_jax.agents.registry import get_algorithm
     from mpo_jax.configs import apply_overrides, config_to_dict
@@ -44,9 +45,22 @@ def main(argv=None):
     if off:
         raise SystemExit(f"--algo {','.join(off)}: off-policy; learn_vs_ppo compares on-policy algorithms "
                          "(vmpo, trpo, npg); use benchmarks.learn_vs_sac for mpo")
-    per_algo = common.split_sets(args.set, algos)
-    for a in algos:  # check every --set before anything compiles, so a bad one fails at once
-        apply_overrides(get_algorithm(a).config_cls(), per_algo[a])
+    if args.steps < 1:
+        p.error(f"--steps {args.steps}: must be >= 1")
+    if args.num_envs is not None and args.num_envs < 1:
+        p.error(f"--num-envs {args.num_envs}: must be >= 1")
+    try:  # every --set, algorithm and peer run is checked before anything compiles
+        per_algo = common.split_sets(args.set, algos)
+        for a in algos:
+            apply_overrides(get_algorithm(a).config_cls(), per_algo[a])
+        for task in args.envs.split(","):
+            for a in algos:
+                n, sets = common.matched_setup(a, task, per_algo[a], args.num_envs)
+                common.check_config_for_env(common.make_config(a, sets), n)
+            if not args.skip_peer:
+                common.check_peer_run("ppo", task, args.steps)
+    except (ValueError, KeyError) as e:
+        p.error(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
     results = []
     for task in args.envs.split(","):
         if args.ceiling:

@@ -28,14 +28,27 @@ def main(argv=None):
     p.add_argument("--peer-max-wall-s", type=float, default=None,
                    help="the same for Brax SAC (default: --max-wall-s)")
     p.add_argument("--set", action="append", default=[])
-    p.add_argument("--out", default="learn.json")
+    common.add_out_argument(p, "learn_sac.json")
     args = p.parse_args(argv)
+    common.claim_out(p, args.out, args.overwrite)
 
     from mpo_jax.agents.registry import get_algorithm
     from mpo_jax.configs import apply_overrides, config_to_dict
 
-    alg = get_algorithm(args.algo)
-    overrides = config_to_dict(apply_overrides(alg.config_cls(), args.set))
+    if args.steps < 1:
+        p.error(f"--steps {args.steps}: must be >= 1")
+    if args.num_envs is not None and args.num_envs < 1:
+        p.error(f"--num-envs {args.num_envs}: must be >= 1")
+    try:  # the algorithm, every --set and the peer runs are checked before anything compiles
+        alg = get_algorithm(args.algo)
+        config = apply_overrides(alg.config_cls(), args.set)
+        for task in args.envs.split(","):
+            common.check_config_for_env(config, args.num_envs)
+            if not args.skip_sac:
+                common.check_peer_run("sac", task, args.steps)
+    except (ValueError, KeyError) as e:
+        p.error(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
+    overrides = config_to_dict(config)
     results = []
     for task in args.envs.split(","):
         ours = common.run_ours(args.algo, task, args.num_envs, args.steps, seed=args.seed,

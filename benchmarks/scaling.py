@@ -187,7 +187,7 @@ def main(argv=None):
     p.add_argument("--in-process", action="store_true", help="no subprocess per point (peak memory is cumulative)")
     p.add_argument("--point-timeout", type=float, default=None, help="seconds per subprocess point")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="scaling.json")
+    common.add_out_argument(p, "scaling.json")
     p.add_argument("--plot", default=None, help="PNG path (default: --out with .png)")
     p.add_argument("--point", default=None, help=argparse.SUPPRESS)
     p.add_argument("--point-out", default=None, help=argparse.SUPPRESS)
@@ -196,6 +196,7 @@ def main(argv=None):
     if args.point is not None:  # child process of measure_isolated
         common.write_json(args.point_out, measure_point(json.loads(args.point)))
         return None
+    common.claim_out(p, args.out, args.overwrite)
 
     algos = [a for a in args.algos.split(",") if a]
     envs = [e for e in args.envs.split(",") if e]

@@ -36,6 +36,8 @@ from typing import Any, Sequence
 
 import jax
 
+from benchmarks import common
+
 
 def default_device_counts(available: int) -> list[int]:
     """``1, 2, 4, ...`` below ``available``, then ``available`` itself."""
@@ -100,8 +102,9 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--chunks", type=int, default=3, help="chunks timed after a warm-up chunk")
     p.add_argument("--preset", help="algorithm preset (e.g. cpu) applied under --set")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="algorithm config override")
-    p.add_argument("--out", default="scaling_devices.json")
+    common.add_out_argument(p, "scaling_devices.json")
     args = p.parse_args(argv)
+    common.claim_out(p, args.out, args.overwrite)
 
     counts = parse_counts(args.devices, jax.device_count())
     rows = []

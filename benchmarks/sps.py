@@ -134,8 +134,9 @@ def main(argv=None):
                    help="peer:key=value override of a peer's tuned config (e.g. ppo:batch_size=64)")
     p.add_argument("--skip-ceiling", action="store_true")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="sps.json")
+    common.add_out_argument(p, "sps.json")
     args = p.parse_args(argv)
+    common.claim_out(p, args.out, args.overwrite)
 
     try:
         algos = parse_list(args.algos, "algos") if args.algos != "none" else []

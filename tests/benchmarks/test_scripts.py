@@ -228,11 +228,54 @@ def test_learn_vs_ppo_runs_several_algorithms_and_stops_at_the_wall_limit(tmp_pa
         assert r["config"]["unroll_length"] == 4 and r["config"]["policy_hidden_sizes"] == [16]
 
 
-def test_learn_vs_ppo_rejects_off_policy_algorithms_and_bad_sets(tmp_path):
-    from benchmarks import learn_vs_ppo
+def test_learn_vs_ppo_and_sac_reject_bad_runs_before_any_work(tmp_path, capsys):
+    from benchmarks import learn_vs_ppo, learn_vs_sac
 
     with pytest.raises(SystemExit, match="off-policy"):
         learn_vs_ppo.main(["--algo", "vmpo,mpo", "--envs", "builtin:pendulum", "--out", str(tmp_path / "a.json")])
-    with pytest.raises(ValueError, match="none of vmpo"):
-        learn_vs_ppo.main(["--algo", "vmpo", "--set", "no_such_key=1", "--out", str(tmp_path / "b.json")])
+    for script, argv, message in (
+        (learn_vs_ppo.main, ["--algo", "vmpo", "--set", "no_such_key=1"], "none of vmpo"),
+        (learn_vs_ppo.main, ["--algo", "vmpo", "--steps", "0"], "--steps 0: must be >= 1"),
+        # The peer cannot run on a builtin task: said at once, not after ours has trained.
+        (learn_vs_ppo.main, ["--algo", "trpo", "--envs", "builtin:pendulum"], "Brax peers run on dmc:"),
+        (learn_vs_ppo.main, ["--algo", "vmpo", "--envs", "dmc:CartpoleSwingup", "--set", "num_minibatches=7"],
+         "do not split into num_minibatches=7"),
+        (learn_vs_sac.main, ["--algo", "nope"], "unknown algorithm 'nope'"),
+        (learn_vs_sac.main, ["--set", "no_such_key=1"], "unknown config key 'no_such_key'"),
+        (learn_vs_sac.main, ["--num-envs", "0"], "--num-envs 0: must be >= 1"),
+        (learn_vs_sac.main, ["--envs", "builtin:pendulum"], "Brax peers run on dmc:"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            script([*argv, "--out", str(tmp_path / "b.json")])
+        assert e.value.code == 2 and message in capsys.readouterr().err, argv
     assert not any(tmp_path.iterdir())
+
+
+def test_results_files_are_never_silently_replaced(tmp_path, capsys):
+    from benchmarks import control, learn_vs_ppo, learn_vs_sac
+
+    kept = tmp_path / "kept.json"
+    kept.write_text('{"mine": 1}')
+    blocker = tmp_path / "afile"
+    blocker.write_text("")
+    cheap = ["--envs", "builtin:pendulum"]
+    for script, argv in ((sps.main, ["--algos", "mpo", *cheap]), (learn_vs_sac.main, cheap),
+                         (learn_vs_ppo.main, ["--algo", "vmpo", *cheap]), (control.main, []),
+                         (scaling.main, ["--algos", "mpo", *cheap]), (learn.main, ["run", "--algos", "mpo", *cheap])):
+        with pytest.raises(SystemExit) as e:
+            script([*argv, "--out", str(kept)])
+        assert e.value.code == 2
+        assert f"--out {kept} exists; pass --overwrite" in capsys.readouterr().err
+        # A folder that cannot be made is found before any work, not after it.
+        with pytest.raises(SystemExit) as e:
+            script([*argv, "--out", str(blocker / "x.json")])
+        assert e.value.code == 2 and "cannot write there" in capsys.readouterr().err
+    assert kept.read_text() == '{"mine": 1}'
+    # learn run may add to its file; aggregate must not write over its input.
+    with pytest.raises(SystemExit):
+        learn.main(["run", "--algos", "mpo", *cheap, "--out", str(kept)])
+    assert "or --resume to add to it" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        learn.main(["aggregate", str(kept), "--out", str(kept)])
+    assert e.value.code == 2 and "is also an input" in capsys.readouterr().err
+    assert kept.read_text() == '{"mine": 1}'
