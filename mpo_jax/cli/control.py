@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -54,8 +55,20 @@ class ControlRunConfig:
                 raise UsageError(f"{name}={getattr(self, name)} is invalid; allowed: >= 1")
         if self.method == "lqr-flm" and self.num_samples < 2:
             raise UsageError("num_samples must be >= 2 for lqr-flm (the dynamics fit needs several rollouts)")
-        if not (self.epsilon > 0 and self.action_std > 0):
-            raise UsageError("epsilon and action_std must be > 0")
+        for name in ("epsilon", "action_std"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise UsageError(f"{name}={value!r} is invalid; allowed: finite and > 0")
+        if not 0 <= self.seed < 2**32:
+            raise UsageError(f"seed={self.seed} is invalid; allowed: 0 to {2**32 - 1}")
+        if self.method == "lqr-flm":
+            from mpo_jax.control.lqr_flm import LQRFLMConfig
+
+            components = LQRFLMConfig().num_components
+            if self.num_samples * self.horizon < components:
+                raise UsageError(f"samples x horizon = {self.num_samples} x {self.horizon} transitions are fewer than "
+                                 f"the {components} mixture components of lqr-flm's dynamics prior; allowed: "
+                                 f"samples x horizon >= {components}")
 
 
 def _problem(config: ControlRunConfig):
@@ -137,29 +150,42 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
     root = Path(out) if out else default_run_dir(config.method, config.env)
     check_new_run_dir(root)
     paths = RunPaths(root)
-    root.mkdir(parents=True, exist_ok=True)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out {root}: cannot create it ({e.strerror or e})") from None
     write_json(paths.config, {"kind": "control", "control_config": dataclasses.asdict(config), "versions": versions()})
     records: list[dict[str, Any]] = []
     summary: dict[str, Any] = {"status": "done"}
     generator = _ilqr_records(config) if config.method == "ilqr" else _lqr_flm_records(config)
     exit_code = EXIT_OK
     with MetricsWriter(paths.metrics) as writer:
-        for record in generator:
-            if "summary" in record:
-                summary.update(record["summary"])
-                continue
-            bad = first_non_finite(record)
-            if bad is not None:
-                summary.update(status="nan", message=f"NaN detected in metric {bad[0]!r} at iteration {record['iteration']}")
-                exit_code = EXIT_NAN
-                break
-            writer.write(record)
-            records.append(record)
-            if not quiet:
-                extra = "  ".join(f"{k.split('/')[-1]} {v:.4g}" for k, v in record.items()
-                                  if k.startswith("control/") and k != "control/cost")
-                extra = extra.replace("control/", "")
-                print(f"iteration {record['iteration']:>4}  cost {record['control/cost']:.6g}  {extra}", flush=True)
+        try:
+            for record in generator:
+                if "summary" in record:
+                    summary.update(record["summary"])
+                    continue
+                bad = first_non_finite(record)
+                if bad is not None:
+                    kind = "NaN" if math.isnan(bad[1]) else "Inf"
+                    summary.update(status="nan",
+                                   message=f"{kind} detected in metric {bad[0]!r} at iteration {record['iteration']}")
+                    exit_code = EXIT_NAN
+                    break
+                writer.write(record)
+                records.append(record)
+                if not quiet:
+                    extra = "  ".join(f"{k.split('/')[-1]} {v:.4g}" for k, v in record.items()
+                                      if k.startswith("control/") and k != "control/cost")
+                    print(f"iteration {record['iteration']:>4}  cost {record['control/cost']:.6g}  {extra}", flush=True)
+        except BaseException as e:  # the run directory says how it ended, then the error goes on up
+            from mpo_jax.cli.driver import one_line
+
+            interrupted = isinstance(e, KeyboardInterrupt)
+            summary.update(status="interrupted" if interrupted else "error",
+                           message="" if interrupted else f"{type(e).__name__}: {one_line(e)}")
+            write_json(paths.summary, summary)
+            raise
     if records:
         summary["final_cost"] = summary.get("final_cost", records[-1]["control/cost"])
         summary["initial_cost"] = records[0]["control/cost"]
@@ -168,4 +194,6 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
     if not quiet:
         print(f"{summary['status']}: cost {summary.get('initial_cost', math.nan):.6g} -> "
               f"{summary.get('final_cost', math.nan):.6g}; run dir {root}")
+    if summary.get("message"):
+        print(f"mpo-jax: {summary['message']}", file=sys.stderr)
     return exit_code

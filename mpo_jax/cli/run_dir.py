@@ -76,6 +76,12 @@ def check_new_run_dir(path: Path) -> None:
     if path.is_dir() and any(path.iterdir()):
         paths = RunPaths(path)
         if paths.config.exists():
+            try:
+                kind = json.loads(paths.config.read_text()).get("kind")
+            except (OSError, ValueError, AttributeError):
+                kind = None
+            if kind == "control":
+                raise UsageError(f"{path} already holds a control run; choose another --out")
             if not paths.checkpoints.is_dir() or not any(paths.checkpoints.iterdir()):
                 raise UsageError(f"{path} already holds a run that saved no checkpoint (see its summary.json, if "
                                  "any); delete that directory to use it again, or choose another --out")

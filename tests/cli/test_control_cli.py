@@ -55,10 +55,51 @@ def test_lqr_flm_lowers_the_sample_cost(tmp_path):
     (["control", "--env", "mjx:humanoid"], "allowed: builtin:pendulum, builtin:cartpole_swingup, "
                                            "builtin:point_mass, mjx:pendulum, mjx:cartpole_swingup"),
     (["control", "--iterations", "0"], "iterations=0 is invalid"),
+    (["control", "--method", "lqr-flm", "--epsilon", "inf"], "epsilon=inf is invalid; allowed: finite and > 0"),
+    (["control", "--seed", "1e30"], "allowed: 0 to 4294967295"),
+    (["control", "--method", "lqr-flm", "--horizon", "1", "--samples", "2"],
+     "samples x horizon = 2 x 1 transitions are fewer than the 4 mixture components"),
 ])
-def test_bad_control_input_exits_2(argv, message, capsys):
-    assert main(argv) == 2
+def test_bad_control_input_exits_2(argv, message, capsys, tmp_path):
+    out = tmp_path / "run"
+    assert main([*argv, "--out", str(out)]) == 2
     assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_an_out_path_that_cannot_be_made_exits_2(tmp_path, capsys):
+    (tmp_path / "afile").write_text("")
+    assert main(["control", "--out", str(tmp_path / "afile" / "sub")]) == 2
+    assert "cannot create it" in capsys.readouterr().err
+
+
+def test_a_non_finite_cost_or_a_crash_is_reported_and_recorded(tmp_path, capsys, monkeypatch):
+    from mpo_jax.cli import control
+
+    def records(config):
+        yield {"env_steps": 1, "iteration": 1, "control/cost": 3.0}
+        yield {"env_steps": 2, "iteration": 2, "control/cost": math.inf}
+
+    monkeypatch.setattr(control, "_ilqr_records", records)
+    run = tmp_path / "inf"
+    assert main(["control", "--out", str(run)]) == 3
+    assert "Inf detected in metric 'control/cost' at iteration 2" in capsys.readouterr().err
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "nan" and summary["final_cost"] == 3.0
+
+    def crashing(config):
+        yield {"env_steps": 1, "iteration": 1, "control/cost": 3.0}
+        raise RuntimeError("solver blew up")
+
+    monkeypatch.setattr(control, "_ilqr_records", crashing)
+    run = tmp_path / "crash"
+    with pytest.raises(RuntimeError, match="solver blew up"):  # a bug shows its traceback
+        main(["control", "--out", str(run)])
+    capsys.readouterr()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary == {"status": "error", "message": "RuntimeError: solver blew up"}
+    assert main(["control", "--out", str(run)]) == 2
+    assert "already holds a control run; choose another --out" in capsys.readouterr().err
 
 
 def test_control_refuses_an_existing_run(tmp_path, capsys):
