@@ -318,3 +318,8 @@ def plot_iqm(agg: Mapping, path: str) -> None:
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
+
+
+if __name__ == "__main__":
+    raise SystemExit("benchmarks.aggregate is a library; its command line is "
+                     "`python -m benchmarks.learn aggregate FILES... --out OUT` (see --help there)")

@@ -209,6 +209,12 @@ def main(argv=None):
             raise ValueError("both sweeps are empty (--num-envs '' and --hidden '')")
         if any(n < 1 for n in args.num_envs) or args.hidden_num_envs < 1 or args.chunks < 1:
             raise ValueError("--num-envs, --hidden-num-envs and --chunks must be >= 1")
+        if args.point_timeout is not None and not args.point_timeout > 0:
+            raise ValueError(f"--point-timeout {args.point_timeout}: must be > 0 seconds")
+        from mpo_jax.envs import check_task
+
+        for task in envs:
+            check_task(task)
         sets = common.split_sets(args.set, algos)
         points = build_points(args, algos, envs, sets)
         for pt in points:  # configs validate before anything compiles

@@ -146,8 +146,13 @@ def main(argv=None):
         bad = [q for q in peers if q not in common.PEERS]
         if bad:
             raise ValueError(f"--peers: unknown {bad}; allowed: {', '.join(common.PEERS)} or none")
-        if args.chunks < 1 or args.peer_evals < 3 or any(n < 1 for n in num_envs_list):
-            raise ValueError("--chunks and --num-envs must be >= 1 and --peer-evals >= 3 (two timed epochs)")
+        if args.chunks < 1 or args.peer_evals < 3 or args.ceiling_steps < 1 or any(n < 1 for n in num_envs_list):
+            raise ValueError("--chunks, --ceiling-steps and --num-envs must be >= 1 and --peer-evals >= 3 "
+                             "(two timed epochs)")
+        from mpo_jax.envs import check_task
+
+        for task in envs:
+            check_task(task)
         peer_steps = parse_peer_steps(args.peer_steps, peers)
         peer_sets = common.parse_peer_sets(args.peer_set, peers)
         sets = common.split_sets(args.set, algos)

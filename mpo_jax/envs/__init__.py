@@ -12,7 +12,7 @@ auto-reset and time-limit semantics, and :class:`Transition` for the fields.
 
 from mpo_jax.envs.core import EnvSpec, Task, Transition, VecEnvState
 from mpo_jax.envs.evaluation import evaluate_episodes
-from mpo_jax.envs.registry import list_envs, make_env, print_env_list
+from mpo_jax.envs.registry import check_task, list_envs, make_env, print_env_list
 from mpo_jax.envs.wrappers import VecEnv
 
 __all__ = [
@@ -21,6 +21,7 @@ __all__ = [
     "Transition",
     "VecEnv",
     "VecEnvState",
+    "check_task",
     "evaluate_episodes",
     "list_envs",
     "make_env",

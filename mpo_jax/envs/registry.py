@@ -97,6 +97,12 @@ def _parse_task(task: str) -> tuple[str, str]:
     return prefix, name
 
 
+def check_task(task: str) -> None:
+    """Raises ValueError (naming the allowed tasks and close matches) unless ``task`` is
+    a task string :func:`make_env` knows; builds nothing."""
+    _parse_task(task)
+
+
 def _build_builtin(name: str, task_kwargs: dict):
     constructor = BUILTIN_TASKS[name]
     allowed = [

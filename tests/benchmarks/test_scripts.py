@@ -279,3 +279,17 @@ def test_results_files_are_never_silently_replaced(tmp_path, capsys):
         learn.main(["aggregate", str(kept), "--out", str(kept)])
     assert e.value.code == 2 and "is also an input" in capsys.readouterr().err
     assert kept.read_text() == '{"mine": 1}'
+
+
+@pytest.mark.parametrize("script, argv, message", [
+    ("sps", ["--algos", "mpo", "--envs", "builtin:nope"], "unknown builtin task 'nope'"),
+    ("sps", ["--algos", "mpo", "--envs", "builtin:pendulum", "--ceiling-steps", "0"], "--ceiling-steps"),
+    ("scaling", ["--algos", "mpo", "--envs", "builtin:nope"], "unknown builtin task 'nope'"),
+    ("scaling", ["--algos", "mpo", "--envs", "builtin:pendulum", "--point-timeout", "-1"], "--point-timeout -1.0"),
+])
+def test_sps_and_scaling_check_tasks_and_limits_first(script, argv, message, tmp_path, capsys):
+    main = {"sps": sps.main, "scaling": scaling.main}[script]
+    with pytest.raises(SystemExit) as e:
+        main([*argv, "--out", str(tmp_path / "o.json")])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
