@@ -33,19 +33,24 @@ def test_bad_config_is_rejected():
         lqr_flm.make_lqr_flm_step(problem, lqr_flm.LQRFLMConfig(epsilon=0.0))
 
 
-@pytest.mark.slow
-def test_adaptive_epsilon_runs_and_stays_in_range():
-    problem = tasks.point_mass(horizon=30)
-    config = lqr_flm.LQRFLMConfig(epsilon=1.0, adapt_epsilon=True, epsilon_min=0.1, epsilon_max=20.0)
+def _adaptive_run(problem, config, seed, iterations):
+    """Sample costs and bounds of ``iterations`` LQR-FLM steps from a 0.3-std start."""
     step = jax.jit(lqr_flm.make_lqr_flm_step(problem, config))
     state = lqr_flm.initial_state(problem, 0.3, config)
-    key = jax.random.PRNGKey(1)
+    key = jax.random.PRNGKey(seed)
     costs, epsilons = [], []
-    for _ in range(8):
+    for _ in range(iterations):
         key, sub = jax.random.split(key)
         state, metrics = step(sub, state)
         costs.append(float(metrics.sample_cost))
         epsilons.append(float(metrics.epsilon))
+    return costs, epsilons
+
+
+@pytest.mark.slow
+def test_adaptive_epsilon_runs_and_stays_in_range():
+    config = lqr_flm.LQRFLMConfig(epsilon=1.0, adapt_epsilon=True, epsilon_min=0.1, epsilon_max=20.0)
+    costs, epsilons = _adaptive_run(tasks.point_mass(horizon=30), config, seed=1, iterations=8)
     assert epsilons[0] == 1.0 and epsilons[1] != 1.0  # adapted from the second iteration on
     assert all(0.1 <= e <= 20.0 for e in epsilons)
     assert costs[-1] < 0.6 * costs[0], costs
@@ -87,16 +92,7 @@ def test_adaptive_epsilon_does_not_collapse_on_a_non_quadratic_cost():
     # the expansion's constant with sample costs drove the bound to its floor (0.01)
     # by the third iteration. Measured within one frame each, the bound grows while
     # the model predicts well and shrinks when it over-promises.
-    problem = tasks.pendulum_swingup(horizon=50)
     config = lqr_flm.LQRFLMConfig(epsilon=1.0, adapt_epsilon=True, epsilon_min=0.01, epsilon_max=100.0)
-    step = jax.jit(lqr_flm.make_lqr_flm_step(problem, config))
-    state = lqr_flm.initial_state(problem, 0.3, config)
-    key = jax.random.PRNGKey(0)
-    costs, epsilons = [], []
-    for _ in range(12):
-        key, sub = jax.random.split(key)
-        state, metrics = step(sub, state)
-        costs.append(float(metrics.sample_cost))
-        epsilons.append(float(metrics.epsilon))
+    costs, epsilons = _adaptive_run(tasks.pendulum_swingup(horizon=50), config, seed=0, iterations=12)
     assert epsilons[1] > 1.0 and min(epsilons) > 0.1, epsilons
     assert costs[-1] < 0.8 * costs[0], costs
