@@ -506,8 +506,11 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
         try:
             state = trainer.init(jax.random.PRNGKey(run.seed))
         except BaseException as e:  # e.g. the first env reset or replay prefill fails: say so in the run dir
-            write_json(paths.summary, {"run_dir": str(paths.root), "algo": run.algo, "env": run.env, "status": "error",
-                                       "message": f"init failed: {type(e).__name__}: {one_line(e)}", "env_steps": 0})
+            stopped = isinstance(e, KeyboardInterrupt)
+            write_json(paths.summary, {"run_dir": str(paths.root), "algo": run.algo, "env": run.env,
+                                       "status": "interrupted" if stopped else "error", "env_steps": 0,
+                                       "message": "interrupted in init" if stopped
+                                       else f"init failed: {type(e).__name__}: {one_line(e)}"})
             raise
         host = {}
         env_steps = read_counter(state, "env_steps") or 0
