@@ -73,8 +73,6 @@ def measure(algo: str, task: str, devices: int, num_envs: int, config: Any, alg:
     """One (algorithm, task, device count) point, timed by
     :func:`benchmarks.common.measure_train_rate` (ahead-of-time compile, one warm-up
     chunk, then ``chunks`` chunks back to back)."""
-    from benchmarks import common
-
     del alg  # the registry entry is looked up again by name
     m = common.measure_train_rate(algo, task, num_envs, chunks, config, eval_num_envs=eval_envs, devices=devices)
     return {
@@ -123,8 +121,6 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 print(f"{algo:5s} {task:22s} devices={n:<2d} envs={num_envs:<6d} "
                       f"{row['env_steps_per_s']:>12,.0f} env steps/s  x{row['speedup']:.2f}  "
                       f"(compile {row['compile_s']:.1f}s)", flush=True)
-    from benchmarks import common
-
     result = {
         "device": common.device_name(),
         "device_count": jax.device_count(),
