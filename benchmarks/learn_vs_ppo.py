@@ -37,8 +37,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     common.claim_out(p, args.out, args.overwrite)
 
-    from mpo_jax.agents.registry import get_algorithm
-    from mpo_jax.configs import apply_overrides, config_to_dict
+    from mpo_jax.configs import config_to_dict
 
     algos = [a for a in args.algo.split(",") if a]
     off = [a for a in algos if a in common.OFF_POLICY]
@@ -49,14 +48,14 @@ def main(argv=None):
         p.error(f"--steps {args.steps}: must be >= 1")
     if args.num_envs is not None and args.num_envs < 1:
         p.error(f"--num-envs {args.num_envs}: must be >= 1")
-    try:  # every --set, algorithm and peer run is checked before anything compiles
+    plans = {}  # (algo, task) -> (num_envs, config): every --set, algorithm and peer run checked before any compile
+    try:
         per_algo = common.split_sets(args.set, algos)
-        for a in algos:
-            apply_overrides(get_algorithm(a).config_cls(), per_algo[a])
         for task in args.envs.split(","):
             for a in algos:
                 n, sets = common.matched_setup(a, task, per_algo[a], args.num_envs)
-                common.check_config_for_env(common.make_config(a, sets), n)
+                plans[(a, task)] = (n, common.make_config(a, sets))
+                common.check_config_for_env(plans[(a, task)][1], n)
             if not args.skip_peer:
                 common.check_peer_run("ppo", task, args.steps)
     except (ValueError, KeyError) as e:
@@ -70,9 +69,8 @@ def main(argv=None):
             print(f"[ceiling {task}] {ceiling['raw_sps']:,.0f} env steps/s at {num_envs} envs", flush=True)
             common.write_json(args.out, results)
         for a in algos:
-            num_envs, sets = common.matched_setup(a, task, per_algo[a], args.num_envs)
-            overrides = config_to_dict(apply_overrides(get_algorithm(a).config_cls(), sets))
-            ours = common.run_ours(a, task, num_envs, args.steps, seed=args.seed, overrides=overrides,
+            num_envs, config = plans[(a, task)]
+            ours = common.run_ours(a, task, num_envs, args.steps, seed=args.seed, overrides=config_to_dict(config),
                                    eval_every=max(args.steps // 8, 1), max_wall_s=args.max_wall_s)
             ours["device"] = common.device_name()
             results.append(ours)

@@ -42,8 +42,8 @@ def main(argv=None):
     try:  # the algorithm, every --set and the peer runs are checked before anything compiles
         alg = get_algorithm(args.algo)
         config = apply_overrides(alg.config_cls(), args.set)
+        common.check_config_for_env(config, args.num_envs)
         for task in args.envs.split(","):
-            common.check_config_for_env(config, args.num_envs)
             if not args.skip_sac:
                 common.check_peer_run("sac", task, args.steps)
     except (ValueError, KeyError) as e:

@@ -96,6 +96,13 @@ def _type_name(tp: Any) -> str:
     return str(tp).replace("typing.", "")
 
 
+def _finite(value: float, shown: Any, key: str) -> float:
+    """``value``, unless it is inf or NaN (no setting means anything there)."""
+    if not math.isfinite(value):
+        raise ConfigError(f"{key}: {shown!r} is not a finite number; allowed: finite floats")
+    return value
+
+
 def _parse_scalar(text: str, tp: Any, key: str) -> Any:
     s = text.strip()
     if tp is bool:
@@ -123,9 +130,7 @@ def _parse_scalar(text: str, tp: Any, key: str) -> Any:
             value = float(s)
         except ValueError:
             raise ConfigError(f"{key}: could not parse {text!r} as float") from None
-        if not math.isfinite(value):  # no setting means anything at inf or NaN
-            raise ConfigError(f"{key}: {text!r} is not a finite number; allowed: finite floats")
-        return value
+        return _finite(value, text, key)
     if tp is str:
         return text
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
@@ -349,9 +354,7 @@ def _from_json_value(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, bool):
             raise ConfigError(f"{key}: expected a float, got {value!r}")
         if isinstance(value, (int, float)):
-            if not math.isfinite(value):
-                raise ConfigError(f"{key}: {value!r} is not a finite number; allowed: finite floats")
-            return float(value)
+            return _finite(float(value), value, key)
         if isinstance(value, str):
             return _parse_scalar(value, float, key)
         raise ConfigError(f"{key}: expected a float, got {value!r}")
@@ -387,6 +390,13 @@ def config_from_dict(cls: type, d: Mapping[str, Any]) -> Any:
     if not isinstance(d, Mapping):
         raise ConfigError(f"expected a mapping of {cls.__name__} fields, got {type(d).__name__}")
     return _config_from_dict(cls, d, prefix="")
+
+
+def config_diff(old: Mapping[str, Any], new: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """``"<prefix>key: old -> new"`` for every key whose value differs between two
+    config dicts (as :func:`config_to_dict` gives them), in key order."""
+    return [f"{prefix}{k}: {old.get(k)!r} -> {new.get(k)!r}"
+            for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
 
 
 def require(cfg: Any, cond: bool, name: str, allowed: str) -> None:

@@ -49,6 +49,7 @@ from mpo_jax.configs import (
     ConfigError,
     RunConfig,
     apply_overrides,
+    config_diff,
     config_from_dict,
     config_to_dict,
     field_names,
@@ -411,10 +412,8 @@ def check_trained_config(host: Mapping[str, Any], run: RunConfig, algo_config: A
     if not isinstance(saved, Mapping):
         return
     now = json.loads(json.dumps(trained_config(run, algo_config)))  # tuples -> lists, as saved
-    diff = [f"{section}.{k}: {saved.get(section, {}).get(k)!r} -> {now[section].get(k)!r}"
-            for section in ("run", "algo_config")
-            for k in sorted(set(now[section]) | set(saved.get(section, {})))
-            if now[section].get(k) != saved.get(section, {}).get(k)]
+    diff = [d for section in ("run", "algo_config")
+            for d in config_diff(saved.get(section, {}), now[section], f"{section}.")]
     if diff:
         raise UsageError(f"{paths.config} differs from the config checkpoint {where} was trained with "
                          f"({'; '.join(diff)}); restore config.json, or start a new run for another config "

@@ -58,6 +58,10 @@ class RunPaths:
     def summary(self) -> Path:
         return self.root / "summary.json"
 
+    def has_checkpoint(self) -> bool:
+        """Whether ``checkpoints/`` holds at least one step directory."""
+        return self.checkpoints.is_dir() and any(c.name.isdigit() for c in self.checkpoints.iterdir())
+
 
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "run"
@@ -82,7 +86,7 @@ def check_new_run_dir(path: Path) -> None:
                 kind = None
             if kind == "control":
                 raise UsageError(f"{path} already holds a control run; choose another --out")
-            if not paths.checkpoints.is_dir() or not any(paths.checkpoints.iterdir()):
+            if not paths.has_checkpoint():
                 raise UsageError(f"{path} already holds a run that saved no checkpoint (see its summary.json, if "
                                  "any); delete that directory to use it again, or choose another --out")
             raise UsageError(

@@ -36,7 +36,7 @@ from mpo_jax.cli import driver
 from mpo_jax.cli.errors import UsageError
 from mpo_jax.cli.progress import PlainProgress, Progress
 from mpo_jax.cli.run_dir import RunPaths, write_json
-from mpo_jax.configs import config_to_dict
+from mpo_jax.configs import config_diff, config_to_dict
 from mpo_jax.sweep.spec import RunSpec, Sweep, expand
 from mpo_jax.sweep.vmappable import batch_key
 
@@ -105,17 +105,10 @@ def _fresh_dir(run_dir: Path) -> None:
         shutil.rmtree(run_dir)
 
 
-def _has_checkpoint(paths: RunPaths) -> bool:
-    return paths.checkpoints.is_dir() and any(c.name.isdigit() for c in paths.checkpoints.iterdir())
-
-
 def _config_diff(want: driver.PreparedRun, have: driver.PreparedRun) -> list[str]:
     """``key: have -> want`` for every run or algorithm config field that differs."""
-    out = []
-    for prefix, a, b in (("run.", want.run_config, have.run_config), ("", want.algo_config, have.algo_config)):
-        da, db = config_to_dict(a), config_to_dict(b)
-        out += [f"{prefix}{k}: {db.get(k)!r} -> {da.get(k)!r}" for k in sorted(set(da) | set(db)) if da.get(k) != db.get(k)]
-    return out
+    return (config_diff(config_to_dict(have.run_config), config_to_dict(want.run_config), "run.")
+            + config_diff(config_to_dict(have.algo_config), config_to_dict(want.algo_config)))
 
 
 def _prepare_or_resume(spec: RunSpec, run_dir: Path) -> driver.PreparedRun:
@@ -132,11 +125,10 @@ def _prepare_or_resume(spec: RunSpec, run_dir: Path) -> driver.PreparedRun:
         the sweep's ``steps``); the directory is left exactly as it is.
     """
     paths = RunPaths(run_dir)
-    status = read_status(run_dir)
-    wanted = _prepare(spec, run_dir.with_name(f".{run_dir.name}.check"))  # validates; creates nothing
-    if status in FAILED or not (paths.config.is_file() and _has_checkpoint(paths)):
+    if read_status(run_dir) in FAILED or not (paths.config.is_file() and paths.has_checkpoint()):
         _fresh_dir(run_dir)
         return _prepare(spec, run_dir)
+    wanted = _prepare(spec, run_dir.with_name(f".{run_dir.name}.check"))  # validates; creates nothing
     keep = "its files are kept; delete the directory (or use another --out) to start this run afresh"
     try:
         resumed = driver.prepare_resume(run_dir)
@@ -169,7 +161,7 @@ def _unmark_failed(run_dir: Path) -> None:
     status in place of the batch's ``error``, so that it continues from its latest
     checkpoint rather than starting afresh."""
     paths = RunPaths(run_dir)
-    if read_status(run_dir) == "error" and _has_checkpoint(paths):
+    if read_status(run_dir) == "error" and paths.has_checkpoint():
         doc = json.loads(paths.summary.read_text())
         doc.update(status="interrupted", message=f"its batch failed: {doc.get('message', '')}")
         write_json(paths.summary, doc)
