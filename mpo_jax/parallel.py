@@ -289,7 +289,7 @@ class _LocalVecEnv(VecEnv):
     def step(self, state: VecEnvState, action: jax.Array):
         new_state, transition = super().step(state, action)
         if self._merge_stats:
-            stats = update_stats(state.obs_stats, transition.next_obs, axis_name=AXIS)
+            stats = update_stats(state.obs_stats, transition.obs, axis_name=AXIS)
             new_state = new_state._replace(obs_stats=stats)
         return new_state, transition
 

@@ -27,9 +27,9 @@ class RunningStats(NamedTuple):
     Attributes:
       mean: ``[O]`` float32 running mean.
       var: ``[O]`` float32 running (population) variance.
-      count: scalar float32, number of vectors merged so far. Zero means "no data":
-        ``mean`` is then 0 and ``var`` 1, so :func:`normalize` is the identity
-        (up to clipping).
+      count: scalar float32, number of vectors merged so far. Zero means "no data"
+        (always the case when normalisation is off): ``mean`` is then 0, ``var`` 1,
+        and :func:`normalize` returns its input unchanged, unclipped.
     """
 
     mean: jax.Array
@@ -109,9 +109,12 @@ def normalize(stats: RunningStats, x: jax.Array, clip: float | None = 10.0) -> j
       clip: the result is clipped into ``[-clip, clip]``; ``None`` disables it.
 
     Returns:
-      ``clip((x - mean) / sqrt(var + 1e-8))``, same shape as ``x``, float32.
+      ``clip((x - mean) / sqrt(var + 1e-8))``, same shape as ``x``, float32; ``x``
+      itself (as float32, not clipped) while ``stats.count`` is 0, so statistics
+      that never saw data (``normalize_observations=False``) leave observations raw.
     """
+    x = jnp.asarray(x, jnp.float32)
     z = (x - stats.mean) / jnp.sqrt(stats.var + VARIANCE_EPSILON)
     if clip is not None:
         z = jnp.clip(z, -clip, clip)
-    return z.astype(jnp.float32)
+    return jnp.where(stats.count > 0, z, x).astype(jnp.float32)

@@ -13,6 +13,9 @@ def test_init_is_identity():
     x = jnp.array([[0.5, -2.0, 3.0]])
     np.testing.assert_allclose(normalize(stats, x), x, rtol=1e-6)
     assert float(stats.count) == 0.0
+    # Statistics that saw no data (normalisation off) do not clip either.
+    big = jnp.array([[12.5, -40.0, 3.0]])
+    np.testing.assert_array_equal(normalize(stats, big, clip=10.0), big)
 
 
 def test_batches_match_numpy_on_concatenation():

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpo_jax.envs.core import EnvSpec, Task, Transition, VecEnvState
-from mpo_jax.running_stats import init_stats, update_stats
+from mpo_jax.running_stats import RunningStats, init_stats, update_stats
 
 RESET_MODES = ("fresh", "cached")
 
@@ -51,7 +51,9 @@ class VecEnv:
       reset computation (an MJX reset runs forward kinematics), at the price of
       memory for a second copy of the simulator state and of less start-state
       diversity: env ``i`` always restarts from the same state until the next
-      call to :meth:`reset`. Use many envs, or call ``reset`` now and then.
+      call to :meth:`reset`. Use many envs, or call
+      ``reset(key, obs_stats=state.obs_stats)`` now and then (passing the
+      statistics on keeps the normaliser; running episodes are abandoned).
     * ``"fresh"`` (default for built-in tasks): every episode starts from a new
       random initial state drawn with a fresh key. The reset is computed for
       all envs and selected where done, skipped with ``lax.cond`` when no env is
@@ -85,7 +87,8 @@ class VecEnv:
           episode_length: time limit in agent steps; ``None`` takes the task's
             default simulator-step limit divided by ``K`` (rounded up), so an
             episode covers the same simulated time whatever the repeat.
-          normalize_observations: update running statistics of ``next_obs``.
+          normalize_observations: update running statistics of the observations
+            acted on (``state.obs``, reset observations included).
           reset_mode: ``"fresh"``, ``"cached"`` or ``None`` for the task's default.
         """
         _check_int("num_envs", num_envs)
@@ -124,14 +127,17 @@ class VecEnv:
         task_state, obs = jax.vmap(self.task.reset)(jax.random.split(key, self.num_envs))
         return task_state, jnp.asarray(obs, jnp.float32)
 
-    def reset(self, key: jax.Array) -> VecEnvState:
+    def reset(self, key: jax.Array, obs_stats: RunningStats | None = None) -> VecEnvState:
         """Starts a new episode in every env.
 
         Args:
           key: PRNG key.
+          obs_stats: observation statistics to carry into the new state (e.g. the
+            running ones of a training run); ``None`` starts from identity.
 
         Returns:
-          ``VecEnvState`` with zero episode counters and identity ``obs_stats``.
+          ``VecEnvState`` with zero episode counters and ``obs_stats`` (identity
+          when not given).
         """
         reset_key, state_key = jax.random.split(key)
         task_state, obs = self._reset_tasks(reset_key)
@@ -141,7 +147,7 @@ class VecEnv:
             obs=obs,
             episode_return=jnp.zeros((self.num_envs,), jnp.float32),
             episode_length=jnp.zeros((self.num_envs,), jnp.int32),
-            obs_stats=init_stats(self.spec.obs_size),
+            obs_stats=init_stats(self.spec.obs_size) if obs_stats is None else obs_stats,
             key=state_key,
             reset_cache=cache,
         )
@@ -238,9 +244,12 @@ class VecEnv:
                 jnp.any(done), fresh, lambda operands: operands, (task_state, next_obs)
             )
 
+        # The statistics follow the observations the policy acts on (``state.obs``,
+        # reset observations included, as in Brax's trainers); terminal
+        # observations, never acted on, are left out.
         obs_stats = state.obs_stats
         if self.normalize_observations:
-            obs_stats = update_stats(obs_stats, next_obs)
+            obs_stats = update_stats(obs_stats, state.obs)
 
         done_f = done.astype(jnp.float32)
         transition = Transition(

@@ -187,13 +187,13 @@ def test_actions_are_clipped_and_shapes_checked():
 
 
 @pytest.mark.parametrize("normalize", [True, False])
-def test_observation_statistics_follow_next_obs(normalize):
+def test_observation_statistics_follow_acted_obs(normalize):
     env = make_env("builtin:point_mass", 8, normalize_observations=normalize)
     state = env.reset(jax.random.PRNGKey(0))
     actions = jax.random.uniform(jax.random.PRNGKey(1), (20, 8, 2), minval=-1.0, maxval=1.0)
     state, tr = jax.lax.scan(env.step, state, actions)
     if normalize:
-        data = np.asarray(tr.next_obs, np.float64).reshape(-1, 4)
+        data = np.asarray(tr.obs, np.float64).reshape(-1, 4)
         np.testing.assert_allclose(state.obs_stats.count, 160.0)
         np.testing.assert_allclose(state.obs_stats.mean, data.mean(0), rtol=1e-4, atol=1e-6)
         np.testing.assert_allclose(state.obs_stats.var, data.var(0), rtol=1e-4)
@@ -293,3 +293,30 @@ def test_episode_length_default_and_spec():
         env.spec.obs_size = 3
     with pytest.raises(ValueError):
         env.spec.action_low[0] = 5.0  # read-only array: the spec is immutable
+
+
+def test_observation_statistics_count_reset_observations():
+    # Catch's ball starts in the top row and only ever is there at a reset, so the
+    # top-row cells have variance only if reset observations are merged.
+    env = make_env("builtin:catch", 4)
+    state = env.reset(jax.random.PRNGKey(0))
+    actions = jax.random.randint(jax.random.PRNGKey(1), (40, 4), 0, env.spec.num_actions)
+    state, tr = jax.lax.scan(env.step, state, actions)
+    assert float(tr.done.sum()) >= 4  # several episodes ended and restarted
+    data = np.asarray(tr.obs, np.float64).reshape(-1, env.spec.obs_size)
+    np.testing.assert_allclose(state.obs_stats.mean, data.mean(0), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(state.obs_stats.var, data.var(0), rtol=1e-4, atol=1e-7)
+    # The top row (cells 0..columns-1) is lit only in reset observations.
+    cols = env.task.columns
+    assert float(np.sum(np.asarray(state.obs_stats.mean)[:cols])) > 0
+
+
+def test_reset_can_keep_observation_statistics():
+    env = make_env("builtin:point_mass", 4)
+    state = env.reset(jax.random.PRNGKey(0))
+    actions = jnp.zeros((5, 4, 2))
+    state, _ = jax.lax.scan(env.step, state, actions)
+    kept = env.reset(jax.random.PRNGKey(3), obs_stats=state.obs_stats)
+    for a, b in zip(kept.obs_stats, state.obs_stats):
+        np.testing.assert_array_equal(a, b)
+    assert float(env.reset(jax.random.PRNGKey(3)).obs_stats.count) == 0.0

@@ -80,19 +80,29 @@ def make_trainer(config: TRPOConfig, env: VecEnv, eval_env: VecEnv) -> Trainer:
         def act_fn(env_state, step_key):
             policy_out = policy_net.apply(state.policy_params, normalize(env_state.obs_stats, env_state.obs))
             action = sample(policy_out, step_key)
-            return action, to_env_action(action), ()
+            # The behaviour log-probability, under the statistics in force at this
+            # step; the learner normalises with the end-of-rollout statistics, so
+            # its "old" policy differs slightly, and the surrogate's ratio uses this.
+            return action, to_env_action(action), log_prob(policy_out, action)
 
         return rollout_lib.unroll(env, act_fn, state.env_state, key, config.unroll_length)
 
-    def policy_step(policy_params, obs, action, adv):
-        """(T1)-(T6) on one batch; returns the new policy params and metrics."""
+    def policy_step(policy_params, obs, action, behaviour_log_prob, adv):
+        """(T1)-(T6) on one batch; returns the new policy params and metrics.
+
+        The surrogate's importance ratio is against the log-probabilities the
+        actions were sampled with (``behaviour_log_prob``); the trust region (KL
+        and Fisher) is around the current policy on the learner's observations.
+        The two differ only by the drift of the observation statistics within
+        the rollout, which this keeps out of the gradient's bias.
+        """
         flat0, unravel = ravel_pytree(policy_params)
         old_out = jax.lax.stop_gradient(policy_net.apply(policy_params, obs))
-        old_log_prob = log_prob(old_out, action)
 
         def loss_and_kl(flat):
             out = policy_net.apply(unravel(flat), obs)
-            return trpo_losses.surrogate_loss(log_prob(out, action), old_log_prob, adv)[0], mean_kl(old_out, out)
+            surrogate = trpo_losses.surrogate_loss(log_prob(out, action), behaviour_log_prob, adv)[0]
+            return surrogate, mean_kl(old_out, out)
 
         new_flat, e = trpo_losses.trpo_update(
             loss_and_kl, flat0, max_kl=config.max_kl, cg_iters=config.cg_iters, cg_damping=config.cg_damping,
@@ -134,7 +144,7 @@ def make_trainer(config: TRPOConfig, env: VecEnv, eval_env: VecEnv) -> Trainer:
         obs_b, action_b, adv_b, targets_b = flat(obs), flat(data.action), flat(adv), flat(targets)
         policy_adv = trpo_losses.standardize(adv_b) if config.standardize_advantages else adv_b
 
-        policy_params, metrics = policy_step(state.policy_params, obs_b, action_b, policy_adv)
+        policy_params, metrics = policy_step(state.policy_params, obs_b, action_b, flat(data.aux), policy_adv)
 
         def epoch(carry, k):
             perm = jax.random.permutation(k, batch_size)
