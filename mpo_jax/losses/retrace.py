@@ -173,8 +173,10 @@ def n_step_targets(
     ``done = 0`` and hence ``d = 1``; the discounts are still multiplied in, so
     inconsistent flags degrade gracefully.) ``n = 1`` gives ``r_t + gamma d_t v_tp1_t``.
 
-    Used for MPO critics without importance weights and for V-MPO's value targets
-    (with ``v_tp1`` the state value of ``x'_t``).
+    V-MPO's value targets use it (with ``v_tp1`` the state value of ``x'_t``). As
+    an off-policy critic target it has no importance correction, so it is biased
+    when the behaviour policy differs from the evaluated one; the MPO agent uses
+    :func:`retrace_targets` instead.
 
     Args:
       r_t: ``[T, B]`` rewards.
