@@ -163,7 +163,9 @@ def temperature_loss(
 
         loss = eta * eps + eta * mean_B [ logsumexp_N(Q / eta) - log N ].
 
-    The log-sum-exp keeps this finite for any scale of ``Q``. The dual is convex in
+    The log-sum-exp is taken of ``(Q - max_j Q) / eta`` (plus ``max_j Q``, the
+    same value), in at least float32, so the loss and its gradient in ``eta`` stay
+    accurate for any scale of ``Q`` and dtype. The dual is convex in
     ``eta`` and ``d loss / d eta = eps - kl_q_pi``, so at its minimiser the E-step
     KL constraint is active (complementary slackness): descending this loss drives
     ``extras.kl_q_pi`` towards ``epsilon``.
@@ -179,14 +181,21 @@ def temperature_loss(
       ``(loss, extras)``: scalar loss and :class:`TemperatureExtras`.
     """
     chex.assert_rank([q_values, temperature, epsilon], [2, 0, 0])
-    temperature = jnp.asarray(temperature, q_values.dtype)
+    # At least float32: in bfloat16 the temperature's gradient loses its sign.
+    dtype = jnp.promote_types(q_values.dtype, jnp.float32)
+    q_values = sg(q_values).astype(dtype)
+    temperature = jnp.asarray(temperature, dtype)
     num_samples = q_values.shape[0]
 
-    tempered_q = sg(q_values) / temperature
+    tempered_q = q_values / temperature
     # (E3): log (1/N) sum_j exp(Q_j / eta), per state: [B]. The sample mean stands
-    # in for E_{pi_target} because the a_j were drawn from pi_target.
-    log_mean_exp = jax.nn.logsumexp(tempered_q, axis=0) - math.log(num_samples)
-    loss = temperature * epsilon + temperature * jnp.mean(log_mean_exp)
+    # in for E_{pi_target} because the a_j were drawn from pi_target. Written as
+    # eta * lme(Q / eta) = max_j Q_j + eta * lme((Q - max_j Q_j) / eta): the same
+    # value, but d/d eta no longer cancels two numbers of size max Q / eta, which
+    # gave gradients of the wrong sign for large Q or eta near its floor.
+    q_max = jnp.max(q_values, axis=0)
+    shifted_lme = jax.nn.logsumexp((q_values - q_max) / temperature, axis=0) - math.log(num_samples)
+    loss = temperature * epsilon + jnp.mean(q_max) + temperature * jnp.mean(shifted_lme)
 
     # (E2) on the samples: pi_target's density is absorbed by sampling from it.
     log_weights = sg(jax.nn.log_softmax(tempered_q, axis=0))

@@ -33,7 +33,8 @@ def _np_weights(q, eta):
 
 def _np_kl_to_uniform(w):
     n = w.shape[0]
-    return np.mean(np.sum(w * np.log(n * w), axis=0))
+    terms = np.where(w > 0, w * np.log(np.maximum(n * w, 1e-300)), 0.0)  # 0 log 0 = 0
+    return np.mean(np.sum(terms, axis=0))
 
 
 @pytest.fixture
@@ -76,6 +77,27 @@ def test_temperature_gradient_finite_differences(q_values):
         # Closed form of the derivative: eps - KL(q || pi).
         _, extras = mpo.temperature_loss(q, jnp.float32(eta), eps)
         np.testing.assert_allclose(grad, eps - extras.kl_q_pi, rtol=1e-3, atol=1e-5)
+
+
+@pytest.mark.parametrize("offset,scale,eta,dtype", [
+    (1e3, 1.0, 1e-3, jnp.float32),   # temperature near its floor
+    (1e6, 1.0, 1.0, jnp.float32),    # large offset
+    (1e6, 1.0, 0.01, jnp.float32),
+    (10.0, 1.0, 1.0, jnp.bfloat16),  # a mixed-precision critic
+    (100.0, 1.0, 1.0, jnp.bfloat16),
+])
+def test_temperature_gradient_accurate_for_large_q_and_low_precision(offset, scale, eta, dtype):
+    # The derivative is eps - KL(q || pi) (closed form, float64 reference on the
+    # values actually passed, i.e. after rounding to `dtype`).
+    rng = np.random.default_rng(1)
+    q = jnp.asarray(offset + scale * rng.normal(size=(20, 64)), dtype)
+    q64 = np.asarray(q.astype(jnp.float32), np.float64)
+    eps = 0.1
+    expected = eps - _np_kl_to_uniform(_np_weights(q64, eta))
+    grad = jax.grad(lambda t: mpo.temperature_loss(q, t, jnp.float32(eps))[0])(jnp.float32(eta))
+    np.testing.assert_allclose(grad, expected, rtol=1e-2, atol=1e-3)
+    loss, _ = mpo.temperature_loss(q, jnp.float32(eta), jnp.float32(eps))
+    np.testing.assert_allclose(loss, _np_dual(q64, eta, eps), rtol=1e-6)
 
 
 def test_no_gradient_reaches_q_values(q_values):
