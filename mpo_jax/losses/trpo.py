@@ -169,7 +169,7 @@ def conjugate_gradient(matvec: Callable[[Array], Array], b: Array, iters: int,
     """(T4) Solves ``A x = b`` for symmetric positive-definite ``A`` given as ``matvec``.
 
     Standard CG from ``x_0 = 0`` (Hestenes & Stiefel 1952; as in the TRPO reference
-    code), stopping after ``iters`` iterations or once ``r^T r < residual_tol``, in
+    code), stopping after ``iters`` iterations or once ``r^T r <= residual_tol``, in
     a ``lax.while_loop``.
 
     Args:
@@ -187,16 +187,20 @@ def conjugate_gradient(matvec: Callable[[Array], Array], b: Array, iters: int,
 
     def cond(carry):
         i, _, _, _, rdotr = carry
-        return (i < iters) & (rdotr >= residual_tol)
+        # `> tol` (not `>= tol`): with tol = 0 an exact solution (r = 0) stops.
+        return (i < iters) & (rdotr > residual_tol)
 
     def body(carry):
         i, x, r, p, rdotr = carry
         ap = matvec(p)
-        alpha = rdotr / jnp.vdot(p, ap)
+        p_ap = jnp.vdot(p, ap)
+        # Guards against 0 / 0 (p = 0 after an exact solve) and a matrix that is
+        # not positive definite along p: no move instead of NaN.
+        alpha = jnp.where(p_ap > 0, rdotr / jnp.where(p_ap > 0, p_ap, 1.0), 0.0)
         x = x + alpha * p
         r = r - alpha * ap
         new_rdotr = jnp.vdot(r, r)
-        p = r + (new_rdotr / rdotr) * p
+        p = r + jnp.where(rdotr > 0, new_rdotr / jnp.where(rdotr > 0, rdotr, 1.0), 0.0) * p
         return i + 1, x, r, p, new_rdotr
 
     init = (jnp.zeros((), jnp.int32), jnp.zeros_like(b), b, b, jnp.vdot(b, b))
@@ -254,7 +258,8 @@ def backtracking_line_search(loss_and_kl_fn: Callable[[Array], tuple[Array, Arra
     accepted = jnp.any(ok)
     fraction = jnp.where(accepted, fractions[first], 0.0)
     return LineSearchResult(
-        params=params_flat + fraction * full_step,
+        # `where`, not `+ 0 * full_step`: a NaN proposal must leave the parameters intact.
+        params=jnp.where(accepted, params_flat + fraction * full_step, params_flat),
         fraction=fraction,
         loss=jnp.where(accepted, losses[first], loss_before),
         kl=jnp.where(accepted, kls[first], 0.0),
@@ -365,6 +370,6 @@ def trpo_update(loss_and_kl_fn: Callable[[Array], tuple[Array, Array]], params_f
     else:
         new_params, fraction = params_flat + full_step, jnp.ones((), params_flat.dtype)
         loss_after, kl = loss_and_kl_fn(new_params)
-    extras = TRPOStepExtras(loss_before, loss_after, kl, fraction, beta, cg.residual,
-                            -jnp.vdot(grad, fraction * full_step))
+    expected_gain = jnp.where(fraction > 0, -jnp.vdot(grad, fraction * full_step), 0.0)
+    extras = TRPOStepExtras(loss_before, loss_after, kl, fraction, beta, cg.residual, expected_gain)
     return new_params, extras

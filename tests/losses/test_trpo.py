@@ -176,6 +176,35 @@ def test_line_search_falls_back_to_no_step():
         assert float(res.loss) == float(res.loss_before) and float(res.kl) == 0.0
 
 
+def test_line_search_rejects_a_non_finite_proposal_without_touching_params():
+    loss_and_kl = lambda p: (-jnp.sum(p), 50.0 * jnp.sum(p**2))
+    p0 = jnp.array([0.5, -1.0, 2.0])
+    for bad in (jnp.nan, jnp.inf):
+        res = trpo.backtracking_line_search(loss_and_kl, p0, jnp.array([bad, 0.0, 0.0]), 0.01, ratio=0.8, tries=5)
+        assert float(res.fraction) == 0.0
+        np.testing.assert_array_equal(res.params, p0)
+
+
+def test_conjugate_gradient_exact_solve_with_zero_tolerance_stays_finite():
+    # A = 2 I: one CG step solves exactly, after which r = p = 0 (0 / 0 unguarded).
+    res = trpo.conjugate_gradient(lambda v: 2.0 * v, jnp.ones(3), iters=3, residual_tol=0.0)
+    np.testing.assert_allclose(res.x, 0.5 * np.ones(3), rtol=1e-6)
+    assert float(res.residual) == 0.0 and int(res.iterations) == 1
+    # A zero right-hand side: x = 0 at once.
+    zero = trpo.conjugate_gradient(lambda v: 2.0 * v, jnp.zeros(3), iters=3, residual_tol=0.0)
+    np.testing.assert_array_equal(zero.x, np.zeros(3))
+    assert int(zero.iterations) == 0
+
+
+def test_trpo_update_with_zero_cg_tolerance_gives_finite_params():
+    loss_and_kl, flat = _batch_problem(False, seed=5)
+    for line_search in (True, False):
+        new, extras = trpo.trpo_update(loss_and_kl, flat, max_kl=0.01, cg_iters=10 * flat.size, cg_damping=0.1,
+                                       cg_residual_tol=0.0, backtrack_ratio=0.8, line_search_tries=10,
+                                       line_search=line_search)
+        assert np.all(np.isfinite(new)) and np.isfinite(float(extras.expected_gain))
+
+
 def test_npg_and_trpo_agree_when_full_step_is_accepted():
     loss_and_kl, flat = _batch_problem(False, seed=5)
     trpo_new, te = jax.jit(lambda p: trpo.trpo_update(loss_and_kl, p, max_kl=0.001))(flat)
