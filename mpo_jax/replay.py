@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 class ReplayState(NamedTuple):
@@ -64,16 +65,39 @@ def insert(replay: ReplayState, rows: Any) -> ReplayState:
     straddles the end of the buffer and the write is one ``dynamic_update_slice``.
     """
     capacity = capacity_of(replay)
-    num_rows = jax.tree.leaves(rows)[0].shape[0]
+    chex.assert_trees_all_equal_structs(replay.data, rows)
+    bufs, _ = jax.tree_util.tree_flatten_with_path(replay.data)
+    news = jax.tree.leaves(rows)
+    num_rows = None
+    for (path, buf), new in zip(bufs, news):
+        name = jax.tree_util.keystr(path) or "rows"
+        shape = tuple(np.shape(new))
+        if len(shape) != buf.ndim or shape[1:] != buf.shape[1:]:
+            raise ValueError(
+                f"replay insert: leaf {name} must have shape [U, {', '.join(map(str, buf.shape[1:]))}] "
+                f"(U rollout steps, then the row shape [E, ...] the buffer was made with), got {shape}"
+            )
+        if num_rows is None:
+            num_rows = shape[0]
+        elif shape[0] != num_rows:
+            raise ValueError(
+                f"replay insert: every leaf needs the same number of rollout steps U; leaf {name} has "
+                f"{shape[0]}, the first leaf {num_rows}"
+            )
+        new_dtype = jnp.result_type(new)
+        if jnp.issubdtype(buf.dtype, jnp.integer) and not jnp.issubdtype(new_dtype, jnp.integer) \
+                and new_dtype != jnp.bool_:
+            raise ValueError(f"replay insert: leaf {name} is stored as {buf.dtype}; got {new_dtype}, "
+                             "which would be truncated")
+    if num_rows is None or num_rows < 1:
+        raise ValueError(f"replay insert: a rollout needs U >= 1 steps, got {num_rows}")
     if capacity % num_rows:
         raise ValueError(
             f"replay capacity ({capacity} rows per env) must be a multiple of the "
-            f"rollout length ({num_rows})"
+            f"rollout length U ({num_rows})"
         )
-    chex.assert_trees_all_equal_structs(replay.data, rows)
 
     def write(buf, new):
-        chex.assert_equal(buf.shape[1:], new.shape[1:])
         start = (replay.insert_pos,) + (0,) * (buf.ndim - 1)
         return jax.lax.dynamic_update_slice(buf, new.astype(buf.dtype), start)
 

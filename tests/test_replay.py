@@ -42,6 +42,25 @@ def test_capacity_must_be_multiple_of_unroll():
         replay_lib.insert(replay, _rows(0, 2, 2))
 
 
+def test_insert_checks_every_leaf_and_names_it():
+    replay = replay_lib.init_replay(jax.tree.map(lambda x: x[0], _rows(0, 1, 3)), 8)
+    good = _rows(0, 2, 3)
+    # Leaves with different numbers of steps (was: cursor moved by the first leaf's U).
+    uneven = dict(good, y=_rows(0, 4, 3)["y"])
+    with pytest.raises(ValueError, match=r"same number of rollout steps U; leaf \['y'\] has 4"):
+        replay_lib.insert(replay, uneven)
+    # A missing U axis, or a wrong E, names the leaf and the expected shape.
+    with pytest.raises(ValueError, match=r"leaf \['x'\] must have shape \[U, 3\].*got \(3,\)"):
+        replay_lib.insert(replay, dict(good, x=good["x"][0]))
+    with pytest.raises(ValueError, match=r"leaf \['y'\] must have shape \[U, 3, 2\].*got \(2, 4, 2\)"):
+        replay_lib.insert(replay, dict(good, y=jnp.zeros((2, 4, 2), jnp.int32)))
+    # Floats into an integer leaf would be truncated.
+    with pytest.raises(ValueError, match=r"leaf \['y'\] is stored as int32"):
+        replay_lib.insert(replay, dict(good, y=good["y"].astype(jnp.float32) + 0.5))
+    # Nothing was written by the refused inserts.
+    assert int(replay.filled) == 0 and int(replay_lib.insert(replay, good).filled) == 2
+
+
 @pytest.mark.parametrize("num_inserts", [2, 3, 9])  # partially filled, exactly full, wrapped
 def test_sampled_sequences_are_contiguous_and_never_cross_the_write_head(num_inserts):
     num_envs, cap, unroll, seq = 4, 12, 4, 5
