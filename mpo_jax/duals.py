@@ -62,8 +62,8 @@ def init_dual(
     that stays accurate for large ``y`` (where ``log(expm1(y))`` would overflow).
 
     Args:
-      value: initial positive value, ``> floor``. A Python/numpy number (checked
-        eagerly) or a traced scalar (not checked).
+      value: initial positive value, ``> floor``. A Python/numpy number or a
+        concrete JAX array (checked eagerly), or a traced scalar (not checked).
       shape: shape of the dual, ``()`` for a scalar or ``(D,)`` for one multiplier
         per action dimension.
       floor: the same floor that will be passed to :func:`project`.
@@ -75,7 +75,9 @@ def init_dual(
     Raises:
       ValueError: if a concrete ``value`` is not greater than ``floor``.
     """
-    if isinstance(value, (int, float, np.number, np.ndarray)):
+    concrete = isinstance(value, (int, float, np.number, np.ndarray)) or (
+        isinstance(value, jax.Array) and not isinstance(value, jax.core.Tracer))
+    if concrete:
         if not np.all(np.asarray(value) > floor):
             raise ValueError(
                 f"init_dual: value must be > floor={floor} (the projection "

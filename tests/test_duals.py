@@ -35,10 +35,11 @@ def test_project_respects_floor():
     assert np.all(np.isfinite(jax.grad(lambda r: duals.project(r).sum())(raw)))
 
 
-@pytest.mark.parametrize("value", [0.0, -1.0, 1e-9])
+@pytest.mark.parametrize("value", [0.0, -1.0, 1e-9, np.float32(0.0), jnp.array(0.0), jnp.array([1.0, -1.0])])
 def test_init_dual_rejects_values_at_or_below_floor(value):
+    # Concrete JAX arrays too (they used to slip through and give NaN).
     with pytest.raises(ValueError, match="floor"):
-        duals.init_dual(value)
+        duals.init_dual(value, shape=np.shape(value))
 
 
 def test_optimizer_moves_against_gradient():

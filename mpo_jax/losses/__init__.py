@@ -4,9 +4,14 @@ Submodules:
   :mod:`~mpo_jax.losses.mpo`      MPO E-step (temperature) and M-step losses.
   :mod:`~mpo_jax.losses.kl`       closed-form KL divergences.
   :mod:`~mpo_jax.losses.retrace`  Retrace(lambda) and n-step critic targets.
+  :mod:`~mpo_jax.losses.vmpo`     V-MPO: top-k E-step, temperature, KL constraints, value loss.
+  :mod:`~mpo_jax.losses.trpo`     TRPO / natural gradient: surrogate, Fisher-vector
+                                  products, conjugate gradient, line search, GAE.
 
-The public functions are re-exported here, so ``losses.temperature_loss`` and
-``losses.mpo.temperature_loss`` are the same object.
+The MPO, KL and Retrace functions are re-exported here, so
+``losses.temperature_loss`` and ``losses.mpo.temperature_loss`` are the same
+object; V-MPO's and TRPO's share names with MPO's (``temperature_loss``), so they
+are reached through their modules: ``losses.vmpo.temperature_loss``.
 """
 
 from mpo_jax.losses import kl, mpo, retrace, vmpo
@@ -26,6 +31,8 @@ __all__ = [
     "kl",
     "mpo",
     "retrace",
+    "trpo",
+    "vmpo",
     "categorical_kl",
     "gaussian_kl",
     "GaussianMStepExtras",

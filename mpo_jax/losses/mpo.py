@@ -339,6 +339,10 @@ def decoupled_gaussian_m_step(
     std terms alone; a std that collapses cannot be traded against a mean that
     moves, which is the point of decoupling.
 
+    The online policy comes before the target one here; V-MPO's
+    :func:`mpo_jax.losses.vmpo.gaussian_kl_constraint` takes old (target) first,
+    as in ``KL(old || new)``. Pass them by keyword when in doubt.
+
     Args:
       normalized_weights: ``[N, B]`` E-step weights (columns sum to one), e.g.
         ``temperature_loss(...)[1].normalized_weights``. Stop-gradiented.

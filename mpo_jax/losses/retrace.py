@@ -39,10 +39,12 @@ op; inside a caller's ``jit`` / ``grad`` / ``vmap`` the wrapper is simply inline
 from __future__ import annotations
 
 import functools
+import numbers
 
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = chex.Array
 Numeric = chex.Numeric
@@ -189,8 +191,9 @@ def n_step_targets(
     Returns:
       ``[T, B]`` stop-gradiented targets.
     """
-    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-        raise ValueError(f"n_step_targets: n must be a Python int >= 1, got {n!r}.")
+    if not isinstance(n, numbers.Integral) or isinstance(n, (bool, np.bool_)) or n < 1:
+        raise ValueError(f"n_step_targets: n must be an int >= 1, got {n!r}.")
+    n = int(n)
     _check_sequences(r_t, discount_t, done_t, v_tp1)
     chex.assert_rank(gamma, 0)
     dtype = v_tp1.dtype

@@ -117,7 +117,7 @@ def surrogate_loss(log_prob: Array, old_log_prob: Array, advantages: Array) -> t
     chex.assert_rank(log_prob, 1)
     chex.assert_equal_shape([log_prob, old_log_prob, advantages])
     ratio = jnp.exp(log_prob - sg(old_log_prob))
-    return -jnp.mean(ratio * sg(advantages)), SurrogateExtras(jnp.mean(ratio))
+    return -jnp.mean(ratio * sg(advantages)), SurrogateExtras(sg(jnp.mean(ratio)))
 
 
 @jax.jit
@@ -299,6 +299,9 @@ def gae_advantages(r_t: Array, discount_t: Array, done_t: Array, values_t: Array
     dtype = values_t.dtype
     r_t, discount_t, done_t, values_t, v_tp1 = (
         sg(jnp.asarray(x, dtype)) for x in (r_t, discount_t, done_t, values_t, v_tp1))
+    # Scalars in the data's dtype: a float64 gamma must not promote float32 data.
+    gamma = jnp.asarray(gamma, r_t.dtype)
+    lambda_ = jnp.asarray(lambda_, r_t.dtype)
     deltas = r_t + gamma * discount_t * v_tp1 - values_t
     carry_scale = gamma * lambda_ * (1.0 - done_t)
 

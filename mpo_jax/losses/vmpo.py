@@ -479,6 +479,11 @@ def gaussian_kl_constraint(
     KL and multiplier (``[D]`` alpha; epsilon is then a per-dimension bound and the
     ``[D]`` terms are summed into the loss).
 
+    Note the argument order, old before new as in ``KL(old || new)``; MPO's
+    :func:`mpo_jax.losses.mpo.decoupled_gaussian_m_step` takes the online policy
+    first. Swapping them silently stops the policy's gradient (the old policy is
+    stop-gradiented), so pass them by keyword when in doubt.
+
     Args:
       old_mean: ``[B, D]`` mean of the old (target / behaviour) policy.
         Stop-gradiented.

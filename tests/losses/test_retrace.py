@@ -179,6 +179,8 @@ def test_n_step_special_cases():
     np.testing.assert_allclose(full, ret, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError):
         retrace.n_step_targets(*_f32(r, discount, done, v), 0.9, 0)
+    # numpy integers are ints too.
+    np.testing.assert_array_equal(retrace.n_step_targets(*_f32(r, discount, done, v), 0.9, np.int64(1)), one)
 
 
 def test_shape_errors():
