@@ -14,6 +14,14 @@ Each iteration (seed 004, iLQR with local models; Tassa, Erez & Todorov 2012):
    every ``alpha`` at once (vmap) and accept the cheapest if it improves the cost;
    otherwise increase the regularisation ``mu`` and retry.
 
+It stops when an accepted step improves the cost by less than
+``relative_tolerance`` of it with ``mu`` at its minimum, or when no step size
+improves the cost and the model itself predicts less than that (a stationary
+point to numerical precision; without this test an exact optimum drove ``mu`` to
+its cap and ended as a failure). The returned gains come from a fresh LQR pass
+around the final trajectory with the smallest workable ``mu``, not from the
+regularisation the last iteration happened to end with.
+
 Everything is a pure function of arrays: :func:`make_ilqr` returns a jittable
 ``solve(x0, us_init)`` that can be vmapped over initial states.
 """
@@ -38,7 +46,9 @@ class ILQRConfig(NamedTuple):
       max_iterations: ``I``, the most iterations run (the history has this length).
       alphas: line-search step sizes tried in parallel, largest first.
       relative_tolerance: stop when an accepted step, computed with
-        ``mu <= schedule.mu_min``, lowers the cost by less than this fraction of it.
+        ``mu <= schedule.mu_min``, lowers the cost by less than this fraction of
+        it, or when no step lowers it and the LQR model predicts a reduction of
+        less than this fraction (``-(e_0 + e_1)`` at ``alpha = 1``).
       mu_init: initial regularisation of ``Q_uu``.
       schedule: the regularisation schedule (see :class:`lqr.RegularisationSchedule`).
       state_regularisation: regularise ``V_{t+1}`` instead of ``Q_uu`` (see
@@ -59,16 +69,21 @@ class ILQRResult(NamedTuple):
     Attributes:
       xs: ``[T + 1, X]`` optimised state trajectory ``x̂``.
       us: ``[T, U]`` optimised actions ``û``.
-      K: ``[T, U, X]`` feedback gains of the LQR pass around ``(xs, us)``.
+      K: ``[T, U, X]`` feedback gains of an LQR pass around ``(xs, us)`` started
+        from ``mu = 0`` (raised by the schedule only as far as needed).
       k: ``[T, U]`` open-loop terms of that pass (about 0 at convergence).
-      Q_uu: ``[T, U, U]`` cost-to-go Hessians of that pass (for ``Sigma = Q_uu^-1``).
+      Q_uu: ``[T, U, U]`` the (regularised) cost-to-go Hessians that pass computed
+        the gains with, ``Q_uu + mu I`` (``Q_uu + mu B^T B`` with state
+        regularisation), so ``Sigma = Q_uu^-1`` agrees with ``K``.
       cost: ``[]`` total cost of ``(xs, us)``.
       cost_history: ``[I + 1]`` cost before the first and after each iteration
         (entries after the stop repeat the final cost).
       accepted: ``[I]`` bool, whether iteration ``i`` accepted a step.
       num_iterations: ``[]`` iterations run.
-      converged: ``[]`` bool, True if the relative-improvement test stopped it.
-      mu: ``[]`` final regularisation.
+      converged: ``[]`` bool, True if a convergence test stopped it (False: the
+        iteration budget ran out, or ``mu`` passed ``mu_max``).
+      mu: ``[]`` the regularisation of the final pass (the one ``K`` and ``Q_uu``
+        come from).
     """
 
     xs: jax.Array
@@ -193,6 +208,12 @@ def make_ilqr(
                 & (improvement <= config.relative_tolerance * jnp.abs(s.cost))
                 & (sol.mu <= schedule.mu_min)
             )
+            # No step size helps, and the model agrees there is (almost) nothing to
+            # gain: a stationary point to numerical precision. Predicted change of
+            # the full step: e_0 + e_1 (negative is a reduction).
+            predicted = -(sol.expected_improvement[0] + sol.expected_improvement[1])
+            stationary = sol.success & (~accept) & (predicted <= config.relative_tolerance * jnp.abs(s.cost))
+            converged = converged | stationary
             # Give up when mu is beyond its cap: no step can be found any more.
             gave_up = (~accept) & (mu > schedule.mu_max)
             # After the stop the remaining entries repeat the final cost.
@@ -222,20 +243,23 @@ def make_ilqr(
         )
         final = lax.while_loop(cond, body, init)
         # One more LQR pass around the final trajectory: its gains and Q_uu define
-        # the local linear-Gaussian controller (seed: Sigma_t = Q_uu^-1).
-        sol, _ = backward(final.xs, final.us, final.mu)
+        # the local linear-Gaussian controller (seed: Sigma_t = Q_uu^-1). It starts
+        # from mu = 0: the loop's mu may have been raised far beyond what the final
+        # trajectory needs (up to mu_max), which would shrink K towards 0.
+        sol, _ = backward(final.xs, final.us, jnp.zeros((), dtype))
+        q_uu = sol.Q_uu_chol @ jnp.swapaxes(sol.Q_uu_chol, -1, -2)  # regularised, as used for K
         return ILQRResult(
             xs=final.xs,
             us=final.us,
             K=sol.K,
             k=sol.k,
-            Q_uu=sol.Q_uu,
+            Q_uu=q_uu,
             cost=final.cost,
             cost_history=final.history,
             accepted=final.accepted,
             num_iterations=final.iteration,
             converged=final.converged,
-            mu=final.mu,
+            mu=sol.mu,
         )
 
     return solve

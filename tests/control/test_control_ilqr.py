@@ -92,6 +92,37 @@ def test_linear_quadratic_problem_solved_in_one_step():
     assert int(result.num_iterations) <= 3 and bool(result.converged)
 
 
+def _np_riccati_gains(A, B, Q, R, Q_final, T):
+    """Finite-horizon discrete Riccati recursion in float64: gains K_t and Q_uu,t."""
+    P, gains, q_uus = Q_final, [], []
+    for _ in range(T):
+        q_uu = R + B.T @ P @ B
+        K = -np.linalg.solve(q_uu, B.T @ P @ A)
+        gains.append(K)
+        q_uus.append(q_uu)
+        P = Q + A.T @ P @ A + A.T @ P @ B @ K
+    return np.array(gains[::-1]), np.array(q_uus[::-1])
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_linear_quadratic_problem_converges_with_riccati_gains(seed):
+    # At an exact optimum no step size lowers the cost. This used to raise mu to
+    # its cap (converged=False) and return the gains of that pass, K ~ 1e-9.
+    rng = np.random.default_rng(seed)
+    X, U, T = 3, 2, 20
+    A = np.eye(X) + 0.1 * rng.normal(size=(X, X))
+    B = rng.normal(size=(X, U))
+    Aj, Bj = jnp.asarray(A, jnp.float32), jnp.asarray(B, jnp.float32)
+    solve = jax.jit(ilqr.make_ilqr(lambda x, u, t: Aj @ x + Bj @ u, lambda x, u, t: 0.5 * x @ x + 0.05 * u @ u,
+                                   lambda x: 5.0 * x @ x, ilqr.ILQRConfig(max_iterations=30)))
+    result = solve(jnp.asarray(rng.normal(size=X), jnp.float32), jnp.zeros((T, U)))
+    K_ref, q_uu_ref = _np_riccati_gains(A, B, np.eye(X), 0.1 * np.eye(U), 10.0 * np.eye(X), T)
+    assert bool(result.converged) and int(result.num_iterations) <= 3
+    assert float(result.mu) == 0.0
+    np.testing.assert_allclose(result.K, K_ref, atol=1e-4 * np.abs(K_ref).max())
+    np.testing.assert_allclose(result.Q_uu, q_uu_ref, rtol=1e-4)
+
+
 def test_bad_config_is_rejected():
     problem = tasks.point_mass()
     with pytest.raises(ValueError, match="max_iterations"):
