@@ -176,11 +176,17 @@ def _condition(mean: jax.Array, cov: jax.Array, Z: int) -> tuple[jax.Array, jax.
     return F, f, 0.5 * (cond + cond.T)
 
 
-def _empirical(w: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Mean ``[D]`` and maximum-likelihood covariance ``[D, D]`` of ``w [N, D]``."""
-    mu = jnp.mean(w, axis=0)
+def _empirical(w: jax.Array, weights: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """Mean ``[D]`` and maximum-likelihood covariance ``[D, D]`` of ``w [N, D]``
+    (weighted by ``weights [N]`` when given)."""
+    if weights is None:
+        mu = jnp.mean(w, axis=0)
+        d = w - mu
+        return mu, d.T @ d / w.shape[0]
+    total = jnp.sum(weights)
+    mu = weights @ w / total
     d = w - mu
-    return mu, d.T @ d / w.shape[0]
+    return mu, (d * weights[:, None]).T @ d / total
 
 
 def fit_dynamics_least_squares(samples: Samples, regularisation: float = 1e-6) -> LinearGaussianDynamics:
@@ -228,6 +234,7 @@ def fit_gmm(
     num_components: int,
     num_iterations: int = 20,
     regularisation: float = 1e-4,
+    sample_weights: jax.Array | None = None,
 ) -> GaussianMixture:
     """EM for a full-covariance Gaussian mixture with a fixed number of components and iterations.
 
@@ -240,6 +247,9 @@ def fit_gmm(
       num_components: ``K``, static.
       num_iterations: static number of EM iterations.
       regularisation: added to each covariance's diagonal (keeps it positive definite).
+      sample_weights: optional ``[M]`` non-negative weights of the samples (e.g. a
+        0/1 mask of the filled rows of a fixed-size buffer); at least
+        ``num_components`` must be positive. ``None``: all ones.
 
     Returns:
       :class:`GaussianMixture`.
@@ -248,9 +258,16 @@ def fit_gmm(
     M, D = w.shape
     if not 1 <= num_components <= M:
         raise ValueError(f"num_components must be in [1, {M}] (the number of samples), got {num_components}")
+    if sample_weights is None:
+        idx = jax.random.choice(key, M, (num_components,), replace=False)
+        sample_weights = jnp.ones((M,), w.dtype)
+    else:
+        chex.assert_shape(sample_weights, (M,))
+        sample_weights = sample_weights.astype(w.dtype)
+        idx = jax.random.choice(key, M, (num_components,), replace=False, p=sample_weights / jnp.sum(sample_weights))
+    total = jnp.sum(sample_weights)
     eye = jnp.eye(D, dtype=w.dtype)
-    _, cov_all = _empirical(w)
-    idx = jax.random.choice(key, M, (num_components,), replace=False)
+    _, cov_all = _empirical(w, sample_weights)
     init = GaussianMixture(
         log_weights=jnp.full((num_components,), -jnp.log(num_components), w.dtype),
         means=w[idx],
@@ -258,12 +275,12 @@ def fit_gmm(
     )
 
     def em_step(_, gmm):
-        resp = jnp.exp(gmm_log_responsibilities(gmm, w))  # E-step, [M, K]
+        resp = jnp.exp(gmm_log_responsibilities(gmm, w)) * sample_weights[:, None]  # E-step, [M, K]
         n_k = jnp.sum(resp, axis=0) + 1e-10
         means = resp.T @ w / n_k[:, None]
         d = w[None] - means[:, None]  # [K, M, D]
         covs = jnp.einsum("km,kmi,kmj->kij", resp.T, d, d) / n_k[:, None, None] + regularisation * eye
-        return GaussianMixture(log_weights=jnp.log(n_k / M), means=means, covs=covs)
+        return GaussianMixture(log_weights=jnp.log(n_k / total), means=means, covs=covs)
 
     return lax.fori_loop(0, num_iterations, em_step, init)
 

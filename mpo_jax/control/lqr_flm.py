@@ -7,7 +7,9 @@ One iteration (seed 004, "iLQR with learned local models"):
 1. run the current linear-Gaussian controller on the real (here: builtin task)
    dynamics from ``N`` initial states and record ``(x_t, u_t, x_{t+1})``;
 2. fit time-varying linear-Gaussian dynamics with the GMM / normal-inverse-
-   Wishart prior (:mod:`linear_gaussian`);
+   Wishart prior (:mod:`linear_gaussian`), the mixture fitted on the samples of
+   the last ``prior_history`` iterations (seed: "all samples of all iterations";
+   the reference GPS code keeps a window of recent rollouts the same way);
 3. quadratise the cost around the samples' mean trajectory;
 4. take the KL-constrained step of :mod:`kl_lqr` (``KL(p || p̄) <= epsilon``).
 
@@ -36,6 +38,9 @@ class LQRFLMConfig(NamedTuple):
       initial_state_std: std of the Gaussian around ``problem.x0`` initial states are drawn from.
       num_components: mixture components of the dynamics prior.
       em_iterations: EM iterations of the prior.
+      prior_history: iterations whose samples the prior's mixture is fitted on
+        (this one and the ``prior_history - 1`` before it; 3 x 8 rollouts is
+        about the 20-rollout window of the reference GPS code).
       prior_strength: ``m = n0`` of the normal-inverse-Wishart prior.
       dynamics_noise_floor: added to the fitted dynamics covariance's diagonal.
       adapt_epsilon: adapt the bound from predicted vs actual improvement.
@@ -47,6 +52,7 @@ class LQRFLMConfig(NamedTuple):
     initial_state_std: float = 0.01
     num_components: int = 4
     em_iterations: int = 10
+    prior_history: int = 3
     prior_strength: float = 1.0
     dynamics_noise_floor: float = 1e-6
     adapt_epsilon: bool = False
@@ -60,16 +66,24 @@ class LQRFLMState(NamedTuple):
     Attributes:
       controller: the current :class:`kl_lqr.AffineGaussianController`.
       epsilon: ``[]`` the KL bound of the next update.
-      previous_sample_cost: ``[]`` mean sample cost of the previous controller (nan at first).
+      previous_model_cost: ``[]`` the expected cost of the controller that ran in the
+        previous iteration under that iteration's fitted dynamics and cost expansion,
+        constants included (nan at first).
       predicted_improvement: ``[]`` how much the last update was predicted to lower the
         cost: previous minus current controller, both under the previous iteration's
         fitted dynamics and cost expansion (nan at first, and after a failed update).
+      prior_samples: ``[prior_history * N * T, 2X + U]`` joint samples
+        ``[x_t; u_t; x_{t+1}]`` of the last iterations, newest first.
+      prior_weights: ``[prior_history * N * T]`` 1 where ``prior_samples`` holds
+        data, 0 for the rows not filled yet.
     """
 
     controller: kl_lqr.AffineGaussianController
     epsilon: jax.Array
-    previous_sample_cost: jax.Array
+    previous_model_cost: jax.Array
     predicted_improvement: jax.Array
+    prior_samples: jax.Array
+    prior_weights: jax.Array
 
 
 class LQRFLMMetrics(NamedTuple):
@@ -98,13 +112,16 @@ def initial_controller(horizon: int, state_size: int, action_size: int, std: flo
 def initial_state(
     problem: ControlProblem, action_std: float, config: LQRFLMConfig = LQRFLMConfig()
 ) -> LQRFLMState:
-    """Starts from :func:`initial_controller` and ``config.epsilon``."""
+    """Starts from :func:`initial_controller` and ``config.epsilon``, an empty sample window."""
     nan = jnp.array(jnp.nan, jnp.float32)
+    rows = config.prior_history * config.num_samples * problem.horizon
     return LQRFLMState(
         controller=initial_controller(problem.horizon, problem.state_size, problem.action_size, action_std),
         epsilon=jnp.asarray(config.epsilon, jnp.float32),
-        previous_sample_cost=nan,
+        previous_model_cost=nan,
         predicted_improvement=nan,
+        prior_samples=jnp.zeros((rows, 2 * problem.state_size + problem.action_size), jnp.float32),
+        prior_weights=jnp.zeros((rows,), jnp.float32),
     )
 
 
@@ -119,7 +136,10 @@ def adapt_epsilon(
 
     With predicted improvement ``pi`` (old minus new controller, both under the
     model the update was computed with, so the model's own bias cancels) and
-    actual improvement ``ai`` (old minus new mean sample cost), the bound is
+    actual improvement ``ai`` (the old controller under its iteration's model
+    minus the new one under the model fitted to its own samples, as the reference
+    GPS code does: a Laplace estimate each, far less noisy than the difference of
+    two means of a few sampled costs), the bound is
     multiplied by ``pi / (2 max(pi - ai, 1e-4))`` (a model that was right,
     ``ai ~ pi``, lets the bound grow; one that over-promised shrinks it), the
     factor clipped to ``[0.1, 10]`` and the bound to ``[epsilon_min,
@@ -182,6 +202,8 @@ def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConf
     """
     if config.num_samples < 2:
         raise ValueError(f"LQRFLMConfig.num_samples must be >= 2, got {config.num_samples}")
+    if not isinstance(config.prior_history, int) or config.prior_history < 1:
+        raise ValueError(f"LQRFLMConfig.prior_history must be an int >= 1, got {config.prior_history!r}")
     if not config.epsilon > 0:
         raise ValueError(f"LQRFLMConfig.epsilon must be > 0, got {config.epsilon}")
     X, N = problem.state_size, config.num_samples
@@ -196,7 +218,13 @@ def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConf
         x0s = problem.x0 + config.initial_state_std * jax.random.normal(k_x0, (N, X))
         samples = lg.sample_rollouts(k_roll, to_linear_gaussian(controller), problem.dynamics, x0s)
         costs = jax.vmap(sample_cost)(samples.xs, samples.us)
-        gmm = lg.fit_gmm(k_gmm, lg.joint_samples(samples), config.num_components, config.em_iterations)
+        # The window of recent samples, newest first: this iteration's replace the oldest.
+        joint = lg.joint_samples(samples).astype(state.prior_samples.dtype)
+        window = jnp.concatenate([joint, state.prior_samples[: -joint.shape[0] or None]])[: state.prior_samples.shape[0]]
+        window_weights = jnp.concatenate(
+            [jnp.ones((joint.shape[0],), state.prior_weights.dtype), state.prior_weights[: -joint.shape[0] or None]]
+        )[: state.prior_weights.shape[0]]
+        gmm = lg.fit_gmm(k_gmm, window, config.num_components, config.em_iterations, sample_weights=window_weights)
         dyn = lg.fit_dynamics_with_prior(samples, gmm, config.prior_strength)
         dyn = dyn._replace(cov=dyn.cov + config.dynamics_noise_floor * jnp.eye(X))
         z_bar = jnp.mean(jnp.concatenate([samples.xs[:, :-1], samples.us], -1), axis=0)
@@ -205,21 +233,26 @@ def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConf
         d = x0s - mu_x0
         sigma_x0 = d.T @ d / N + config.dynamics_noise_floor * jnp.eye(X)
         sample_cost_now = jnp.mean(costs)
+        # The controller that just ran, under the model fitted to its samples
+        # (without the expansion's constant; with it, a cost estimate).
+        old_model_cost = kl_lqr.expected_cost(kl_lqr.forward_marginals(controller, dyn, mu_x0, sigma_x0), C, c, V, v)
+        model_cost_now = old_model_cost + constant
         if config.adapt_epsilon:
             epsilon = adapt_epsilon(
-                state.epsilon, state.predicted_improvement, state.previous_sample_cost - sample_cost_now,
+                state.epsilon, state.predicted_improvement, state.previous_model_cost - model_cost_now,
                 config.epsilon_min, config.epsilon_max,
             )
         else:
             epsilon = state.epsilon
         res = kl_lqr.kl_constrained_update(dyn, C, c, controller, mu_x0, sigma_x0, epsilon, V, v)
         new = jax.tree.map(lambda a, b: jnp.where(res.success, a, b), res.controller, controller)
-        old_model_cost = kl_lqr.expected_cost(kl_lqr.forward_marginals(controller, dyn, mu_x0, sigma_x0), C, c, V, v)
         new_state = LQRFLMState(
             controller=new,
             epsilon=epsilon,
-            previous_sample_cost=sample_cost_now,
+            previous_model_cost=model_cost_now,
             predicted_improvement=jnp.where(res.success, old_model_cost - res.expected_cost, jnp.nan),
+            prior_samples=window,
+            prior_weights=window_weights,
         )
         metrics = LQRFLMMetrics(
             epsilon=epsilon,

@@ -87,6 +87,25 @@ def test_gmm_em_separates_two_clusters():
     np.testing.assert_allclose(np.exp(np.asarray(gmm.log_weights))[order], [1 / 3, 2 / 3], atol=0.01)
 
 
+def test_gmm_sample_weights_ignore_masked_rows():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(60, 2)) + np.array([5.0, 0.0])
+    b = rng.normal(size=(60, 2)) - np.array([5.0, 0.0])
+    junk = rng.normal(size=(40, 2)) * 0.1 + np.array([0.0, 50.0])  # unfilled rows of a buffer
+    w = jnp.asarray(np.concatenate([a, b, junk]), jnp.float32)
+    mask = jnp.asarray(np.r_[np.ones(120), np.zeros(40)], jnp.float32)
+    # One component: exactly the weighted (= subset) mean and ML covariance, plus the regularisation.
+    one = lg.fit_gmm(jax.random.PRNGKey(0), w, 1, 3, regularisation=1e-4, sample_weights=mask)
+    subset = np.concatenate([a, b])
+    np.testing.assert_allclose(one.means[0], subset.mean(0), atol=1e-4)
+    np.testing.assert_allclose(one.covs[0], np.cov(subset.T, bias=True) + 1e-4 * np.eye(2), rtol=1e-4, atol=1e-4)
+    # Two components: the clusters, whatever the masked rows hold.
+    two = lg.fit_gmm(jax.random.PRNGKey(1), w, 2, 20, sample_weights=mask)
+    means = np.asarray(two.means)[np.argsort(np.asarray(two.means)[:, 0])]
+    np.testing.assert_allclose(means, [b.mean(0), a.mean(0)], atol=0.05)
+    np.testing.assert_allclose(np.exp(np.asarray(two.log_weights)).sum(), 1.0, rtol=1e-5)
+
+
 def test_controller_from_ilqr_uses_inverse_q_uu():
     problem = tasks.point_mass(horizon=20)
     result = jax.jit(ilqr.make_ilqr(problem.dynamics, problem.cost, problem.final_cost))(

@@ -96,3 +96,28 @@ def test_adaptive_epsilon_does_not_collapse_on_a_non_quadratic_cost():
     costs, epsilons = _adaptive_run(tasks.pendulum_swingup(horizon=50), config, seed=0, iterations=12)
     assert epsilons[1] > 1.0 and min(epsilons) > 0.1, epsilons
     assert costs[-1] < 0.8 * costs[0], costs
+
+
+def test_prior_window_and_model_cost_estimate():
+    problem = tasks.point_mass(horizon=20)
+    config = lqr_flm.LQRFLMConfig(epsilon=1.0, num_samples=8, prior_history=3)
+    step = jax.jit(lqr_flm.make_lqr_flm_step(problem, config))
+    state = lqr_flm.initial_state(problem, 0.3, config)
+    rows = 8 * 20
+    assert state.prior_samples.shape == (3 * rows, 2 * problem.state_size + problem.action_size)
+    key = jax.random.PRNGKey(0)
+    filled = []
+    for _ in range(4):
+        key, sub = jax.random.split(key)
+        previous = state.prior_samples
+        state, metrics = step(sub, state)
+        filled.append(float(state.prior_weights.sum()))
+        # Newest first: the previous window moved back by one iteration's rows.
+        np.testing.assert_array_equal(state.prior_samples[rows:], previous[: 2 * rows])
+        # The model's cost estimate of the controller that ran (fitted dynamics,
+        # linear here, and an exact quadratic cost) agrees with the Monte-Carlo mean
+        # of its own 8 rollouts to within their sampling noise.
+        np.testing.assert_allclose(float(state.previous_model_cost), float(metrics.sample_cost), rtol=0.25)
+    assert filled == [rows, 2 * rows, 3 * rows, 3 * rows]
+    with pytest.raises(ValueError, match="prior_history"):
+        lqr_flm.make_lqr_flm_step(problem, lqr_flm.LQRFLMConfig(prior_history=0))
