@@ -258,7 +258,8 @@ def kl_constrained_update(
     If ``KL(eta_min) <= epsilon`` the constraint is inactive and the
     ``eta_min`` solution, which approaches plain LQR on ``c``, is returned.
     The result meets ``KL <= epsilon`` whenever ``eta_max`` suffices (the upper
-    end of the final bracket is returned when the constraint is active).
+    end of the final bracket is returned when the constraint is active); when it
+    does not (by more than 0.1%), ``success`` is False.
 
     Args:
       dynamics: fitted ``F [T, X, Z]``, ``f [T, X]``, ``cov [T, X, X]``.
@@ -300,5 +301,8 @@ def kl_constrained_update(
         kl=final.kl,
         expected_cost=final.cost,
         constraint_active=active,
-        success=final.ok,
+        # An active constraint that even eta_max cannot meet is a failure, not a
+        # step. (The 1e-3 slack: re-evaluating at the bracket's end can land a few
+        # ulps above epsilon.)
+        success=final.ok & (~active | (final.kl <= epsilon * (1.0 + 1e-3))),
     )

@@ -41,6 +41,14 @@ def test_meets_kl_bound(epsilon):
     assert float(res.expected_cost) < float(old_cost)
 
 
+def test_bound_out_of_reach_of_eta_max_is_a_failure():
+    dyn, C, c, old, mu0, sigma0 = _problem()
+    # eta <= 1e-5 weights the cost so heavily that the step's KL far exceeds 0.01.
+    res = kl_lqr.kl_constrained_update(dyn, C, c, old, mu0, sigma0, 0.01, eta_min=1e-6, eta_max=1e-5)
+    assert bool(res.constraint_active) and float(res.kl) > 0.01
+    assert not bool(res.success)
+
+
 def test_larger_epsilon_lowers_cost():
     dyn, C, c, old, mu0, sigma0 = _problem()
     costs = [float(update(dyn, C, c, old, mu0, sigma0, e).expected_cost) for e in (0.25, 1.0, 4.0, 16.0)]
