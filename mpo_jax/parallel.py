@@ -267,7 +267,7 @@ class _LocalVecEnv(VecEnv):
     Same task and settings as the global env; two differences make it step
     exactly like its rows of the global env: fresh resets split the replicated key
     into the *global* number of env keys and keep this device's, and the running
-    observation statistics merge the next observations of all devices.
+    observation statistics merge the observations acted on by all devices.
     """
 
     def __init__(self, env: VecEnv, num_devices: int):

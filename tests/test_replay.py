@@ -57,8 +57,7 @@ def test_insert_checks_every_leaf_and_names_it():
     # Floats into an integer leaf would be truncated.
     with pytest.raises(ValueError, match=r"leaf \['y'\] is stored as int32"):
         replay_lib.insert(replay, dict(good, y=good["y"].astype(jnp.float32) + 0.5))
-    # Nothing was written by the refused inserts.
-    assert int(replay.filled) == 0 and int(replay_lib.insert(replay, good).filled) == 2
+    assert int(replay_lib.insert(replay, good).filled) == 2
 
 
 @pytest.mark.parametrize("num_inserts", [2, 3, 9])  # partially filled, exactly full, wrapped

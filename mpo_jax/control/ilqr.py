@@ -16,8 +16,8 @@ Each iteration (seed 004, iLQR with local models; Tassa, Erez & Todorov 2012):
 
 It stops when an accepted step improves the cost by less than
 ``relative_tolerance`` of it with ``mu`` at its minimum, or when no step size
-improves the cost and the model itself predicts less than that (a stationary
-point to numerical precision; without this test an exact optimum drove ``mu`` to
+improves the cost and the model itself, with ``mu`` at its minimum, predicts less
+than that (a stationary point to numerical precision; without this test an exact optimum drove ``mu`` to
 its cap and ended as a failure). The returned gains come from a fresh LQR pass
 around the final trajectory with the smallest workable ``mu``, not from the
 regularisation the last iteration happened to end with.
@@ -47,8 +47,9 @@ class ILQRConfig(NamedTuple):
       alphas: line-search step sizes tried in parallel, largest first.
       relative_tolerance: stop when an accepted step, computed with
         ``mu <= schedule.mu_min``, lowers the cost by less than this fraction of
-        it, or when no step lowers it and the LQR model predicts a reduction of
-        less than this fraction (``-(e_0 + e_1)`` at ``alpha = 1``).
+        it, or when no step lowers it and the LQR model (again with
+        ``mu <= mu_min``) predicts a reduction of less than this fraction
+        (``-(e_0 + e_1)`` at ``alpha = 1``).
       mu_init: initial regularisation of ``Q_uu``.
       schedule: the regularisation schedule (see :class:`lqr.RegularisationSchedule`).
       state_regularisation: regularise ``V_{t+1}`` instead of ``Q_uu`` (see
@@ -70,7 +71,8 @@ class ILQRResult(NamedTuple):
       xs: ``[T + 1, X]`` optimised state trajectory ``x̂``.
       us: ``[T, U]`` optimised actions ``û``.
       K: ``[T, U, X]`` feedback gains of an LQR pass around ``(xs, us)`` started
-        from ``mu = 0`` (raised by the schedule only as far as needed).
+        from ``mu = 0`` (raised by the schedule only as far as needed; if its tries
+        run out, the pass at the loop's final ``mu``).
       k: ``[T, U]`` open-loop terms of that pass (about 0 at convergence).
       Q_uu: ``[T, U, U]`` the (regularised) cost-to-go Hessians that pass computed
         the gains with, ``Q_uu + mu I`` (``Q_uu + mu B^T B`` with state
@@ -212,7 +214,11 @@ def make_ilqr(
             # gain: a stationary point to numerical precision. Predicted change of
             # the full step: e_0 + e_1 (negative is a reduction).
             predicted = -(sol.expected_improvement[0] + sol.expected_improvement[1])
-            stationary = sol.success & (~accept) & (predicted <= config.relative_tolerance * jnp.abs(s.cost))
+            # Only with mu at its minimum (the second-order condition): at a saddle,
+            # e.g. a pendulum hanging still, Q_uu is indefinite, mu is large, and the
+            # heavily regularised model also predicts almost nothing.
+            stationary = (sol.success & (~accept) & (sol.mu <= schedule.mu_min)
+                          & (predicted <= config.relative_tolerance * jnp.abs(s.cost)))
             converged = converged | stationary
             # Give up when mu is beyond its cap: no step can be found any more.
             gave_up = (~accept) & (mu > schedule.mu_max)
@@ -246,7 +252,10 @@ def make_ilqr(
         # the local linear-Gaussian controller (seed: Sigma_t = Q_uu^-1). It starts
         # from mu = 0: the loop's mu may have been raised far beyond what the final
         # trajectory needs (up to mu_max), which would shrink K towards 0.
-        sol, _ = backward(final.xs, final.us, jnp.zeros((), dtype))
+        from_zero, _ = backward(final.xs, final.us, jnp.zeros((), dtype))
+        # The schedule's tries from 0 may stop short of what the loop reached (up to
+        # mu_max): then the pass at the loop's own mu.
+        sol = lax.cond(from_zero.success, lambda: from_zero, lambda: backward(final.xs, final.us, final.mu)[0])
         q_uu = sol.Q_uu_chol @ jnp.swapaxes(sol.Q_uu_chol, -1, -2)  # regularised, as used for K
         return ILQRResult(
             xs=final.xs,

@@ -302,7 +302,8 @@ def kl_constrained_update(
         expected_cost=final.cost,
         constraint_active=active,
         # An active constraint that even eta_max cannot meet is a failure, not a
-        # step. (The 1e-3 slack: re-evaluating at the bracket's end can land a few
-        # ulps above epsilon.)
+        # step. The slack: re-evaluating at the bracket's end can land above epsilon
+        # (2e-7 relative seen on the pendulum); 1e-3 leaves margin for ill-conditioned
+        # fits while still telling a bound out of reach from one met.
         success=final.ok & (~active | (final.kl <= epsilon * (1.0 + 1e-3))),
     )

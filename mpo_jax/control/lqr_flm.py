@@ -212,7 +212,15 @@ def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConf
         ts = jnp.arange(us.shape[0])
         return jnp.sum(jax.vmap(problem.cost)(xs[:-1], us, ts)) + problem.final_cost(xs[-1])
 
+    window_shape = (config.prior_history * N * problem.horizon, 2 * X + problem.action_size)
+
     def step(key, state: LQRFLMState):
+        if state.prior_samples.shape != window_shape or state.prior_weights.shape != window_shape[:1]:
+            raise ValueError(
+                f"LQR-FLM state holds a sample window of shape {state.prior_samples.shape}; this step needs "
+                f"{window_shape} (prior_history x num_samples x horizon rows): build the state with "
+                "initial_state(problem, action_std, config) using the same config as the step"
+            )
         controller = state.controller
         k_x0, k_roll, k_gmm = jax.random.split(key, 3)
         x0s = problem.x0 + config.initial_state_std * jax.random.normal(k_x0, (N, X))

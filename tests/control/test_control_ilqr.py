@@ -123,6 +123,26 @@ def test_linear_quadratic_problem_converges_with_riccati_gains(seed):
     np.testing.assert_allclose(result.Q_uu, q_uu_ref, rtol=1e-4)
 
 
+def test_saddle_is_not_reported_as_converged(pendulum):
+    # Hanging still with zero torque: every gradient vanishes, no step helps, but
+    # Q_uu is indefinite there (a saddle of the swing-up cost), not a minimum.
+    problem, solve = pendulum
+    result = solve(problem.x0, jnp.zeros((problem.horizon, problem.action_size)))
+    assert not bool(result.converged)
+    assert float(result.mu) > 0.0  # the final pass needed regularisation
+
+
+def test_gains_stay_finite_when_the_cost_scale_needs_large_mu():
+    # The same swing-up in other cost units (x 1e5): the loop runs at large mu, beyond
+    # what the final pass's tries from mu = 0 reach; the gains must still be finite.
+    problem = tasks.pendulum_swingup()
+    scale = 1e5
+    solve = jax.jit(ilqr.make_ilqr(problem.dynamics, lambda x, u, t: scale * problem.cost(x, u, t),
+                                   lambda x: scale * problem.final_cost(x), ilqr.ILQRConfig(max_iterations=30)))
+    result = solve(problem.x0, _initial_actions(problem))
+    assert np.all(np.isfinite(np.asarray(result.K))) and np.all(np.isfinite(np.asarray(result.Q_uu)))
+
+
 def test_bad_config_is_rejected():
     problem = tasks.point_mass()
     with pytest.raises(ValueError, match="max_iterations"):

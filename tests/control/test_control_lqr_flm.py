@@ -121,3 +121,11 @@ def test_prior_window_and_model_cost_estimate():
     assert filled == [rows, 2 * rows, 3 * rows, 3 * rows]
     with pytest.raises(ValueError, match="prior_history"):
         lqr_flm.make_lqr_flm_step(problem, lqr_flm.LQRFLMConfig(prior_history=0))
+
+
+def test_state_built_for_another_config_is_refused():
+    problem = tasks.point_mass(horizon=20)
+    step = lqr_flm.make_lqr_flm_step(problem, lqr_flm.LQRFLMConfig(num_samples=32, prior_history=1))
+    state = lqr_flm.initial_state(problem, 0.3, lqr_flm.LQRFLMConfig())  # 3 x 8 x 20 rows, not 32 x 20
+    with pytest.raises(ValueError, match="sample window"):
+        step(jax.random.PRNGKey(0), state)
