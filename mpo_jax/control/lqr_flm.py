@@ -228,10 +228,10 @@ def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConf
         costs = jax.vmap(sample_cost)(samples.xs, samples.us)
         # The window of recent samples, newest first: this iteration's replace the oldest.
         joint = lg.joint_samples(samples).astype(state.prior_samples.dtype)
-        window = jnp.concatenate([joint, state.prior_samples[: -joint.shape[0] or None]])[: state.prior_samples.shape[0]]
-        window_weights = jnp.concatenate(
-            [jnp.ones((joint.shape[0],), state.prior_weights.dtype), state.prior_weights[: -joint.shape[0] or None]]
-        )[: state.prior_weights.shape[0]]
+        kept = window_shape[0] - joint.shape[0]  # rows of earlier iterations that stay
+        window = jnp.concatenate([joint, state.prior_samples[:kept]])
+        window_weights = jnp.concatenate([jnp.ones((joint.shape[0],), state.prior_weights.dtype),
+                                          state.prior_weights[:kept]])
         gmm = lg.fit_gmm(k_gmm, window, config.num_components, config.em_iterations, sample_weights=window_weights)
         dyn = lg.fit_dynamics_with_prior(samples, gmm, config.prior_strength)
         dyn = dyn._replace(cov=dyn.cov + config.dynamics_noise_floor * jnp.eye(X))
