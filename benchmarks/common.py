@@ -427,6 +427,19 @@ def make_config(algo: str, sets: list[str] = (), preset: str | None = None):
     return apply_overrides(config, list(sets))
 
 
+def check_steps_and_envs(p, steps: int, num_envs: int | None) -> None:
+    """``p.error`` (exit 2) unless ``--steps`` and ``--num-envs`` (when given) are >= 1."""
+    if steps < 1:
+        p.error(f"--steps {steps}: must be >= 1")
+    if num_envs is not None and num_envs < 1:
+        p.error(f"--num-envs {num_envs}: must be >= 1")
+
+
+def usage_error(p, e: Exception):
+    """``p.error`` with the message of a ``ValueError`` / ``KeyError`` from the up-front checks."""
+    p.error(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
+
+
 def check_config_for_env(config, num_envs: int) -> None:
     """The config's own checks that depend on the env batch (``validate_for_env``), if it has them."""
     check = getattr(config, "validate_for_env", None)

@@ -44,10 +44,7 @@ def main(argv=None):
     if off:
         raise SystemExit(f"--algo {','.join(off)}: off-policy; learn_vs_ppo compares on-policy algorithms "
                          "(vmpo, trpo, npg); use benchmarks.learn_vs_sac for mpo")
-    if args.steps < 1:
-        p.error(f"--steps {args.steps}: must be >= 1")
-    if args.num_envs is not None and args.num_envs < 1:
-        p.error(f"--num-envs {args.num_envs}: must be >= 1")
+    common.check_steps_and_envs(p, args.steps, args.num_envs)
     plans = {}  # (algo, task) -> (num_envs, config): every --set, algorithm and peer run checked before any compile
     try:
         per_algo = common.split_sets(args.set, algos)
@@ -59,7 +56,7 @@ def main(argv=None):
             if not args.skip_peer:
                 common.check_peer_run("ppo", task, args.steps)
     except (ValueError, KeyError) as e:
-        p.error(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
+        common.usage_error(p, e)
     results = []
     for task in args.envs.split(","):
         if args.ceiling:

@@ -32,22 +32,17 @@ def main(argv=None):
     args = p.parse_args(argv)
     common.claim_out(p, args.out, args.overwrite)
 
-    from mpo_jax.agents.registry import get_algorithm
-    from mpo_jax.configs import apply_overrides, config_to_dict
+    from mpo_jax.configs import config_to_dict
 
-    if args.steps < 1:
-        p.error(f"--steps {args.steps}: must be >= 1")
-    if args.num_envs is not None and args.num_envs < 1:
-        p.error(f"--num-envs {args.num_envs}: must be >= 1")
+    common.check_steps_and_envs(p, args.steps, args.num_envs)
     try:  # the algorithm, every --set and the peer runs are checked before anything compiles
-        alg = get_algorithm(args.algo)
-        config = apply_overrides(alg.config_cls(), args.set)
+        config = common.make_config(args.algo, args.set)
         common.check_config_for_env(config, args.num_envs)
         for task in args.envs.split(","):
             if not args.skip_sac:
                 common.check_peer_run("sac", task, args.steps)
     except (ValueError, KeyError) as e:
-        p.error(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
+        common.usage_error(p, e)
     overrides = config_to_dict(config)
     results = []
     for task in args.envs.split(","):

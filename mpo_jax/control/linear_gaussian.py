@@ -180,9 +180,7 @@ def _empirical(w: jax.Array, weights: jax.Array | None = None) -> tuple[jax.Arra
     """Mean ``[D]`` and maximum-likelihood covariance ``[D, D]`` of ``w [N, D]``
     (weighted by ``weights [N]`` when given)."""
     if weights is None:
-        mu = jnp.mean(w, axis=0)
-        d = w - mu
-        return mu, d.T @ d / w.shape[0]
+        weights = jnp.ones(w.shape[:1], w.dtype)
     total = jnp.sum(weights)
     mu = weights @ w / total
     d = w - mu
@@ -258,7 +256,7 @@ def fit_gmm(
     M, D = w.shape
     if not 1 <= num_components <= M:
         raise ValueError(f"num_components must be in [1, {M}] (the number of samples), got {num_components}")
-    if sample_weights is None:
+    if sample_weights is None:  # (uniform draw without p: the same initial means as before weights existed)
         idx = jax.random.choice(key, M, (num_components,), replace=False)
         sample_weights = jnp.ones((M,), w.dtype)
     else:
