@@ -76,6 +76,38 @@ def unknown_key_message(key: str, allowed: Iterable[str], what: str = "config ke
     return f"unknown {what} {key!r}{hint}; allowed: {', '.join(allowed)}"
 
 
+def resolve_key(key: str, run_keys: Iterable[str], algo_keys: Iterable[str] | None,
+                algo_name: str = "algorithm") -> tuple[str, str]:
+    """Which config a ``--set`` / sweep key belongs to: ``("run" | "algo", key without prefix)``.
+
+    The one rule both ``mpo-jax train --set`` and sweep files use: an explicit
+    ``run.`` / ``algo.`` prefix picks the config; a bare key goes to the config
+    whose fields contain its first part. ``algo_keys=None`` (the algorithm's
+    fields are not at hand) sends every bare non-run key to the algorithm config,
+    whose own checks then name an unknown key. Raises :class:`ConfigError` for a
+    key neither config has, or a bare key both have.
+    """
+    run_keys = set(run_keys)
+    head, _, rest = key.partition(".")
+    if head in ("run", "algo") and rest:  # explicit prefix (RunConfig.algo is a str, never a group)
+        keys = run_keys if head == "run" else algo_keys
+        if keys is not None and rest.partition(".")[0] not in set(keys):
+            what = "run config key" if head == "run" else f"{algo_name} config key"
+            raise ConfigError(unknown_key_message(rest, keys, what))
+        return head, rest
+    in_run = head in run_keys
+    if algo_keys is None:
+        return ("run" if in_run else "algo"), key
+    algo_keys = set(algo_keys)
+    in_algo = head in algo_keys
+    if in_run and in_algo:
+        raise ConfigError(f"{key}: ambiguous, both the run config and the {algo_name} config have "
+                          f"{head!r}; write run.{key}=... or algo.{key}=...")
+    if not (in_run or in_algo):
+        raise ConfigError(unknown_key_message(key, run_keys | algo_keys, "config key"))
+    return ("run" if in_run else "algo"), key
+
+
 def _is_dataclass_type(tp: Any) -> bool:
     return isinstance(tp, type) and dataclasses.is_dataclass(tp)
 

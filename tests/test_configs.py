@@ -15,6 +15,7 @@ from mpo_jax.configs import (
     config_from_dict,
     config_to_dict,
     parse_value,
+    resolve_key,
 )
 
 
@@ -201,3 +202,35 @@ def test_registered_algorithm_configs_round_trip():
         algo = registry.get_algorithm(name)
         cfg = algo.config_cls()
         assert config_from_dict(algo.config_cls, json.loads(json.dumps(config_to_dict(cfg)))) == cfg
+
+
+@pytest.mark.parametrize("key, expected", [
+    ("num_envs", ("run", "num_envs")),            # a RunConfig field
+    ("epsilon", ("algo", "epsilon")),             # an algorithm field
+    ("run.seed", ("run", "seed")),                # explicit prefixes win ...
+    ("algo.seed", ("algo", "seed")),              # ... also for a field both configs have
+    ("algo.sub.x", ("algo", "sub.x")),            # nested fields keep their dots
+])
+def test_resolve_key_sorts_keys_into_run_and_algo(key, expected):
+    assert resolve_key(key, ["num_envs", "seed"], ["epsilon", "seed", "sub"]) == expected
+
+
+@pytest.mark.parametrize("key, match", [
+    ("seed", "ambiguous.*run.seed"),
+    ("epsilom", "unknown config key 'epsilom'.*did you mean 'epsilon'"),
+    ("run.epsilon", "unknown run config key 'epsilon'"),
+    ("algo.num_envs", "unknown fake config key 'num_envs'"),
+])
+def test_resolve_key_refuses_unknown_and_ambiguous_keys(key, match):
+    with pytest.raises(ConfigError, match=match):
+        resolve_key(key, ["num_envs", "seed"], ["epsilon", "seed"], "fake")
+
+
+def test_resolve_key_without_algorithm_fields_sends_bare_non_run_keys_to_the_algorithm():
+    # Sweep files resolve keys before the algorithm's config is at hand: a bare key
+    # that is not a run field is the algorithm's (its config validation names typos).
+    assert resolve_key("epsilom", ["num_envs"], None) == ("algo", "epsilom")
+    assert resolve_key("num_envs", ["num_envs"], None) == ("run", "num_envs")
+    assert resolve_key("algo.num_envs", ["num_envs"], None) == ("algo", "num_envs")
+    with pytest.raises(ConfigError, match="unknown run config key"):
+        resolve_key("run.nope", ["num_envs"], None)

@@ -56,7 +56,7 @@ from mpo_jax.configs import (
     config_to_dict,
     field_names,
     parse_override,
-    unknown_key_message,
+    resolve_key,
 )
 
 __all__ = [
@@ -167,26 +167,10 @@ def split_overrides(overrides: Sequence[str], algo_cls: type, algo_name: str = "
     for text in overrides:
         try:
             key, value = parse_override(text)
+            target, key = resolve_key(key, run_keys, algo_keys, algo_name)
         except ConfigError as e:
             raise UsageError(f"--set: {e}") from None
-        head, _, rest = key.partition(".")
-        if head in ("run", "algo") and rest:  # explicit prefix (RunConfig.algo is a str, never a group)
-            target, key = head, rest
-            head = key.partition(".")[0]
-            keys = run_keys if target == "run" else algo_keys
-            if head not in keys:
-                what = "run config key" if target == "run" else f"{algo_name} config key"
-                raise UsageError(f"--set: {unknown_key_message(key, keys, what)}")
-        else:
-            in_run, in_algo = head in run_keys, head in algo_keys
-            if in_run and in_algo:
-                raise UsageError(
-                    f"--set {key}: ambiguous, both the run config and the {algo_name} config have "
-                    f"{head!r}; write run.{key}=... or algo.{key}=..."
-                )
-            if not (in_run or in_algo):
-                raise UsageError(f"--set: {unknown_key_message(key, run_keys | algo_keys, 'config key')}")
-            target = "run" if in_run else "algo"
+        head = key.partition(".")[0]
         if target == "run" and head == "algo":
             raise UsageError("--set algo=... is not allowed; choose the algorithm with --algo")
         (to_run if target == "run" else to_algo).append(f"{key}={value}")

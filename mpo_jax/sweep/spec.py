@@ -172,15 +172,13 @@ def _as_int(value: Any, where: str, minimum: int = 0) -> int:
 
 def canonical_key(key: str) -> str:
     """The ``run.<field>`` / ``algo.<field>`` form of a ``--set`` key, so that two
-    spellings of one field compare equal: an explicit prefix is kept; a bare key is a
-    run key when its first part is a :class:`~mpo_jax.configs.RunConfig` field, else an
-    algorithm key (the rule ``--set`` applies; a field in both configs is refused there)."""
-    from mpo_jax.configs import RunConfig, field_names
+    spellings of one field compare equal. The rule is ``--set``'s
+    (:func:`mpo_jax.configs.resolve_key`); unknown and ambiguous keys are refused
+    when each run's config is validated."""
+    from mpo_jax.configs import RunConfig, field_names, resolve_key
 
-    head, _, rest = key.partition(".")
-    if head in ("run", "algo") and rest:
-        return key
-    return f"run.{key}" if head in field_names(RunConfig) else f"algo.{key}"
+    target, leaf = resolve_key(key, field_names(RunConfig), None)
+    return f"{target}.{leaf}"
 
 
 def _check_not_controlled(key: str, where: str) -> None:
