@@ -45,6 +45,8 @@ def ilqr_run(task: str, horizon: int, iterations: int, batch: int) -> dict:
     history = jnp.mean(result.cost_history, axis=0)
     return {"method": "ilqr", "task": task, "horizon": horizon, "initial_states": batch,
             "iterations": iterations, "compile_s": compile_s, "solve_s": solve_s,
+            "converged": [bool(c) for c in result.converged],
+            "iterations_run": [int(n) for n in result.num_iterations],
             "cost_history": [float(c) for c in history], "device": common.device_name()}
 
 
@@ -98,8 +100,10 @@ def main(argv=None):
         marks = [0, len(h) // 4, len(h) // 2, len(h) - 1]
         per = f"solve {r['solve_s']:.3f}s" if "solve_s" in r else f"{r['iteration_s'] * 1e3:.1f} ms/iteration"
         size = f"x{r['initial_states']} starts" if "initial_states" in r else f"{r['samples_per_iteration']} rollouts/it"
+        stop = (f"  converged {sum(r['converged'])}/{len(r['converged'])} after {max(r['iterations_run'])} its"
+                if "converged" in r else "")
         print(f"{r['method']:<8}{r['task']:<28}T={r['horizon']:<4}{size:<16}compile {r['compile_s']:.1f}s  {per}  "
-              "cost " + " -> ".join(f"[{i}] {h[i]:.1f}" for i in marks))
+              "cost " + " -> ".join(f"[{i}] {h[i]:.1f}" for i in marks) + stop)
 
 
 if __name__ == "__main__":

@@ -12,10 +12,14 @@ Each iteration (seed 004, iLQR with local models; Tassa, Erez & Todorov 2012):
 2. solve the LQR problem in deviation coordinates (:func:`lqr.solve_lqr`);
 3. roll out ``u_t = û_t + K_t (x_t - x̂_t) + alpha k_t`` on the true dynamics for
    every ``alpha`` at once (vmap) and accept the cheapest if it improves the cost;
-   otherwise increase the regularisation ``mu`` and retry.
+   otherwise increase the regularisation ``mu`` and retry. ``mu`` follows Tassa et
+   al.'s compounding schedule (:class:`lqr.RegularisationSchedule`): lowered after
+   an accepted step, raised after a rejected one or an indefinite ``Q_uu``.
 
 It stops when an accepted step improves the cost by less than
-``relative_tolerance`` of it with ``mu`` at its minimum, or when no step size
+``relative_tolerance`` of it with ``mu`` at its minimum or as small as the schedule
+allows (the pass had to raise it: a smaller ``mu`` left ``Q_uu`` indefinite, as
+non-convex costs can at their optimum), or when no step size
 improves the cost and the model itself, with ``mu`` at its minimum, predicts less
 than that (a stationary point to numerical precision; without this test an exact optimum drove ``mu`` to
 its cap and ended as a failure). The returned gains come from a fresh LQR pass
@@ -46,7 +50,8 @@ class ILQRConfig(NamedTuple):
       max_iterations: ``I``, the most iterations run (the history has this length).
       alphas: line-search step sizes tried in parallel, largest first.
       relative_tolerance: stop when an accepted step, computed with
-        ``mu <= schedule.mu_min``, lowers the cost by less than this fraction of
+        ``mu <= schedule.mu_min`` or with the smallest ``mu`` that kept ``Q_uu``
+        positive definite in that pass, lowers the cost by less than this fraction of
         it, or when no step lowers it and the LQR model (again with
         ``mu <= mu_min``) predicts a reduction of less than this fraction
         (``-(e_0 + e_1)`` at ``alpha = 1``).
@@ -106,6 +111,7 @@ class _Loop(NamedTuple):
     us: jax.Array
     cost: jax.Array
     mu: jax.Array
+    delta: jax.Array  # the schedule's compounding factor (lqr.Regularisation.delta)
     iteration: jax.Array
     done: jax.Array
     converged: jax.Array
@@ -167,9 +173,10 @@ def make_ilqr(
         v_final = jax.grad(final_cost)(xs[-1])
         return F, jnp.zeros((T, X), F.dtype), C, c, V_final, v_final
 
-    def backward(xs, us, mu):
+    def backward(xs, us, mu, delta=1.0):
         return lqr.solve_lqr(
-            *approximate(xs, us), mu=mu, schedule=schedule, state_regularisation=config.state_regularisation
+            *approximate(xs, us), mu=mu, schedule=schedule, state_regularisation=config.state_regularisation,
+            delta=delta,
         )
 
     def solve(x0: jax.Array, us_init: jax.Array) -> ILQRResult:
@@ -187,7 +194,7 @@ def make_ilqr(
             return (~s.done) & (s.iteration < config.max_iterations)
 
         def body(s: _Loop):
-            sol, next_mu = backward(s.xs, s.us, s.mu)
+            sol, reg = backward(s.xs, s.us, s.mu, s.delta)
             # All line-search candidates at once.
             cand_xs, cand_us, cand_cost = jax.vmap(rollout, in_axes=(None, None, None, None, None, 0))(
                 x0, s.xs[:-1], s.us, sol.K, sol.k, alphas
@@ -199,24 +206,35 @@ def make_ilqr(
             xs = jnp.where(accept, cand_xs[best], s.xs)
             us = jnp.where(accept, cand_us[best], s.us)
             cost_now = jnp.where(accept, new_cost, s.cost)
-            mu = jnp.where(accept, next_mu, lqr.increase_mu(sol.mu, schedule))
+            # Tassa et al.'s schedule: lower mu after an accepted step, raise it
+            # after a rejected one, compounding over runs of either.
+            lowered, raised = (lqr.decrease_mu(sol.mu, reg.delta, schedule),
+                               lqr.increase_mu(sol.mu, reg.delta, schedule))
+            mu = jnp.where(accept, lowered[0], raised[0])
+            delta = jnp.where(accept, lowered[1], raised[1])
             improvement = s.cost - new_cost
             # A small improvement means convergence only if the step was not held
             # back by regularisation: near the saddle of a swing-up (hanging
             # down, all gradients ~0) a heavily regularised step also improves
-            # little, and stopping there would be premature.
+            # little, and stopping there would be premature. "Not held back": mu
+            # at its minimum, or as small as the schedule can make it (this pass
+            # had to raise mu because a smaller one left Q_uu indefinite, which a
+            # non-convex cost can need even at the optimum: cart-pole swing-up).
+            minimal_mu = (sol.mu <= schedule.mu_min) | reg.raised
             converged = (
                 accept
                 & (improvement <= config.relative_tolerance * jnp.abs(s.cost))
-                & (sol.mu <= schedule.mu_min)
+                & minimal_mu
             )
             # No step size helps, and the model agrees there is (almost) nothing to
             # gain: a stationary point to numerical precision. Predicted change of
-            # the full step: e_0 + e_1 (negative is a reduction).
+            # the full step: e_0 + e_1 (negative is a reduction). Only with mu at
+            # its minimum (the second-order condition): at a saddle, e.g. a pendulum
+            # hanging still, every gradient vanishes, so no step size helps and the
+            # model predicts nothing at any mu, but Q_uu is indefinite and mu has
+            # been raised. A stationary point that needs mu > 0 is therefore not
+            # told from a saddle; one reached by accepted steps (above) is.
             predicted = -(sol.expected_improvement[0] + sol.expected_improvement[1])
-            # Only with mu at its minimum (the second-order condition): at a saddle,
-            # e.g. a pendulum hanging still, Q_uu is indefinite, mu is large, and the
-            # heavily regularised model also predicts almost nothing.
             stationary = (sol.success & (~accept) & (sol.mu <= schedule.mu_min)
                           & (predicted <= config.relative_tolerance * jnp.abs(s.cost)))
             converged = converged | stationary
@@ -229,6 +247,7 @@ def make_ilqr(
                 us=us,
                 cost=cost_now,
                 mu=mu,
+                delta=delta,
                 iteration=s.iteration + 1,
                 done=converged | gave_up,
                 converged=converged,
@@ -241,6 +260,7 @@ def make_ilqr(
             us=us0,
             cost=cost0,
             mu=jnp.asarray(config.mu_init, dtype),
+            delta=jnp.ones((), dtype),
             iteration=jnp.array(0),
             done=jnp.array(False),
             converged=jnp.array(False),

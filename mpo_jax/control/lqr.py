@@ -17,7 +17,8 @@ The backward recursion builds the quadratic cost-to-go ``Q_t(z)`` with matrix
 v_{t+1})``, minimises over ``u`` to get the affine controller ``u = K_t x + k_t``
 and the value ``V_t, v_t``. ``Q_uu`` is factorised by Cholesky after adding
 ``mu * I``; a non-positive-definite ``Q_uu + mu I`` is reported through a flag and
-the schedule in :func:`solve_lqr` raises ``mu`` and retries. No pseudo-inverse is
+the schedule in :func:`solve_lqr` raises ``mu`` and retries (Tassa et al. 2012's
+compounding schedule, :class:`RegularisationSchedule`). No pseudo-inverse is
 ever used.
 """
 
@@ -61,17 +62,59 @@ class LQRSolution(NamedTuple):
 
 
 class RegularisationSchedule(NamedTuple):
-    """Multiplicative schedule for ``mu`` (Tassa et al. 2012, Sec. II-F, simplified).
+    """The ``mu`` schedule of Tassa, Erez & Todorov (2012), Sec. II-F.
 
-    On failure ``mu <- max(mu * increase, mu_min)``; on success ``mu <- mu / decrease``
-    and set to 0 below ``mu_min``. ``mu > mu_max`` means give up.
+    A factor ``delta`` compounds over consecutive changes in one direction, so a
+    run of failures raises ``mu`` ever faster and a run of successes lowers it
+    ever faster, while a change of direction starts again from ``factor``:
+
+        increase:  delta <- max(factor, delta * factor),   mu <- max(mu_min, mu * delta)
+        decrease:  delta <- min(1 / factor, delta / factor), mu <- mu * delta, or 0 below mu_min
+
+    ``mu > mu_max`` means give up. With a fixed factor (no compounding) ``mu``
+    settles on the grid point above the regularisation a non-convex ``Q_uu``
+    needs; at factor 10 that was 10 where ~2 sufficed on the pendulum swing-up,
+    and the 5x smaller steps left iLQR converging linearly (cost 131 after 300
+    iterations vs 107 at convergence).
+
+    Attributes:
+      mu_min: smallest non-zero ``mu`` (Tassa et al.: 1e-6).
+      mu_max: ``mu`` beyond which a solve gives up.
+      factor: ``Delta_0`` (Tassa et al.: 2).
+      max_tries: backward passes one :func:`solve_lqr` may add after its first.
     """
 
     mu_min: float = 1e-6
     mu_max: float = 1e10
-    increase: float = 10.0
-    decrease: float = 10.0
+    factor: float = 2.0
     max_tries: int = 12
+
+
+class Regularisation(NamedTuple):
+    """The schedule's state: ``mu`` and the compounding factor ``delta`` (1 = no run
+    in either direction yet). As returned by :func:`solve_lqr`, also ``raised``:
+    whether that solve had to raise ``mu`` above the value it was given (a smaller
+    ``mu`` failed, so the pass's ``mu`` is the smallest workable on the schedule)."""
+
+    mu: jax.Array
+    delta: jax.Array
+    raised: jax.Array | bool = False
+
+
+def increase_mu(mu: jax.Array, delta: jax.Array = 1.0,
+                schedule: RegularisationSchedule = RegularisationSchedule()) -> tuple[jax.Array, jax.Array]:
+    """``(mu, delta)`` raised after a failure (see :class:`RegularisationSchedule`)."""
+    delta = jnp.maximum(schedule.factor, delta * schedule.factor)
+    return jnp.maximum(schedule.mu_min, mu * delta), delta
+
+
+def decrease_mu(mu: jax.Array, delta: jax.Array = 1.0,
+                schedule: RegularisationSchedule = RegularisationSchedule()) -> tuple[jax.Array, jax.Array]:
+    """``(mu, delta)`` lowered after a success, ``mu`` to 0 below ``mu_min`` (see
+    :class:`RegularisationSchedule`)."""
+    delta = jnp.minimum(1.0 / schedule.factor, delta / schedule.factor)
+    lowered = mu * delta
+    return jnp.where(lowered > schedule.mu_min, lowered, 0.0), delta
 
 
 def _symmetrise(m: jax.Array) -> jax.Array:
@@ -179,22 +222,27 @@ def solve_lqr(
     mu: jax.Array | float = 0.0,
     schedule: RegularisationSchedule = RegularisationSchedule(),
     state_regularisation: bool = False,
-) -> tuple[LQRSolution, jax.Array]:
+    delta: jax.Array | float = 1.0,
+) -> tuple[LQRSolution, Regularisation]:
     """Backward pass with the regularisation schedule.
 
     Tries ``mu``; while some ``Q_uu + mu I`` is not positive definite, raises
-    ``mu`` (``max(mu * increase, mu_min)``) and retries, at most
+    ``mu`` by :func:`increase_mu` (compounding ``delta``) and retries, at most
     ``schedule.max_tries`` times and never beyond ``mu_max``.
 
-    Args: as :func:`lqr_backward_pass`, plus ``schedule``.
+    Args: as :func:`lqr_backward_pass`, plus ``schedule`` and the schedule's
+      compounding factor ``delta`` carried from the previous solve (1.0 to start).
 
     Returns:
-      ``(solution, next_mu)``: ``solution.mu`` is the ``mu`` that was used,
-      ``solution.success`` False if every try failed; ``next_mu`` is the value
-      to start the next solve from (decreased after a success, the last tried
-      value after a failure).
+      ``(solution, reg)``: ``solution.mu`` is the ``mu`` that was used,
+      ``solution.success`` False if every try failed; ``reg`` is the schedule's
+      state at that pass (``reg.mu == solution.mu``, ``reg.delta`` after any raises,
+      ``reg.raised``). Lowering ``mu`` after a step that worked is the caller's
+      decision (:func:`decrease_mu`): iLQR lowers it only once the line search
+      accepts a step, as Tassa et al. do.
     """
     mu0 = jnp.asarray(mu, F.dtype)
+    delta0 = jnp.asarray(delta, F.dtype)
 
     def attempt(m):
         return lqr_backward_pass(F, f, C, c, V_final, v_final, m, state_regularisation)
@@ -202,24 +250,16 @@ def solve_lqr(
     first = attempt(mu0)
 
     def cond(state):
-        sol, tries = state
+        sol, _, tries = state
         return (~sol.success) & (tries < schedule.max_tries) & (sol.mu < schedule.mu_max)
 
     def body(state):
-        sol, tries = state
-        m = jnp.maximum(sol.mu * schedule.increase, schedule.mu_min)
-        return attempt(m), tries + 1
+        sol, d, tries = state
+        m, d = increase_mu(sol.mu, d, schedule)
+        return attempt(m), d, tries + 1
 
-    sol, _ = lax.while_loop(cond, body, (first, jnp.array(0)))
-    decreased = sol.mu / schedule.decrease
-    decreased = jnp.where(decreased < schedule.mu_min, 0.0, decreased)
-    next_mu = jnp.where(sol.success, decreased, sol.mu)
-    return sol, next_mu
-
-
-def increase_mu(mu: jax.Array, schedule: RegularisationSchedule = RegularisationSchedule()) -> jax.Array:
-    """``max(mu * increase, mu_min)``: the step taken after a failed iteration."""
-    return jnp.maximum(mu * schedule.increase, schedule.mu_min)
+    sol, d, tries = lax.while_loop(cond, body, (first, delta0, jnp.array(0)))
+    return sol, Regularisation(sol.mu, d, tries > 0)
 
 
 def rollout_linear(

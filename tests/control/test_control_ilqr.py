@@ -7,13 +7,27 @@ import pytest
 
 from mpo_jax.control import ilqr, lqr, tasks
 
-CONFIG = ilqr.ILQRConfig(max_iterations=200)
+CONFIG = ilqr.ILQRConfig(max_iterations=300)
 
 
 def _initial_actions(problem, seed=0):
     # Exactly hanging down with zero torque is a saddle of the cost (all
     # gradients vanish), so start from small random actions.
     return 0.1 * jax.random.normal(jax.random.PRNGKey(seed), (problem.horizon, problem.action_size))
+
+
+def _total_cost(problem):
+    """The open-loop cost of an action sequence by a plain scan of the dynamics (no
+    gains, no deviation coordinates: the reference for the solver's own rollout)."""
+    def total(us):
+        def step(x, inputs):
+            u, t = inputs
+            return problem.dynamics(x, u, t), problem.cost(x, u, t)
+
+        x_T, costs = jax.lax.scan(step, problem.x0, (us, jnp.arange(problem.horizon)))
+        return jnp.sum(costs) + problem.final_cost(x_T)
+
+    return jax.jit(total)
 
 
 @pytest.fixture(scope="module")
@@ -33,11 +47,20 @@ def test_pendulum_swing_up(pendulum):
     assert np.all(np.diff(history) <= 1e-5 * history[0])  # accepted steps only ever lower the cost
     assert history[-1] < 0.5 * history[0]
     assert int(result.accepted.sum()) >= 1
+    # It converges (the compounding mu schedule; with a fixed factor of 10 mu sat at
+    # 10 where ~2 sufficed and the cost was still falling after 300 iterations) ...
+    assert bool(result.converged) and int(result.num_iterations) < CONFIG.max_iterations
+    # ... to a local minimum: no small random change of the actions lowers the cost.
+    total = _total_cost(problem)
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        assert float(total(result.us + 1e-3 * rng.normal(size=result.us.shape))) >= float(result.cost) - 1e-4
     # The trajectory is the true rollout of the actions (no model mismatch).
     x = problem.x0
     for t in range(problem.horizon):
         x = problem.dynamics(x, result.us[t], t)
-    np.testing.assert_allclose(x, result.xs[-1], atol=1e-3)
+    # (balanced at the top, the pendulum amplifies float32 rounding: a few 1e-3)
+    np.testing.assert_allclose(x, result.xs[-1], atol=1e-2)
     assert result.K.shape == (problem.horizon, 1, 2) and result.Q_uu.shape == (problem.horizon, 1, 1)
 
 
@@ -60,6 +83,10 @@ def test_cartpole_reaches_goal():
     assert np.cos(theta) > 0.98, theta
     assert abs(x) < 0.2 and abs(x_dot) < 0.5 and abs(theta_dot) < 0.5
     assert np.all(np.diff(np.asarray(result.cost_history)) <= 1e-3)
+    # Its optimum needs mu > 0 (Q_uu indefinite below ~0.1): convergence is still
+    # detected (it used to need mu <= mu_min and ended converged=False at mu_max).
+    assert bool(result.converged) and int(result.num_iterations) < CONFIG.max_iterations
+    assert float(result.cost) == pytest.approx(float(_total_cost(problem)(result.us)), rel=1e-5)
 
 
 def test_linear_quadratic_problem_solved_in_one_step():

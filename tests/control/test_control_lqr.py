@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import scipy.linalg
 
 from mpo_jax.control import lqr
@@ -80,22 +81,59 @@ def test_non_positive_definite_raises_flag_and_mu():
     plain = lqr.lqr_backward_pass(F, zeros[0], C, zeros[1], mu=0.0)
     assert not bool(plain.success)
 
-    sol, next_mu = jax.jit(lqr.solve_lqr)(F, zeros[0], C, zeros[1], mu=0.0)
+    sol, _ = jax.jit(lqr.solve_lqr)(F, zeros[0], C, zeros[1], mu=0.0)
     assert bool(sol.success)
     assert float(sol.mu) > 3.0  # Q_uu = -3 at the last step needs mu > 3
     assert np.all(np.linalg.eigvalsh(np.asarray(sol.Q_uu)) + float(sol.mu) > 0)
     assert np.all(np.isfinite(sol.K))
     # A hopeless case (mu capped below what is needed) reports failure.
-    bad, mu_after = lqr.solve_lqr(
+    bad, after = lqr.solve_lqr(
         F, zeros[0], C * 1e6, zeros[1], schedule=lqr.RegularisationSchedule(mu_max=1e3)
     )
     assert not bool(bad.success)
-    assert float(mu_after) >= 1e3
+    assert float(after.mu) >= 1e3
 
 
-def test_mu_decreases_after_success():
-    T, X, U = 3, 1, 1
-    F = jnp.tile(jnp.array([[[1.0, 1.0]]]), (T, 1, 1))
-    C = jnp.tile(jnp.eye(2)[None], (T, 1, 1))
-    sol, next_mu = lqr.solve_lqr(F, jnp.zeros((T, X)), C, jnp.zeros((T, 2)), mu=1.0)
-    assert bool(sol.success) and float(sol.mu) == 1.0 and float(next_mu) < 1.0
+def _reference_schedule(mu, delta, steps, factor=2.0, mu_min=1e-6):
+    """Tassa et al. (2012) Sec. II-F, step by step: +1 raises mu, -1 lowers it."""
+    out = []
+    for direction in steps:
+        if direction > 0:
+            delta = max(factor, delta * factor)
+            mu = max(mu_min, mu * delta)
+        else:
+            delta = min(1.0 / factor, delta / factor)
+            mu = mu * delta if mu * delta > mu_min else 0.0
+        out.append((mu, delta))
+    return out
+
+
+def test_schedule_compounds_over_runs_and_restarts_on_a_change_of_direction():
+    schedule = lqr.RegularisationSchedule()
+    steps = [1, 1, 1, 1, -1, -1, -1, 1, 1, -1] + [-1] * 8
+    mu, delta, got = 0.0, 1.0, []
+    for direction in steps:
+        change = lqr.increase_mu if direction > 0 else lqr.decrease_mu
+        mu, delta = (float(v) for v in change(jnp.float32(mu), jnp.float32(delta), schedule))
+        got.append((mu, delta))
+    ref = _reference_schedule(0.0, 1.0, steps)
+    np.testing.assert_allclose(got, ref, rtol=1e-6)
+    # Four raises from 0: 1e-6 * 4 * 8 * 16; a run of decreases reaches exactly 0.
+    assert got[3][0] == pytest.approx(1e-6 * 4 * 8 * 16, rel=1e-6) and got[-1][0] == 0.0
+
+
+def test_solve_lqr_raises_mu_on_the_compounding_schedule_to_the_first_workable_value():
+    X, U, T = 2, 1, 5
+    F = jnp.tile(jnp.asarray(np.concatenate([np.eye(X), np.ones((X, U))], 1), jnp.float32), (T, 1, 1))
+    C = jnp.tile(jnp.diag(jnp.array([1.0, 1.0, -3.0])), (T, 1, 1))  # Q_uu = -3 at the last step
+    zeros = (jnp.zeros((T, X)), jnp.zeros((T, X + U)))
+    sol, reg = lqr.solve_lqr(F, zeros[0], C, zeros[1], mu=0.0)
+    tried = [0.0] + [m for m, _ in _reference_schedule(0.0, 1.0, [1] * 12)]
+    works = [bool(lqr.lqr_backward_pass(F, zeros[0], C, zeros[1], mu=m).success) for m in tried]
+    first = works.index(True)
+    assert bool(sol.success) and bool(reg.raised) and first > 0
+    assert float(sol.mu) == pytest.approx(tried[first], rel=1e-6) and float(reg.mu) == float(sol.mu)
+    assert float(reg.delta) == pytest.approx(_reference_schedule(0.0, 1.0, [1] * first)[-1][1])
+    # Given a workable mu it keeps it (lowering is the caller's decision) and says so.
+    sol, reg = lqr.solve_lqr(F, zeros[0], C, zeros[1], mu=2 * tried[first], delta=0.5)
+    assert float(sol.mu) == pytest.approx(2 * tried[first]) and not bool(reg.raised) and float(reg.delta) == 0.5

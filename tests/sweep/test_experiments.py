@@ -10,7 +10,8 @@ from mpo_jax.sweep.runner import _prepare, plan_units
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 
 
-@pytest.mark.parametrize("name, runs", [("mpo_dmc", 18), ("vmpo_dmc", 12), ("example_cpu", 8)])
+@pytest.mark.parametrize("name, runs", [("mpo_dmc", 18), ("vmpo_dmc", 12), ("example_cpu", 8),
+                                        ("trpo_cartpole_balance_cpu", 6)])
 def test_shipped_sweeps_expand(name, runs):
     sweep = load_sweep(EXPERIMENTS / f"{name}.toml")
     assert sweep.name == name
@@ -24,6 +25,20 @@ def test_cpu_example_validates_and_is_one_vmapped_program(tmp_path):
     prepared = [(s, _prepare(s, tmp_path / s.name)) for s in specs]
     units = plan_units(prepared, vmap=True)
     assert [len(u) for u in units] == [8]
+
+
+def test_trpo_comparison_batches_seeds_not_the_boolean_axis(tmp_path):
+    # A bool changes the traced program (a Python branch), so each variant is its own
+    # program of 3 vmapped seeds, as the file's comment and RESULTS.md say.
+    specs = expand(load_sweep(EXPERIMENTS / "trpo_cartpole_balance_cpu.toml"))
+    prepared = [(s, _prepare(s, tmp_path / s.name)) for s in specs]
+    units = plan_units(prepared, vmap=True)
+    assert sorted(len(u) for u in units) == [3, 3]
+    for unit in units:
+        assert len({spec.variant for spec, _ in unit}) == 1
+        assert sorted(spec.seed for spec, _ in unit) == [0, 1, 2]
+    assert {units[0][0][0].hparams["standardize_advantages"], units[1][0][0].hparams["standardize_advantages"]} == {
+        True, False}
 
 
 def test_readme_sweep_example_is_the_shipped_cpu_example():
