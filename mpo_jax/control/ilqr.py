@@ -17,14 +17,15 @@ Each iteration (seed 004, iLQR with local models; Tassa, Erez & Todorov 2012):
    an accepted step, raised after a rejected one or an indefinite ``Q_uu``.
 
 It stops when an accepted step improves the cost by less than
-``relative_tolerance`` of it with ``mu`` at its minimum or as small as the schedule
-allows (the pass had to raise it: a smaller ``mu`` left ``Q_uu`` indefinite, as
-non-convex costs can at their optimum), or when no step size
+``relative_tolerance`` of it with ``mu`` at its minimum or within one schedule factor
+of the smallest workable ``mu`` (``mu / factor`` left ``Q_uu`` indefinite in that
+pass, as non-convex costs can at their optimum), or when no step size
 improves the cost and the model itself, with ``mu`` at its minimum, predicts less
 than that (a stationary point to numerical precision; without this test an exact optimum drove ``mu`` to
 its cap and ended as a failure). The returned gains come from a fresh LQR pass
-around the final trajectory with the smallest workable ``mu``, not from the
-regularisation the last iteration happened to end with.
+around the final trajectory at the smallest workable ``mu`` (bracketed and bisected,
+:func:`lqr.solve_lqr_smallest_mu`), not from the regularisation the last iteration
+happened to end with.
 
 Everything is a pure function of arrays: :func:`make_ilqr` returns a jittable
 ``solve(x0, us_init)`` that can be vmapped over initial states.
@@ -50,8 +51,8 @@ class ILQRConfig(NamedTuple):
       max_iterations: ``I``, the most iterations run (the history has this length).
       alphas: line-search step sizes tried in parallel, largest first.
       relative_tolerance: stop when an accepted step, computed with
-        ``mu <= schedule.mu_min`` or with the smallest ``mu`` that kept ``Q_uu``
-        positive definite in that pass, lowers the cost by less than this fraction of
+        ``mu <= schedule.mu_min`` or with ``mu`` at most ``schedule.factor`` times one
+        that failed in that pass, lowers the cost by less than this fraction of
         it, or when no step lowers it and the LQR model (again with
         ``mu <= mu_min``) predicts a reduction of less than this fraction
         (``-(e_0 + e_1)`` at ``alpha = 1``).
@@ -75,9 +76,10 @@ class ILQRResult(NamedTuple):
     Attributes:
       xs: ``[T + 1, X]`` optimised state trajectory ``x̂``.
       us: ``[T, U]`` optimised actions ``û``.
-      K: ``[T, U, X]`` feedback gains of an LQR pass around ``(xs, us)`` started
-        from ``mu = 0`` (raised by the schedule only as far as needed; if its tries
-        run out, the pass at the loop's final ``mu``).
+      K: ``[T, U, X]`` feedback gains of an LQR pass around ``(xs, us)`` at the
+        smallest workable ``mu`` (0 if that works; else to within ~2%, see
+        :func:`lqr.solve_lqr_smallest_mu`; if its tries run out, the pass at the
+        loop's final ``mu``).
       k: ``[T, U]`` open-loop terms of that pass (about 0 at convergence).
       Q_uu: ``[T, U, U]`` the (regularised) cost-to-go Hessians that pass computed
         the gains with, ``Q_uu + mu I`` (``Q_uu + mu B^T B`` with state
@@ -217,10 +219,14 @@ def make_ilqr(
             # back by regularisation: near the saddle of a swing-up (hanging
             # down, all gradients ~0) a heavily regularised step also improves
             # little, and stopping there would be premature. "Not held back": mu
-            # at its minimum, or as small as the schedule can make it (this pass
-            # had to raise mu because a smaller one left Q_uu indefinite, which a
-            # non-convex cost can need even at the optimum: cart-pole swing-up).
-            minimal_mu = (sol.mu <= schedule.mu_min) | reg.raised
+            # at its minimum, or within one schedule factor of the smallest
+            # workable mu (this pass raised mu once: mu / factor left Q_uu
+            # indefinite, which a non-convex cost can need even at its optimum, as
+            # the cart-pole swing-up does). Counting any raise was not enough: near
+            # the hanging saddle a raise from 0 overshoots the needed mu (~40) by
+            # up to the compounded factor (to 134), the step is held back, and a
+            # small first improvement ended the solve hanging down.
+            minimal_mu = (sol.mu <= schedule.mu_min) | (reg.raised & (sol.mu <= schedule.factor * reg.failed_mu))
             converged = (
                 accept
                 & (improvement <= config.relative_tolerance * jnp.abs(s.cost))
@@ -233,7 +239,8 @@ def make_ilqr(
             # hanging still, every gradient vanishes, so no step size helps and the
             # model predicts nothing at any mu, but Q_uu is indefinite and mu has
             # been raised. A stationary point that needs mu > 0 is therefore not
-            # told from a saddle; one reached by accepted steps (above) is.
+            # told from a saddle here (it can still stop through the test above,
+            # on an accepted step; else it ends at mu_max, converged=False).
             predicted = -(sol.expected_improvement[0] + sol.expected_improvement[1])
             stationary = (sol.success & (~accept) & (sol.mu <= schedule.mu_min)
                           & (predicted <= config.relative_tolerance * jnp.abs(s.cost)))
@@ -269,13 +276,15 @@ def make_ilqr(
         )
         final = lax.while_loop(cond, body, init)
         # One more LQR pass around the final trajectory: its gains and Q_uu define
-        # the local linear-Gaussian controller (seed: Sigma_t = Q_uu^-1). It starts
-        # from mu = 0: the loop's mu may have been raised far beyond what the final
-        # trajectory needs (up to mu_max), which would shrink K towards 0.
-        from_zero, _ = backward(final.xs, final.us, jnp.zeros((), dtype))
-        # The schedule's tries from 0 may stop short of what the loop reached (up to
-        # mu_max): then the pass at the loop's own mu.
-        sol = lax.cond(from_zero.success, lambda: from_zero, lambda: backward(final.xs, final.us, final.mu)[0])
+        # the local linear-Gaussian controller (seed: Sigma_t = Q_uu^-1), at the
+        # smallest workable mu (to ~2%): the loop's mu may have been raised far
+        # beyond what the final trajectory needs (up to mu_max), and the schedule's
+        # compounding steps overshoot, either of which would shrink K and Sigma.
+        smallest = lqr.solve_lqr_smallest_mu(*approximate(final.xs, final.us), schedule=schedule,
+                                             state_regularisation=config.state_regularisation)
+        # If the search's tries from 0 stop short of what the loop reached (a tiny
+        # max_tries): the pass at the loop's own mu.
+        sol = lax.cond(smallest.success, lambda: smallest, lambda: backward(final.xs, final.us, final.mu)[0])
         q_uu = sol.Q_uu_chol @ jnp.swapaxes(sol.Q_uu_chol, -1, -2)  # regularised, as used for K
         return ILQRResult(
             xs=final.xs,

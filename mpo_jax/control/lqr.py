@@ -93,12 +93,14 @@ class RegularisationSchedule(NamedTuple):
 class Regularisation(NamedTuple):
     """The schedule's state: ``mu`` and the compounding factor ``delta`` (1 = no run
     in either direction yet). As returned by :func:`solve_lqr`, also ``raised``:
-    whether that solve had to raise ``mu`` above the value it was given (a smaller
-    ``mu`` failed, so the pass's ``mu`` is the smallest workable on the schedule)."""
+    whether that solve had to raise ``mu`` above the value it was given, and
+    ``failed_mu``: the largest ``mu`` that failed in it (0 if none did). The
+    smallest workable ``mu`` lies in ``(failed_mu, mu]`` when ``raised``."""
 
     mu: jax.Array
     delta: jax.Array
     raised: jax.Array | bool = False
+    failed_mu: jax.Array | float = 0.0
 
 
 def increase_mu(mu: jax.Array, delta: jax.Array = 1.0,
@@ -250,16 +252,59 @@ def solve_lqr(
     first = attempt(mu0)
 
     def cond(state):
-        sol, _, tries = state
+        sol, _, tries, _ = state
         return (~sol.success) & (tries < schedule.max_tries) & (sol.mu < schedule.mu_max)
 
     def body(state):
-        sol, d, tries = state
+        sol, d, tries, _ = state
         m, d = increase_mu(sol.mu, d, schedule)
-        return attempt(m), d, tries + 1
+        return attempt(m), d, tries + 1, sol.mu
 
-    sol, d, tries = lax.while_loop(cond, body, (first, delta0, jnp.array(0)))
-    return sol, Regularisation(sol.mu, d, tries > 0)
+    sol, d, tries, failed = lax.while_loop(cond, body, (first, delta0, jnp.array(0), jnp.zeros((), F.dtype)))
+    return sol, Regularisation(sol.mu, d, tries > 0, failed)
+
+
+def solve_lqr_smallest_mu(
+    F: jax.Array,
+    f: jax.Array,
+    C: jax.Array,
+    c: jax.Array,
+    V_final: jax.Array | None = None,
+    v_final: jax.Array | None = None,
+    schedule: RegularisationSchedule = RegularisationSchedule(),
+    state_regularisation: bool = False,
+    num_bisections: int = 8,
+) -> LQRSolution:
+    """The backward pass at (nearly) the smallest ``mu`` that makes every ``Q_uu + mu I``
+    positive definite: 0 if that works, else the compounding search of
+    :func:`solve_lqr` from 0 brackets it and ``num_bisections`` halvings in log space
+    narrow the bracket (from a factor ``r`` to ``r ** (1 / 2 ** num_bisections)``).
+
+    For the gains and ``Q_uu`` a caller keeps (iLQR's final controller, whose
+    covariance is ``Q_uu^-1``): the compounding steps overshoot by up to the last
+    factor (x128 and more), which would shrink ``K`` and the covariance.
+
+    Returns:
+      the :class:`LQRSolution` at the upper end of the final bracket
+      (``success`` False if no ``mu`` up to ``mu_max`` worked).
+    """
+    sol, reg = solve_lqr(F, f, C, c, V_final, v_final, 0.0, schedule, state_regularisation)
+
+    def attempt(m):
+        return lqr_backward_pass(F, f, C, c, V_final, v_final, m, state_regularisation)
+
+    def bisect(_, state):
+        lo, best = state
+        mid = jnp.sqrt(lo * best.mu)
+        trial = attempt(mid)
+        return (jnp.where(trial.success, lo, mid),
+                jax.tree.map(lambda a, b: jnp.where(trial.success, a, b), trial, best))
+
+    # Below mu_min the schedule itself goes to 0, so the bracket's lower end is mu_min.
+    lo = jnp.maximum(reg.failed_mu, jnp.asarray(schedule.mu_min, F.dtype))
+    refine = sol.success & reg.raised & (sol.mu > lo)
+    _, refined = lax.fori_loop(0, num_bisections, bisect, (lo, sol))
+    return jax.tree.map(lambda a, b: jnp.where(refine, a, b), refined, sol)
 
 
 def rollout_linear(

@@ -170,14 +170,18 @@ def _as_int(value: Any, where: str, minimum: int = 0) -> int:
     return value
 
 
-def canonical_key(key: str) -> str:
+def canonical_key(key: str, where: str = "key") -> str:
     """The ``run.<field>`` / ``algo.<field>`` form of a ``--set`` key, so that two
     spellings of one field compare equal. The rule is ``--set``'s
-    (:func:`mpo_jax.configs.resolve_key`); unknown and ambiguous keys are refused
-    when each run's config is validated."""
-    from mpo_jax.configs import RunConfig, field_names, resolve_key
+    (:func:`mpo_jax.configs.resolve_key`): an unknown ``run.`` key is refused here
+    (:class:`UsageError` naming ``where``); other unknown and ambiguous keys when
+    each run's config is validated, before anything trains."""
+    from mpo_jax.configs import ConfigError, RunConfig, field_names, resolve_key
 
-    target, leaf = resolve_key(key, field_names(RunConfig), None)
+    try:
+        target, leaf = resolve_key(key, field_names(RunConfig), None)
+    except ConfigError as e:
+        raise UsageError(f"{where}: {e}") from None
     return f"{target}.{leaf}"
 
 
@@ -277,7 +281,7 @@ def parse_sweep(doc: Mapping[str, Any], name: str = "sweep", where: str = "sweep
                 raise UsageError(f"{where}.grid.{key}: {twice}; allowed: distinct values "
                                  "(more seeds repeat a setting)")
             seen[ident] = value
-        canon = canonical_key(key)
+        canon = canonical_key(key, f"{where}.grid.{key}")
         _need(canon not in axes, f"{where}.grid.{key}",
               f"names the same field as {axes.get(canon)} ({canon}); give each axis once")
         axes[canon] = f"grid key {key!r}"
@@ -293,7 +297,7 @@ def parse_sweep(doc: Mapping[str, Any], name: str = "sweep", where: str = "sweep
         _check_not_controlled(key, f"{where}.random.params.{key}")
         _check_distribution(key, dist, f"{where}.random.params")
         _need(key not in grid, f"{where}.random.params.{key}", "is also a grid axis; give it in one place")
-        canon = canonical_key(key)
+        canon = canonical_key(key, f"{where}.random.params.{key}")
         _need(canon not in axes, f"{where}.random.params.{key}",
               f"names the same field as {axes.get(canon)} ({canon}); give each axis in one place, once")
         axes[canon] = f"random key {key!r}"

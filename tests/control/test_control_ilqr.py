@@ -159,9 +159,22 @@ def test_saddle_is_not_reported_as_converged(pendulum):
     assert float(result.mu) > 0.0  # the final pass needed regularisation
 
 
+def test_near_saddle_starts_are_not_reported_as_converged_hanging_down(pendulum):
+    # Small random torques around the saddle: gradients are tiny, Q_uu is indefinite
+    # and a raise of mu from 0 overshoots what it needs (~40) by the compounded factor.
+    # Counting any raise as "mu minimal" ended these solves after 1-5 iterations at
+    # cost ~400, hanging down, with converged=True.
+    problem, solve = pendulum
+    us0 = jnp.stack([0.01 * _initial_actions(problem, seed) for seed in range(8)])
+    results = jax.jit(jax.vmap(solve, in_axes=(None, 0)))(problem.x0, us0)
+    cost0 = np.asarray(results.cost_history[:, 0])
+    hanging = np.asarray(results.cost) > 0.9 * cost0
+    assert not np.any(np.asarray(results.converged) & hanging), (results.converged, results.cost)
+
+
 def test_gains_stay_finite_when_the_cost_scale_needs_large_mu():
-    # The same swing-up in other cost units (x 1e5): the loop runs at large mu, beyond
-    # what the final pass's tries from mu = 0 reach; the gains must still be finite.
+    # The same swing-up in other cost units (x 1e5): the loop runs at large mu; the
+    # final pass's search from mu = 0 must reach it, and the gains must be finite.
     problem = tasks.pendulum_swingup()
     scale = 1e5
     solve = jax.jit(ilqr.make_ilqr(problem.dynamics, lambda x, u, t: scale * problem.cost(x, u, t),

@@ -137,3 +137,26 @@ def test_solve_lqr_raises_mu_on_the_compounding_schedule_to_the_first_workable_v
     # Given a workable mu it keeps it (lowering is the caller's decision) and says so.
     sol, reg = lqr.solve_lqr(F, zeros[0], C, zeros[1], mu=2 * tried[first], delta=0.5)
     assert float(sol.mu) == pytest.approx(2 * tried[first]) and not bool(reg.raised) and float(reg.delta) == 0.5
+
+
+def test_smallest_mu_search_brackets_and_bisects_to_the_first_workable_mu():
+    X, U, T = 2, 1, 5
+    F = jnp.tile(jnp.asarray(np.concatenate([np.eye(X), np.ones((X, U))], 1), jnp.float32), (T, 1, 1))
+    C = jnp.tile(jnp.diag(jnp.array([1.0, 1.0, -3.0])), (T, 1, 1))  # Q_uu = -3 at the last step
+    zeros = (jnp.zeros((T, X)), jnp.zeros((T, X + U)))
+    works = jax.jit(jax.vmap(lambda m: lqr.lqr_backward_pass(F, zeros[0], C, zeros[1], mu=m).success))
+    # Reference: the first success on a fine log grid (0.01% steps) of the pass's own flag.
+    grid = np.geomspace(1e-3, 1e3, 140_000).astype(np.float32)
+    ok = np.asarray(works(jnp.asarray(grid)))
+    assert not ok[0] and ok[-1] and np.all(ok[np.argmax(ok):])  # one threshold
+    reference = float(grid[np.argmax(ok)])
+    sol = jax.jit(lqr.solve_lqr_smallest_mu)(F, zeros[0], C, zeros[1])
+    assert bool(sol.success)
+    # The compounding search alone lands on 134 here; bisection gets within 2%.
+    assert reference <= float(sol.mu) <= 1.02 * reference, (float(sol.mu), reference)
+    # A problem that needs no regularisation keeps mu = 0 and the plain pass.
+    C_ok = jnp.tile(jnp.eye(X + U)[None], (T, 1, 1))
+    plain = lqr.lqr_backward_pass(F, zeros[0], C_ok, zeros[1], mu=0.0)
+    sol = lqr.solve_lqr_smallest_mu(F, zeros[0], C_ok, zeros[1])
+    assert float(sol.mu) == 0.0
+    np.testing.assert_allclose(sol.K, plain.K)

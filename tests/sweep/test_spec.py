@@ -100,6 +100,9 @@ def test_toml_and_yaml_files_give_the_same_sweep(tmp_path):
     ({"env": "x", "random": {"params": {"lr": {"log_uniform": [0, 1]}}}}, "low > 0"),
     ({"env": "x", "random": {"params": {"lr": {"uniform": [2, 1]}}}}, "low <= high"),
     ({"env": "x", "grid": {"lr": [1]}, "random": {"params": {"lr": {"uniform": [0, 1]}}}}, "also a grid axis"),
+    ({"env": "x", "grid": {"run.nope": [1, 2]}}, r"grid.run.nope: unknown run config key 'nope'"),
+    ({"env": "x", "random": {"params": {"run.nope": {"uniform": [0, 1]}}}},
+     r"random.params.run.nope: unknown run config key 'nope'"),
 ])
 def test_bad_sweeps_are_rejected_with_the_key_named(doc, match):
     with pytest.raises(UsageError, match=match):
