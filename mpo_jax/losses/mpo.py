@@ -154,7 +154,7 @@ class GaussianMStepExtras(NamedTuple):
 
 @jax.jit
 def temperature_loss(
-    q_values: Array, temperature: Numeric, epsilon: Numeric
+    q_values: Array, temperature: Numeric, epsilon: Numeric, mask: Array | None = None
 ) -> tuple[Array, TemperatureExtras]:
     """Dual (temperature) loss of the non-parametric E-step and its weights.
 
@@ -176,11 +176,16 @@ def temperature_loss(
       temperature: scalar ``eta > 0`` (already projected, e.g. with
         :func:`mpo_jax.duals.project`). Receives the gradient.
       epsilon: scalar bound on ``E_s KL(q || pi_target)`` (``eps`` above).
+      mask: optional ``[B]`` state weights (1 keeps a state, 0 drops it, e.g. a
+        terminal observation whose Q was never trained); every ``mean_B`` becomes
+        the mask-weighted mean. ``None``: all states.
 
     Returns:
       ``(loss, extras)``: scalar loss and :class:`TemperatureExtras`.
     """
     chex.assert_rank([q_values, temperature, epsilon], [2, 0, 0])
+    if mask is not None:
+        chex.assert_shape(mask, q_values.shape[1:])
     # At least float32: in bfloat16 the temperature's gradient loses its sign.
     dtype = jnp.promote_types(q_values.dtype, jnp.float32)
     q_values = sg(q_values).astype(dtype)
@@ -195,15 +200,13 @@ def temperature_loss(
     # gave gradients of the wrong sign for large Q or eta near its floor.
     q_max = jnp.max(q_values, axis=0)
     shifted_lme = jax.nn.logsumexp((q_values - q_max) / temperature, axis=0) - math.log(num_samples)
-    loss = temperature * epsilon + jnp.mean(q_max) + temperature * jnp.mean(shifted_lme)
+    loss = temperature * epsilon + _mean_b(q_max, mask) + temperature * _mean_b(shifted_lme, mask)
 
     # (E2) on the samples: pi_target's density is absorbed by sampling from it.
     log_weights = sg(jax.nn.log_softmax(tempered_q, axis=0))
     normalized_weights = jnp.exp(log_weights)
     # KL(q || uniform over the N samples) = sum_j w_j log(N w_j).
-    kl_q_pi = jnp.mean(
-        jnp.sum(normalized_weights * (log_weights + math.log(num_samples)), axis=0)
-    )
+    kl_q_pi = _mean_b(jnp.sum(normalized_weights * (log_weights + math.log(num_samples)), axis=0), mask)
     extras = TemperatureExtras(
         normalized_weights=normalized_weights,
         kl_q_pi=sg(kl_q_pi),
@@ -221,10 +224,19 @@ def _check_alpha(alpha: Array, per_dimension: bool, num_dims: int, name: str) ->
             f"{name} must be a scalar when per_dimension=False"))
 
 
-def _weighted_nll(weights: Array, actions: Array, mean: Array, std: Array) -> Array:
+def _mean_b(x: Array, mask: Array | None) -> Array:
+    """Mean over the leading (state) axis ``B`` of ``x`` (``[B, ...] -> [...]``),
+    weighted by ``mask [B]`` if given (an all-zero mask gives 0, not NaN)."""
+    if mask is None:
+        return jnp.mean(x, axis=0)
+    w = sg(mask).astype(x.dtype).reshape(mask.shape + (1,) * (x.ndim - 1))
+    return jnp.sum(w * x, axis=0) / jnp.maximum(jnp.sum(w, axis=0), 1e-8)
+
+
+def _weighted_nll(weights: Array, actions: Array, mean: Array, std: Array, mask: Array | None = None) -> Array:
     """``-mean_B sum_N w log N(a; mean, std)``, the likelihood term of (M1)."""
     log_prob = gaussian_log_prob(actions, mean[None], std[None])  # [N, B]
-    return -jnp.mean(jnp.sum(weights * log_prob, axis=0))
+    return -_mean_b(jnp.sum(weights * log_prob, axis=0), mask)
 
 
 def _kl_constraint(
@@ -232,6 +244,7 @@ def _kl_constraint(
     alpha: Array,
     epsilon: Numeric,
     per_dimension: bool,
+    mask: Array | None = None,
 ) -> tuple[Array, Array, Array, Array]:
     """Lagrangian terms (M2) of one KL constraint.
 
@@ -240,11 +253,12 @@ def _kl_constraint(
       alpha: positive multiplier, ``[D]`` if per_dimension else scalar.
       epsilon: the bound (per dimension when per_dimension).
       per_dimension: one constraint per action dimension or one on the sum.
+      mask: optional ``[B]`` state weights of the mean over states.
 
     Returns:
       ``(loss_alpha, penalty, kl_reported, kl_per_dim)``.
     """
-    kl_per_dim = jnp.mean(kl_per_state_dim, axis=0)  # [D]
+    kl_per_dim = _mean_b(kl_per_state_dim, mask)  # [D]
     if per_dimension:
         kl = kl_per_dim  # [D]: one constraint per dimension.
         kl_reported = jnp.mean(kl_per_dim)
@@ -267,6 +281,7 @@ def _decoupled_kl_constraints(
     epsilon_mean: Numeric,
     epsilon_std: Numeric,
     per_dimension: bool,
+    mask: Array | None = None,
 ) -> tuple[Array, dict[str, Array]]:
     """(M2) for both halves of a decoupled Gaussian trust region (mean and std).
 
@@ -279,9 +294,9 @@ def _decoupled_kl_constraints(
       :class:`MStepExtras` and :class:`mpo_jax.losses.vmpo.KLConstraintExtras`.
     """
     loss_alpha_mean, penalty_mean, kl_mean, kl_mean_per_dim = _kl_constraint(
-        kl_mean_per_state_dim, alpha_mean, epsilon_mean, per_dimension)
+        kl_mean_per_state_dim, alpha_mean, epsilon_mean, per_dimension, mask)
     loss_alpha_std, penalty_std, kl_std, kl_std_per_dim = _kl_constraint(
-        kl_std_per_state_dim, alpha_std, epsilon_std, per_dimension)
+        kl_std_per_state_dim, alpha_std, epsilon_std, per_dimension, mask)
     loss = penalty_mean + penalty_std + loss_alpha_mean + loss_alpha_std
     fields = dict(
         kl_mean=sg(kl_mean),
@@ -311,6 +326,7 @@ def decoupled_gaussian_m_step(
     epsilon_mean: Numeric,
     epsilon_std: Numeric,
     per_dimension: bool,
+    mask: Array | None = None,
 ) -> tuple[Array, MStepExtras]:
     """KL-constrained weighted maximum likelihood with decoupled mean / std updates.
 
@@ -359,6 +375,8 @@ def decoupled_gaussian_m_step(
       epsilon_std: bound on the std KL (per dimension when ``per_dimension``).
       per_dimension: Python bool (static under ``jit``), one constraint per action
         dimension instead of one on the full KL.
+      mask: optional ``[B]`` state weights: every ``mean_B`` above becomes the
+        mask-weighted mean (pass the E-step's mask). ``None``: all states.
 
     Returns:
       ``(loss, extras)``: scalar loss and :class:`MStepExtras`.
@@ -368,6 +386,8 @@ def decoupled_gaussian_m_step(
     chex.assert_equal_shape_prefix([normalized_weights, actions], 2)
     chex.assert_equal_shape_suffix([actions, online_mean], 2)
     chex.assert_rank([epsilon_mean, epsilon_std], 0)
+    if mask is not None:
+        chex.assert_shape(mask, online_mean.shape[:1])
     num_dims = online_mean.shape[-1]
     _check_alpha(alpha_mean, per_dimension, num_dims, "alpha_mean")
     _check_alpha(alpha_std, per_dimension, num_dims, "alpha_std")
@@ -378,8 +398,8 @@ def decoupled_gaussian_m_step(
     target_std = sg(target_std)
 
     # Weighted maximum likelihood of each half, (M1) with (M3).
-    loss_policy_mean = _weighted_nll(weights, actions, online_mean, target_std)
-    loss_policy_std = _weighted_nll(weights, actions, target_mean, online_std)
+    loss_policy_mean = _weighted_nll(weights, actions, online_mean, target_std, mask)
+    loss_policy_std = _weighted_nll(weights, actions, target_mean, online_std, mask)
 
     # (M3) trust regions KL(pi_target || pi_mu) and KL(pi_target || pi_Sigma).
     kl_mean_bd = gaussian_kl(target_mean, target_std, online_mean, target_std,
@@ -388,7 +408,7 @@ def decoupled_gaussian_m_step(
                             per_dimension=True)
 
     kl_loss, kl_fields = _decoupled_kl_constraints(
-        kl_mean_bd, kl_std_bd, alpha_mean, alpha_std, epsilon_mean, epsilon_std, per_dimension)
+        kl_mean_bd, kl_std_bd, alpha_mean, alpha_std, epsilon_mean, epsilon_std, per_dimension, mask)
     loss = loss_policy_mean + loss_policy_std + kl_loss
     extras = MStepExtras(
         loss_policy_mean=sg(loss_policy_mean),
@@ -409,6 +429,7 @@ def gaussian_m_step(
     alpha: Array,
     epsilon: Numeric,
     per_dimension: bool,
+    mask: Array | None = None,
 ) -> tuple[Array, GaussianMStepExtras]:
     """KL-constrained weighted maximum likelihood with a single (coupled) trust region.
 
@@ -431,6 +452,7 @@ def gaussian_m_step(
       alpha: positive multiplier, scalar or ``[D]`` when ``per_dimension``.
       epsilon: KL bound (per dimension when ``per_dimension``).
       per_dimension: Python bool (static under ``jit``).
+      mask: optional ``[B]`` state weights of every mean over states.
 
     Returns:
       ``(loss, extras)``: scalar loss and :class:`GaussianMStepExtras`.
@@ -440,6 +462,8 @@ def gaussian_m_step(
     chex.assert_equal_shape_prefix([normalized_weights, actions], 2)
     chex.assert_equal_shape_suffix([actions, online_mean], 2)
     chex.assert_rank(epsilon, 0)
+    if mask is not None:
+        chex.assert_shape(mask, online_mean.shape[:1])
     _check_alpha(alpha, per_dimension, online_mean.shape[-1], "alpha")
 
     weights = sg(normalized_weights)
@@ -447,11 +471,11 @@ def gaussian_m_step(
     target_mean = sg(target_mean)
     target_std = sg(target_std)
 
-    loss_policy = _weighted_nll(weights, actions, online_mean, online_std)
+    loss_policy = _weighted_nll(weights, actions, online_mean, online_std, mask)
     kl_bd = gaussian_kl(target_mean, target_std, online_mean, online_std,
                         per_dimension=True)
     loss_alpha, penalty, kl, kl_per_dim = _kl_constraint(
-        kl_bd, alpha, epsilon, per_dimension)
+        kl_bd, alpha, epsilon, per_dimension, mask)
     loss = loss_policy + penalty + loss_alpha
     extras = GaussianMStepExtras(
         loss_policy=sg(loss_policy),

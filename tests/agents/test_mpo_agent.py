@@ -121,6 +121,42 @@ def test_learner_wiring_targets_ratios_and_e_step_use_the_right_networks():
     assert np.all(np.asarray(run(b=moved)[1]["targets"][t]) != np.asarray(run(b=open_)[1]["targets"][t]))
 
 
+def test_terminal_bootstrap_states_do_not_reach_any_loss():
+    """A terminal x'_t (discount 0) enters nothing: Retrace multiplies its value by 0 and
+    the E- and M-step mask it out (the critic never trains there). With a truncation
+    instead (discount 1) the same change of x'_t moves the losses."""
+    import jax.numpy as jnp
+
+    from mpo_jax import replay as replay_lib
+
+    config = MPOConfig(**TINY)
+    trainer = _trainer(config)
+    losses = trainer.internals["losses"]
+    state = trainer.init(jax.random.PRNGKey(0))
+    state, _ = trainer.train_chunk(state)
+    batch = replay_lib.sample_sequences(state.replay, jax.random.PRNGKey(1), 16, config.sequence_length)
+    k = jax.random.PRNGKey(2)
+    t = config.sequence_length - 1  # the last step: no later step of the sequence reads x'_t as x_{t+1}
+
+    def total_and_metrics(b):
+        total, metrics, _ = losses(state.params, state.duals, state.target_params, b, state.env_state.obs_stats, k,
+                                   with_targets=True)
+        return float(total), metrics
+
+    for discount, should_move in ((0.0, False), (1.0, True)):
+        ended = batch._replace(done=batch.done.at[t].set(1.0), discount=batch.discount.at[t].set(discount))
+        moved = ended._replace(next_obs=ended.next_obs.at[t].add(3.0))
+        (base, mb), (other, mo) = total_and_metrics(ended), total_and_metrics(moved)
+        for key in ("loss/temperature", "kl/q_pi", "loss/policy_mean", "loss/policy_std", "kl/mean", "kl/std"):
+            if should_move:
+                assert float(mo[key]) != float(mb[key]), key
+            else:
+                np.testing.assert_allclose(float(mo[key]), float(mb[key]), rtol=1e-5, atol=1e-7, err_msg=key)
+        assert (other != base) if should_move else np.isclose(other, base, rtol=1e-5, atol=1e-6)
+    # The mask is per state: the other steps still count (an all-terminal batch is not what happened).
+    assert float(jnp.sum(batch.discount[:t] > 0)) > 0
+
+
 @pytest.mark.parametrize("period", [3, 4])
 def test_target_networks_are_copied_every_target_update_period_sgd_steps(period):
     config = MPOConfig(**{**TINY, "target_update_period": period})

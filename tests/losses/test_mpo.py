@@ -397,3 +397,51 @@ def test_jit_and_vmap(q_values):
     chex.assert_trees_all_close(jax.tree.map(lambda x: x[0], coupled),
                                 mpo.gaussian_m_step(*inputs, alpha, 0.1, False),
                                 rtol=1e-5, atol=1e-6)
+
+
+def test_masked_temperature_loss_is_the_loss_of_the_kept_states(q_values):
+    # A 0/1 mask over states gives the numpy dual, weights and KL of the kept
+    # columns alone, and the same temperature gradient; an all-ones mask is no mask.
+    keep = np.arange(q_values.shape[1]) % 3 != 0
+    eta, eps = 1.5, 0.1
+    q = jnp.asarray(q_values, jnp.float32)
+    loss, extras = mpo.temperature_loss(q, jnp.float32(eta), jnp.float32(eps), jnp.asarray(keep, jnp.float32))
+    np.testing.assert_allclose(loss, _np_dual(q_values[:, keep], eta, eps), rtol=1e-5)
+    np.testing.assert_allclose(extras.kl_q_pi, _np_kl_to_uniform(_np_weights(q_values[:, keep], eta)),
+                               rtol=1e-4, atol=1e-6)
+    grad = lambda q_, m: jax.grad(lambda t: mpo.temperature_loss(q_, t, jnp.float32(eps), m)[0])(jnp.float32(eta))
+    np.testing.assert_allclose(grad(q, jnp.asarray(keep)), grad(q[:, keep], None), rtol=1e-5)
+    full = mpo.temperature_loss(q, jnp.float32(eta), jnp.float32(eps))[0]
+    ones = mpo.temperature_loss(q, jnp.float32(eta), jnp.float32(eps), jnp.ones(q.shape[1]))[0]
+    np.testing.assert_allclose(ones, full, rtol=1e-6)
+    with pytest.raises(AssertionError):
+        mpo.temperature_loss(q, jnp.float32(eta), jnp.float32(eps), jnp.ones(q.shape[1] + 1))
+
+
+@pytest.mark.parametrize("per_dim", [False, True])
+def test_masked_m_steps_are_the_m_steps_of_the_kept_states(per_dim):
+    w, a, om, os_, tm, ts = _m_step_inputs(n=6, b=7)
+    keep = np.array([1, 0, 1, 1, 0, 1, 1], bool)
+    alpha_m = np.array([0.5, 2.0, 1.0]) if per_dim else np.float64(1.5)
+    alpha_s = np.array([3.0, 0.1, 0.7]) if per_dim else np.float64(0.2)
+    ref = _np_m_step(w[:, keep], a[:, keep], om[keep], os_[keep], tm[keep], ts[keep],
+                     alpha_m, alpha_s, 0.05, 0.001, per_dim)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    loss, extras = mpo.decoupled_gaussian_m_step(
+        f32(w), f32(a), f32(om), f32(os_), f32(tm), f32(ts), f32(alpha_m), f32(alpha_s),
+        0.05, 0.001, per_dimension=per_dim, mask=f32(keep))
+    np.testing.assert_allclose(loss, ref["loss"], rtol=1e-5, atol=1e-5)
+    for name in ("loss_policy_mean", "loss_policy_std", "kl_mean_per_dim", "kl_std_per_dim"):
+        np.testing.assert_allclose(getattr(extras, name), ref[name], rtol=1e-5, atol=1e-6, err_msg=name)
+    # The coupled M-step: masked == computed on the kept states only.
+    alpha = f32(alpha_m)
+    masked = mpo.gaussian_m_step(f32(w), f32(a), f32(om), f32(os_), f32(tm), f32(ts), alpha, 0.05,
+                                 per_dimension=per_dim, mask=f32(keep))
+    subset = mpo.gaussian_m_step(f32(w[:, keep]), f32(a[:, keep]), f32(om[keep]), f32(os_[keep]),
+                                 f32(tm[keep]), f32(ts[keep]), alpha, 0.05, per_dimension=per_dim)
+    np.testing.assert_allclose(masked[0], subset[0], rtol=1e-5, atol=1e-6)
+    # Gradients reach only the kept states' policy outputs.
+    g = jax.grad(lambda m: mpo.decoupled_gaussian_m_step(
+        f32(w), f32(a), m, f32(os_), f32(tm), f32(ts), f32(alpha_m), f32(alpha_s), 0.05, 0.001,
+        per_dimension=per_dim, mask=f32(keep))[0])(f32(om))
+    assert np.all(np.asarray(g)[~keep] == 0) and np.all(np.any(np.asarray(g)[keep] != 0, axis=-1))

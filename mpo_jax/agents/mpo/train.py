@@ -21,7 +21,9 @@ Design choices worth knowing:
   sequences (the observation each step reached, before auto-reset). The critic's
   Retrace targets need ``E_pi Q(x'_t, .)`` from N target-policy samples at exactly
   those states, so the same ``[N, L, B]`` Q-values serve the E-step and the
-  targets: one batched critic call instead of two.
+  targets: one batched critic call instead of two. Terminal ``x'_t`` (discount 0)
+  are masked out of the E- and M-step means: no Retrace target ever lands on a
+  terminal state, so the critic's values there are untrained extrapolation.
 * Actions are normalised to ``[-1, 1]``. Replay stores the raw Gaussian sample so
   that ``pi(a)/mu(a)`` is a ratio of densities; the env and the critic see the
   sample clipped to the box.
@@ -219,11 +221,18 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         q_online = critic_apply(params.critic, obs, batch.action)
         critic_loss = 0.5 * jnp.mean(jnp.square(q_online - targets))
 
-        # E-step: q(a|x) proportional to pi_old(a|x) exp(Q(x,a)/eta) on the N samples.
+        # E-step: q(a|x) proportional to pi_old(a|x) exp(Q(x,a)/eta) on the N samples,
+        # at the states x'_t (their Q'(x', a~pi_old) samples also gave the bootstrap
+        # above). A terminal x' is left out of the E- and M-step: the critic never
+        # trains on a terminal state (episodes reset there), so its Q' is arbitrary.
         flat = lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # [L, B, ...] -> [L*B, ...]
         q_nb = q_sampled.reshape(num_samples, -1)  # [N, L*B]
+        # (With devices > 1 each device averages over its own live states and the
+        # pmean below weighs devices equally, not by live count: off the global
+        # masked mean by O(terminal fraction x its spread across devices).)
+        live = flat(batch.discount > 0)  # [L*B]
         temperature = project(raw_duals.temperature)
-        temperature_loss, e_extras = mpo_losses.temperature_loss(q_nb, temperature, config.epsilon)
+        temperature_loss, e_extras = mpo_losses.temperature_loss(q_nb, temperature, config.epsilon, live)
 
         # M-step: fit the online policy to the weighted samples under KL(pi_old || pi) bounds.
         online_mean, online_std = policy_apply(params.policy, next_obs)
@@ -233,7 +242,7 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             flat(online_mean), flat(online_std),
             jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_std)),
             project(raw_duals.alpha_mean), project(raw_duals.alpha_std),
-            config.epsilon_mean, config.epsilon_std, config.per_dim_constraining,
+            config.epsilon_mean, config.epsilon_std, config.per_dim_constraining, live,
         )
 
         total = critic_loss + temperature_loss + m_loss
