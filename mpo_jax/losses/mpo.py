@@ -200,7 +200,9 @@ def temperature_loss(
     # gave gradients of the wrong sign for large Q or eta near its floor.
     q_max = jnp.max(q_values, axis=0)
     shifted_lme = jax.nn.logsumexp((q_values - q_max) / temperature, axis=0) - math.log(num_samples)
-    loss = temperature * epsilon + _mean_b(q_max, mask) + temperature * _mean_b(shifted_lme, mask)
+    # With every state masked out there is nothing to fit: the bound term goes too,
+    # so the temperature gets no gradient (it would otherwise shrink by eps per step).
+    loss = temperature * epsilon * _any_kept(mask) + _mean_b(q_max, mask) + temperature * _mean_b(shifted_lme, mask)
 
     # (E2) on the samples: pi_target's density is absorbed by sampling from it.
     log_weights = sg(jax.nn.log_softmax(tempered_q, axis=0))
@@ -226,11 +228,18 @@ def _check_alpha(alpha: Array, per_dimension: bool, num_dims: int, name: str) ->
 
 def _mean_b(x: Array, mask: Array | None) -> Array:
     """Mean over the leading (state) axis ``B`` of ``x`` (``[B, ...] -> [...]``),
-    weighted by ``mask [B]`` if given (an all-zero mask gives 0, not NaN)."""
+    weighted by ``mask [B]`` if given (an all-zero mask gives 0, not NaN; the
+    losses then also drop their bound terms, see :func:`_any_kept`)."""
     if mask is None:
         return jnp.mean(x, axis=0)
     w = sg(mask).astype(x.dtype).reshape(mask.shape + (1,) * (x.ndim - 1))
     return jnp.sum(w * x, axis=0) / jnp.maximum(jnp.sum(w, axis=0), 1e-8)
+
+
+def _any_kept(mask: Array | None) -> Array | float:
+    """1 if some state is kept (or there is no mask), else 0: the factor on the
+    constraint bounds, so that duals stay put on a batch with nothing kept."""
+    return 1.0 if mask is None else jnp.any(sg(mask) > 0).astype(jnp.float32)
 
 
 def _weighted_nll(weights: Array, actions: Array, mean: Array, std: Array, mask: Array | None = None) -> Array:
@@ -267,7 +276,7 @@ def _kl_constraint(
         kl_reported = kl
     # Multiplier side: alpha grows while KL > eps (gradient -(eps - KL) < 0 under
     # descent), and shrinks towards 0 when the constraint is slack.
-    loss_alpha = jnp.sum(alpha * (epsilon - sg(kl)))
+    loss_alpha = jnp.sum(alpha * (epsilon * _any_kept(mask) - sg(kl)))
     # Policy side: the KL penalty with the multiplier held fixed.
     penalty = jnp.sum(sg(alpha) * kl)
     return loss_alpha, penalty, kl_reported, kl_per_dim

@@ -445,3 +445,22 @@ def test_masked_m_steps_are_the_m_steps_of_the_kept_states(per_dim):
         f32(w), f32(a), m, f32(os_), f32(tm), f32(ts), f32(alpha_m), f32(alpha_s), 0.05, 0.001,
         per_dimension=per_dim, mask=f32(keep))[0])(f32(om))
     assert np.all(np.asarray(g)[~keep] == 0) and np.all(np.any(np.asarray(g)[keep] != 0, axis=-1))
+
+
+def test_an_all_masked_batch_leaves_every_dual_without_gradient(q_values):
+    # Nothing kept, nothing learnt: without dropping the bound terms the temperature
+    # and both multipliers would get a gradient of +eps and shrink on no evidence.
+    q = jnp.asarray(q_values, jnp.float32)
+    none = jnp.zeros(q.shape[1])
+    g_eta = jax.grad(lambda t: mpo.temperature_loss(q, t, jnp.float32(0.1), none)[0])(jnp.float32(1.0))
+    assert float(g_eta) == 0.0
+    w, a, om, os_, tm, ts = (jnp.asarray(x, jnp.float32) for x in _m_step_inputs())
+    loss, grads = jax.value_and_grad(lambda am, as_: mpo.decoupled_gaussian_m_step(
+        w, a, om, os_, tm, ts, am, as_, 0.05, 0.001, per_dimension=False, mask=jnp.zeros(a.shape[1]))[0],
+        argnums=(0, 1))(jnp.float32(1.0), jnp.float32(1.0))
+    assert np.isfinite(float(loss)) and float(grads[0]) == 0.0 and float(grads[1]) == 0.0
+    # One kept state is enough for the usual dual gradient eps - KL.
+    one = none.at[0].set(1.0)
+    g_one = jax.grad(lambda t: mpo.temperature_loss(q, t, jnp.float32(0.1), one)[0])(jnp.float32(1.0))
+    kl = mpo.temperature_loss(q[:, :1], jnp.float32(1.0), jnp.float32(0.1))[1].kl_q_pi
+    np.testing.assert_allclose(g_one, 0.1 - float(kl), rtol=1e-4, atol=1e-6)
