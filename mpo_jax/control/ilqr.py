@@ -210,10 +210,10 @@ def make_ilqr(
             cost_now = jnp.where(accept, new_cost, s.cost)
             # Tassa et al.'s schedule: lower mu after an accepted step, raise it
             # after a rejected one, compounding over runs of either.
-            lowered, raised = (lqr.decrease_mu(sol.mu, reg.delta, schedule),
-                               lqr.increase_mu(sol.mu, reg.delta, schedule))
-            mu = jnp.where(accept, lowered[0], raised[0])
-            delta = jnp.where(accept, lowered[1], raised[1])
+            mu_down, delta_down = lqr.decrease_mu(sol.mu, reg.delta, schedule)
+            mu_up, delta_up = lqr.increase_mu(sol.mu, reg.delta, schedule)
+            mu = jnp.where(accept, mu_down, mu_up)
+            delta = jnp.where(accept, delta_down, delta_up)
             improvement = s.cost - new_cost
             # A small improvement means convergence only if the step was not held
             # back by regularisation: near the saddle of a swing-up (hanging
@@ -280,11 +280,16 @@ def make_ilqr(
         # smallest workable mu (to ~2%): the loop's mu may have been raised far
         # beyond what the final trajectory needs (up to mu_max), and the schedule's
         # compounding steps overshoot, either of which would shrink K and Sigma.
-        smallest = lqr.solve_lqr_smallest_mu(*approximate(final.xs, final.us), schedule=schedule,
+        final_model = approximate(final.xs, final.us)  # once: both branches below use it
+        smallest = lqr.solve_lqr_smallest_mu(*final_model, schedule=schedule,
                                              state_regularisation=config.state_regularisation)
         # If the search's tries from 0 stop short of what the loop reached (a tiny
         # max_tries): the pass at the loop's own mu.
-        sol = lax.cond(smallest.success, lambda: smallest, lambda: backward(final.xs, final.us, final.mu)[0])
+        def at_loop_mu():
+            return lqr.solve_lqr(*final_model, mu=final.mu, schedule=schedule,
+                                 state_regularisation=config.state_regularisation)[0]
+
+        sol = lax.cond(smallest.success, lambda: smallest, at_loop_mu)
         q_uu = sol.Q_uu_chol @ jnp.swapaxes(sol.Q_uu_chol, -1, -2)  # regularised, as used for K
         return ILQRResult(
             xs=final.xs,
