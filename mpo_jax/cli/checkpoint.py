@@ -18,6 +18,7 @@ so that they are stored as plain arrays.
 from __future__ import annotations
 
 import logging
+import shutil
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -146,6 +147,17 @@ def describe_mismatch(target: Any, metadata_tree: Any, limit: int = 3) -> str | 
     return "; ".join(problems) + more
 
 
+_TORN_SAVE_MARK = ".orbax-checkpoint-tmp"  # orbax names a save in progress "<step>.orbax-checkpoint-tmp-<time>"
+
+
+def _remove_torn_saves(directory: Path) -> None:
+    """Deletes the temporary directories of saves that never finished."""
+    if directory.is_dir():
+        for p in directory.iterdir():
+            if _TORN_SAVE_MARK in p.name and p.is_dir():
+                shutil.rmtree(p)
+
+
 class CheckpointStore:
     """Saves and restores checkpoints of one run with an orbax ``CheckpointManager``.
 
@@ -170,8 +182,11 @@ class CheckpointStore:
         else:
             # A save cut short (a crash, a kill) leaves a "<step>.orbax-checkpoint-tmp-*"
             # directory behind: it is never a checkpoint, so it is removed when the run
-            # is opened for writing again.
-            options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, cleanup_tmp_directories=True)
+            # is opened for writing again. Removed here, synchronously: orbax's own
+            # cleanup_tmp_directories runs in a thread that close() does not wait for,
+            # and a process that exits soon after (a refused resume) printed its traceback.
+            _remove_torn_saves(self.directory)
+            options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
         self._manager = ocp.CheckpointManager(
             self.directory,
             options=options,

@@ -149,7 +149,7 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
     """Runs a control job into a new run directory; returns the exit code."""
     root = Path(out) if out else default_run_dir(config.method, config.env)
     if out:  # a generated name that is taken gets a suffix instead
-        check_new_run_dir(root)
+        check_new_run_dir(root, resumable=False)
     root = claim_run_dir(root, unique=not out)
     paths = RunPaths(root)
     write_json(paths.config, {"kind": "control", "control_config": dataclasses.asdict(config), "versions": versions()})

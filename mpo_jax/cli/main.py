@@ -187,7 +187,7 @@ def _sweep(args: argparse.Namespace) -> int:
     import dataclasses
 
     from mpo_jax.sweep import expand, load_sweep, run_sweep
-    from mpo_jax.sweep.runner import _check_dir, _prepare, check_launcher, plan_units, run_dir_of
+    from mpo_jax.sweep.runner import _check_dir, _prepare, check_launcher, check_sweep_out, plan_units, run_dir_of
 
     sweep = load_sweep(args.file)
     if args.max_batch is not None:
@@ -200,9 +200,10 @@ def _sweep(args: argparse.Namespace) -> int:
         from pathlib import Path
 
         runs = expand(sweep)
+        check_sweep_out(sweep, Path(out), runs)
         prepared = [(r, _prepare(r, _check_dir(run_dir_of(Path(out), r)))) for r in runs]
         units = plan_units(prepared, sweep.vmap and not args.no_vmap, sweep.max_batch)
-        print(f"{len(runs)} runs in {len(units)} programs -> {out}")
+        print(f"{len(runs)} run{'s' * (len(runs) != 1)} in {len(units)} program{'s' * (len(units) != 1)} -> {out}")
         for i, unit in enumerate(units):
             print(f"program {i}: {len(unit)} run(s)")
             for spec, _ in unit:

@@ -105,8 +105,12 @@ def claim_run_dir(path: Path, unique: bool = False) -> Path:
         raise UsageError(f"run directory {path}: cannot create it ({e.strerror or e}); choose another --out") from None
 
 
-def check_new_run_dir(path: Path) -> None:
-    """Refuses a path that is a file or a non-empty directory (so nothing is overwritten)."""
+def check_new_run_dir(path: Path, *, resumable: bool = True) -> None:
+    """Refuses a path that is a file or a non-empty directory (so nothing is overwritten).
+
+    ``resumable=False`` (``mpo-jax control``, which has no ``--resume``) leaves the resume hint
+    out of the message about an existing training run.
+    """
     if path.exists() and not path.is_dir():
         raise UsageError(f"--out {path} exists and is not a directory; choose another --out")
     if path.is_dir() and any(path.iterdir()):
@@ -125,6 +129,8 @@ def check_new_run_dir(path: Path) -> None:
                                      "that directory to use it again); or choose another --out")
                 raise UsageError(f"{path} already holds a run that saved no checkpoint (see its summary.json); "
                                  "delete that directory to use it again, or choose another --out")
+            if not resumable:
+                raise UsageError(f"{path} already holds a training run; choose another --out")
             raise UsageError(
                 f"{path} already holds a run; continue it with --resume {path} or choose another --out"
             )

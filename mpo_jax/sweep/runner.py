@@ -119,6 +119,44 @@ def check_launcher(sweep: Sweep, launcher: str) -> None:
                          "configs); give preset = \"gpu\", \"cpu\" or \"none\" in the sweep file")
 
 
+def check_sweep_out(sweep: Sweep, out: Path, runs: Sequence[RunSpec]) -> None:
+    """Refuses, before anything is written, an ``out`` that cannot take this sweep: a
+    file, a training run's directory, a non-empty directory that holds no sweep, or the
+    directory of a sweep of another name. Into a new (or empty) ``out`` it also refuses a
+    sweep none of whose runs is valid (a misspelt task or a bad ``[config]`` value), naming
+    the first problem, rather than filling a directory with ``invalid`` runs.
+    """
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} exists and is not a directory; choose another --out")
+    recorded = out / "sweep.json"
+    if (out / "config.json").exists():
+        raise UsageError(f"--out {out} is a training run's directory (it holds config.json), not a sweep's; "
+                         "choose another --out")
+    if recorded.exists():
+        try:
+            name = json.loads(recorded.read_text())["sweep"]["name"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise UsageError(f"{recorded} cannot be read ({type(e).__name__}: {e}); it is kept as it is: "
+                             "delete it to continue the sweep in this directory, or choose another --out") from None
+        if name != sweep.name:
+            raise UsageError(f"--out {out} holds the sweep {name!r}, not {sweep.name!r}; choose another --out "
+                             "(a sweep continues only in its own directory)")
+        return
+    if out.is_dir() and any(out.iterdir()):
+        raise UsageError(f"--out {out} is a non-empty directory that holds no sweep (no sweep.json); choose an "
+                         "empty or new directory")
+    first: tuple[RunSpec, UsageError] | None = None
+    for spec in runs:
+        try:
+            _prepare(spec, _check_dir(run_dir_of(out, spec)))  # validates; creates nothing
+            return
+        except UsageError as e:
+            first = first or (spec, e)
+    if first is not None:
+        raise UsageError(f"sweep {sweep.name!r}: none of its {len(runs)} runs is valid; the first, "
+                         f"{first[0].name}: {first[1]}")
+
+
 def _check_dir(run_dir: Path) -> Path:
     """A directory name that never exists, for validating a run without creating anything."""
     return run_dir.with_name(f".{run_dir.name}.check")
@@ -409,8 +447,9 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
       gpus_per_trial: Ray resources per trial (default: 1 if the cluster has GPUs).
 
     Raises:
-      UsageError: a bad sweep (no task, unknown launcher). Per-run problems never raise:
-        they are reported in the summary.
+      UsageError: a bad sweep (no task, unknown launcher), an ``out`` that cannot take it,
+        or no valid run at all (:func:`check_sweep_out`); nothing is written then. Other
+        per-run problems never raise: they are reported in the summary.
       KeyboardInterrupt: after the interrupted run has written its summary.
     """
     from mpo_jax.sweep import report
@@ -420,6 +459,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
     vmap = sweep.vmap if vmap is None else vmap
     out = Path(out)
     runs = expand(sweep)
+    check_sweep_out(sweep, out, runs)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "sweep.json", {"sweep": sweep.to_dict(), "runs": [r.to_dict() for r in runs]})
     finished = FINISHED_OK + (() if retry_failed else FINISHED_FAILED)

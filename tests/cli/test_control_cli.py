@@ -108,3 +108,12 @@ def test_control_refuses_an_existing_run(tmp_path, capsys):
     (run / "config.json").write_text("{}")
     assert main(["control", "--out", str(run)]) == 2
     assert "already holds a run" in capsys.readouterr().err
+
+
+def test_control_refusal_of_a_training_run_gives_no_resume_hint(tmp_path, capsys):
+    run = tmp_path / "trained"
+    (run / "checkpoints" / "100").mkdir(parents=True)
+    (run / "config.json").write_text('{"algo": "mpo"}')
+    assert main(["control", "--out", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "already holds a training run; choose another --out" in err and "--resume" not in err  # control has none

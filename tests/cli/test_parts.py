@@ -145,6 +145,25 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
         store.restore(7, target)
 
 
+def test_opening_for_writing_removes_torn_saves_and_exits_quietly(tmp_path):
+    """A torn save's temporary directory is gone when the store's constructor returns, and
+    a process that opens and closes a store at once (a refused resume) exits without an
+    orbax traceback (orbax's own tmp cleanup ran in a thread that outlived close())."""
+    import subprocess
+    import sys
+
+    ck = tmp_path / "ck"
+    (ck / "8.orbax-checkpoint-tmp-1765900000000000" / "state").mkdir(parents=True)
+    (ck / "notes").mkdir()  # not orbax's: left alone
+    CheckpointStore(ck).close()
+    assert sorted(p.name for p in ck.iterdir()) == ["notes"]
+    code = "import sys; from mpo_jax.cli.checkpoint import CheckpointStore; CheckpointStore(sys.argv[1]).close()"
+    for _ in range(2):
+        done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "empty")], capture_output=True, text=True,
+                              timeout=120)
+        assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+
+
 def test_typed_keys_are_refused():
     with pytest.raises(UsageError, match="typed PRNG key"):
         abstract_state(lambda k: {"key": jax.random.key(0)}, jax.random.PRNGKey(0))

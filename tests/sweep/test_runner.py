@@ -20,10 +20,14 @@ def _rows(out):
         return {r["run"]: r for r in csv.DictReader(f)}
 
 
-def _sweep(**kw):
+def _sweep_doc(**kw):
     doc = {"algo": "sweepfake", "preset": "none", "tasks": ["builtin:point_mass"], "steps": 48, "seeds": 2}
     doc.update(kw)
-    return parse_sweep(doc, name="t")
+    return doc
+
+
+def _sweep(**kw):
+    return parse_sweep(_sweep_doc(**kw), name="t")
 
 
 def test_failures_are_isolated_and_reported(tmp_path):
@@ -249,11 +253,22 @@ def test_a_restart_checks_finished_and_invalid_runs_against_the_sweep_file(tmp_p
     # in a key is refused when the file is read, naming the table.
     with pytest.raises(UsageError, match=r"sweep.config.lerning_rate: unknown sweepfake config key.*did you mean"):
         _sweep(seeds=1, steps=32, config={"lerning_rate": 0.1})
+    # A sweep none of whose runs is valid is refused before anything is written.
     out = tmp_path / "a"
-    typo = run_sweep(_sweep(seeds=1, steps=32, config={"learning_rate": -0.1}), out, log=quiet)
-    assert typo.counts == {"invalid": 1} and "learning_rate=-0.1 is invalid" in typo.rows[0]["message"]
-    fixed = run_sweep(_sweep(seeds=1, steps=32, config={"learning_rate": 0.1}), out, log=quiet)
-    assert fixed.counts == {"completed": 1} and fixed.skipped == [] and fixed.rows[0]["message"] == ""
+    with pytest.raises(UsageError, match=r"none of its 1 runs is valid; the first, .*learning_rate=-0.1 is invalid"):
+        run_sweep(_sweep(seeds=1, steps=32, config={"learning_rate": -0.1}), out, log=quiet)
+    assert not out.exists()
+    # One invalid run among valid ones is recorded, and validated again on the next start.
+    grid = {"run.num_envs": [4, 8]}
+    first = run_sweep(_sweep(seeds=1, steps=32, grid=grid, config={"max_envs": 4}), out, log=quiet)
+    assert first.counts == {"completed": 1, "invalid": 1}
+    wide = next(r["run"] for r in first.rows if r["hp:run.num_envs"] == 8)
+    assert "exceeds max_envs=4" in _rows(out)[wide]["message"]
+    fixed = run_sweep(_sweep(seeds=1, steps=32, grid=grid, config={"max_envs": 8}), out, log=quiet)
+    rows = _rows(out)
+    assert fixed.trained == [wide] and rows[wide]["status"] == "completed" and rows[wide]["message"] == ""
+    narrow = next(name for name in rows if name != wide)  # finished under max_envs=4: kept, not passed off
+    assert rows[narrow]["status"] == "invalid" and "max_envs: 4 -> 8" in rows[narrow]["message"]
 
     # (b) A completed run and a sweep file edited in [config] / [run] (same steps): the
     # run is reported invalid naming the keys, its files stay byte for byte, and putting
@@ -284,6 +299,44 @@ def test_a_restart_checks_finished_and_invalid_runs_against_the_sweep_file(tmp_p
     assert run_sweep(_sweep(seeds=1, steps=32, config={"poison": 1.0}), out, log=quiet).counts == {"nan": 1}
     result = run_sweep(_sweep(seeds=1, steps=32, config={"poison": 1.0, "learning_rate": 0.2}), out, log=quiet)
     assert result.counts == {"invalid": 1} and "learning_rate: 0.05 -> 0.2" in result.rows[0]["message"]
+
+
+def test_an_out_directory_that_cannot_take_the_sweep_is_refused_before_writing(tmp_path, capsys):
+    quiet = lambda _: None
+    sweep = _sweep(seeds=1, steps=32)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    with pytest.raises(UsageError, match="exists and is not a directory"):
+        run_sweep(sweep, afile, log=quiet)
+    assert afile.read_text() == "x"
+    other = tmp_path / "other"  # a finished sweep of another name
+    assert run_sweep(parse_sweep({**_sweep_doc(seeds=1, steps=32)}, name="u"), other, log=quiet).counts == {
+        "completed": 1}
+    before = _tree_bytes(other)
+    with pytest.raises(UsageError, match="holds the sweep 'u', not 't'"):
+        run_sweep(sweep, other, log=quiet)
+    run = other / "runs" / next(iter(_rows(other)))  # a training run's directory
+    with pytest.raises(UsageError, match="is a training run's directory"):
+        run_sweep(sweep, run, log=quiet)
+    (other / "sweep.json").write_text("{not json")
+    with pytest.raises(UsageError, match="sweep.json cannot be read"):
+        run_sweep(parse_sweep(_sweep_doc(seeds=1, steps=32), name="u"), other, log=quiet)
+    clutter = tmp_path / "clutter"
+    clutter.mkdir()
+    (clutter / "notes.txt").write_text("mine")
+    with pytest.raises(UsageError, match="non-empty directory that holds no sweep"):
+        run_sweep(sweep, clutter, log=quiet)
+    assert sorted(p.name for p in clutter.iterdir()) == ["notes.txt"]
+    (other / "sweep.json").unlink()
+    assert {k: v for k, v in _tree_bytes(other).items() if k != "sweep.json"} == {
+        k: v for k, v in before.items() if k != "sweep.json"}
+    # The CLI turns these into exit code 2 with the message, no traceback.
+    spec_file = tmp_path / "t.toml"
+    spec_file.write_text('name = "t"\nalgo = "sweepfake"\npreset = "none"\ntasks = ["builtin:point_mass"]\n'
+                         'steps = 32\nseeds = 1\n')
+    assert main(["sweep", str(spec_file), "--out", str(afile)]) == errors.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "exists and is not a directory" in err and "Traceback" not in err
 
 
 def test_a_retried_nan_run_starts_afresh_and_its_old_directory_is_kept(tmp_path):
