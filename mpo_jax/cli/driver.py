@@ -171,19 +171,18 @@ def split_overrides(overrides: Sequence[str], algo_cls: type, algo_name: str = "
     A key is looked up in both configs; ``run.<key>`` / ``algo.<key>`` pick one
     explicitly. Raises :class:`UsageError` for a malformed, unknown or ambiguous key.
     """
-    run_keys = set(field_names(RunConfig))
+    run_keys = set(field_names(RunConfig)) - {"algo"}  # chosen by --algo, so not listed as settable
     algo_keys = set(field_names(algo_cls))
     to_run: list[str] = []
     to_algo: list[str] = []
     for text in overrides:
         try:
             key, value = parse_override(text)
+            if key in ("algo", "run.algo"):
+                raise UsageError("--set algo=... is not allowed; choose the algorithm with --algo")
             target, key = resolve_key(key, run_keys, algo_keys, algo_name)
         except ConfigError as e:
             raise UsageError(f"--set: {e}") from None
-        head = key.partition(".")[0]
-        if target == "run" and head == "algo":
-            raise UsageError("--set algo=... is not allowed; choose the algorithm with --algo")
         (to_run if target == "run" else to_algo).append(f"{key}={value}")
     return to_run, to_algo
 
@@ -401,8 +400,27 @@ def _load_run(run_dir: str | Path) -> tuple[RunPaths, RunConfig, registry.Algori
     try:
         algo_config = config_from_saved_dict(algorithm.config_cls, algo_dict)
     except (ConfigError, ValueError) as e:
+        other = _algorithms_of(algo_dict, besides=algorithm.name)
+        if other:
+            raise UsageError(f"{paths.config}: 'algo' is {run.algo!r} but its algo_config is a {other} config (was "
+                             f"'algo' edited?); a run continues and evaluates only with the algorithm it was "
+                             f"trained with") from None
         raise UsageError(f"{paths.config}: {algorithm.name} config: {one_line(e)}") from None
     return paths, run, algorithm, algo_config, doc
+
+
+def _algorithms_of(algo_dict: dict[str, Any], besides: str) -> str:
+    """The algorithms (other than ``besides``) whose config reads ``algo_dict``, as "a / b"."""
+    names = []
+    for name in registry.available_algorithms():
+        if name == besides:
+            continue
+        try:
+            config_from_saved_dict(get_algorithm(name).config_cls, algo_dict)
+        except Exception:  # another algorithm's config class refuses it in its own way
+            continue
+        names.append(name)
+    return " / ".join(names)
 
 
 def _restore_latest(paths: RunPaths, trainer: Any, run: RunConfig, read_only: bool, step: int | None = None,
@@ -487,6 +505,11 @@ def check_trained_config(host: Mapping[str, Any], run: RunConfig, algo_config: A
     if not isinstance(saved, Mapping):
         return
     now = json.loads(json.dumps(trained_config(run, algo_config)))  # tuples -> lists, as saved
+    trained_algo = saved.get("run", {}).get("algo")
+    if trained_algo is not None and trained_algo != run.algo:  # say that first, not every key of two configs
+        raise UsageError(f"checkpoint {where} was trained with algo {trained_algo!r}, but {paths.config} is a "
+                         f"{run.algo!r} run; a run continues and evaluates only with the algorithm it was trained "
+                         f"with (move the checkpoint back to its own run directory)")
     # A field added to a config after the checkpoint was written is absent from its record:
     # at its saved default (the legacy value where the config declares one) it is the
     # behaviour the checkpoint was trained with.

@@ -102,9 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--iterations", type=_count, default=50, metavar="N")
     c.add_argument("--horizon", type=_count, default=100, metavar="T")
     c.add_argument("--seed", type=_count, default=0, metavar="S")
-    c.add_argument("--epsilon", type=float, default=1.0, help="lqr-flm: KL bound per iteration")
-    c.add_argument("--samples", type=_count, default=8, metavar="N", help="lqr-flm: rollouts per iteration")
-    c.add_argument("--fixed-epsilon", action="store_true", help="lqr-flm: do not adapt the KL bound")
+    # None = not given: the lqr-flm options are refused with --method ilqr rather than ignored.
+    c.add_argument("--epsilon", type=float, default=None, help="lqr-flm: KL bound per iteration (default 1.0)")
+    c.add_argument("--samples", type=_count, default=None, metavar="N",
+                   help="lqr-flm: rollouts per iteration (default 8)")
+    c.add_argument("--fixed-epsilon", action="store_true", default=None, help="lqr-flm: do not adapt the KL bound")
     c.add_argument("--out", metavar="DIR", help="run directory (must be new or empty)")
     w = sub.add_parser("sweep", help="train every run of a sweep file (grid / random axes, tasks, seeds)",
                        description="Train a sweep: vmapped batches where configs differ only in seed and float "
@@ -272,11 +274,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "control":
             from mpo_jax.cli.control import ControlRunConfig, run_control
 
-            config = ControlRunConfig(
-                method=args.method, env=args.env, iterations=args.iterations, horizon=args.horizon,
-                seed=args.seed, epsilon=args.epsilon, num_samples=args.samples,
-                adapt_epsilon=not args.fixed_epsilon,
-            )
+            flm = {"epsilon": args.epsilon, "num_samples": args.samples,
+                   "adapt_epsilon": None if args.fixed_epsilon is None else not args.fixed_epsilon}
+            given = {k: v for k, v in flm.items() if v is not None}
+            if args.method == "ilqr" and given:
+                flags = {"epsilon": "--epsilon", "num_samples": "--samples", "adapt_epsilon": "--fixed-epsilon"}
+                raise UsageError(f"{', '.join(flags[k] for k in given)}: lqr-flm options; --method ilqr "
+                                 "optimises the task's exact dynamics and takes none of them")
+            config = ControlRunConfig(method=args.method, env=args.env, iterations=args.iterations,
+                                      horizon=args.horizon, seed=args.seed, **given)
             return run_control(config, out=args.out)
         if args.command == "sweep":
             return _sweep(args)

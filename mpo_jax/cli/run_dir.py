@@ -205,6 +205,9 @@ def read_config(paths: RunPaths) -> tuple[RunConfig, dict[str, Any], dict[str, A
         doc = json.loads(paths.config.read_text())
     except (OSError, ValueError) as e:  # ValueError: bad JSON, or bytes that are not UTF-8
         raise UsageError(f"{paths.config} is not valid JSON ({e})") from None
+    if isinstance(doc, dict) and doc.get("kind") == "control":
+        raise UsageError(f"{paths.root} is a run of mpo-jax control (trajectory optimisation), which has no "
+                         "checkpoint to evaluate or continue; eval and --resume take training runs")
     if not isinstance(doc, dict) or "run" not in doc or "algo_config" not in doc:
         raise UsageError(f"{paths.config} lacks the 'run' and 'algo_config' sections of an mpo_jax run")
     version = doc.get("format_version", CONFIG_FORMAT_VERSION)

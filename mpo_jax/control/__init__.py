@@ -12,3 +12,15 @@ Modules:
   ``mjx_tasks``        problems whose dynamics is a MuJoCo MJX step (small MJCF
                        pendulum and cart-pole; ``mujoco`` is imported on use).
 """
+
+import importlib as _importlib
+
+_SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "tasks", "mjx_tasks")
+__all__ = list(_SUBMODULES)
+
+
+def __getattr__(name: str):
+    """``mpo_jax.control.lqr`` etc. without importing each submodule first (imported on first use)."""
+    if name in _SUBMODULES:
+        return _importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -24,6 +24,10 @@ def test_ilqr_swings_the_pendulum_up_and_writes_a_run_dir(tmp_path, capsys):
     assert all(b <= a + 1e-6 for a, b in zip(costs, costs[1:]))  # iLQR only accepts improving steps
     summary = json.loads((run / "summary.json").read_text())
     assert math.cos(summary["final_state"][0]) > 0.95  # upright (theta = 0 mod 2 pi)
+    capsys.readouterr()
+    for argv in (["eval", str(run)], ["train", "--resume", str(run)]):  # no checkpoint: said plainly
+        assert main(argv) == 2
+        assert "is a run of mpo-jax control (trajectory optimisation)" in capsys.readouterr().err
 
 
 @pytest.mark.simulator
@@ -59,6 +63,8 @@ def test_lqr_flm_lowers_the_sample_cost(tmp_path):
     (["control", "--seed", "1e30"], "allowed: 0 to 4294967295"),
     (["control", "--method", "lqr-flm", "--horizon", "1", "--samples", "2"],
      "samples x horizon = 2 x 1 transitions are fewer than the 4 mixture components"),
+    (["control", "--samples", "4", "--fixed-epsilon"],
+     "--samples, --fixed-epsilon: lqr-flm options; --method ilqr optimises the task's exact dynamics"),
 ])
 def test_bad_control_input_exits_2(argv, message, capsys, tmp_path):
     out = tmp_path / "run"

@@ -5,6 +5,7 @@ The fake run: 4 envs x 2 unroll x 3 iterations = 24 env steps per chunk.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -16,6 +17,7 @@ import jax
 import numpy as np
 import pytest
 
+from mpo_jax.cli.errors import UsageError
 from mpo_jax.cli.main import main
 
 PER_CHUNK = 24
@@ -346,6 +348,8 @@ def test_checkpoint_without_a_config_record_falls_back_to_the_shape_check(finish
      "algo_config.iterations_per_chunk: 3 -> 2"),
     (lambda c: c.update(format_version=99), "format_version 99; this mpo_jax reads format_version 1 to 1"),
     (lambda c: c.update(algo="mpo"), "'algo' is 'mpo' but run.algo is 'fake'; the two must agree"),
+    (lambda c: c.update(algo="mpo") or c["run"].update(algo="mpo"),
+     "'algo' is 'mpo' but its algo_config is a fake config (was 'algo' edited?)"),
 ])
 def test_hand_edited_config_is_refused_on_resume(finished_run, tmp_path, capsys, trace_count, edit, message):
     # Edits that keep the state's shapes would otherwise change the curve without a word.
@@ -365,6 +369,19 @@ def test_hand_edited_config_is_refused_on_resume(finished_run, tmp_path, capsys,
     assert main(["eval", str(run)]) == 2 and message in capsys.readouterr().err
     assert trace_count["n"] == n
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+
+
+def test_a_checkpoint_of_another_algorithm_is_refused_by_its_algo_first(finished_run):
+    from mpo_jax.cli.driver import _load_run, check_trained_config
+    from mpo_jax.cli.run_dir import RunPaths
+
+    paths, run, _, algo_config, _ = _load_run(finished_run)
+    where = finished_run / "checkpoints" / "240"
+    host = {"config": {"run": {**dataclasses.asdict(run), "algo": "vmpo"}, "algo_config": {"num_minibatches": 8}}}
+    with pytest.raises(UsageError) as e:
+        check_trained_config(host, run, algo_config, RunPaths(finished_run), where)
+    assert str(e.value).startswith(f"checkpoint {where} was trained with algo 'vmpo', but ")
+    assert "num_minibatches" not in str(e.value)  # not a dump of every differing key
 
 
 @pytest.mark.parametrize("content", [b"\xff\xfe{\"run\":", b'{"run": {"algo": "fake"'])
@@ -525,7 +542,6 @@ def test_bare_train_defaults_to_mpo_on_inverted_pendulum(monkeypatch):
     Stops at the env factory so nothing heavy is imported or compiled."""
     from mpo_jax.agents import registry
     from mpo_jax.cli import driver
-    from mpo_jax.cli.errors import UsageError
 
     mpo = registry.get_algorithm("mpo")
     seen = []

@@ -160,3 +160,16 @@ def test_smallest_mu_search_brackets_and_bisects_to_the_first_workable_mu():
     sol = lqr.solve_lqr_smallest_mu(F, zeros[0], C_ok, zeros[1])
     assert float(sol.mu) == 0.0
     np.testing.assert_allclose(sol.K, plain.K)
+
+
+def test_the_package_reaches_its_submodules_by_attribute():
+    import subprocess
+    import sys
+
+    # A fresh interpreter, so no earlier test has imported the submodules already.
+    code = ("import mpo_jax.control as c, sys; assert 'mpo_jax.control.kl_lqr' not in sys.modules; "
+            "assert c.kl_lqr.__name__ == 'mpo_jax.control.kl_lqr' and callable(c.lqr.lqr_backward_pass)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    with pytest.raises(AttributeError, match="has no attribute 'nope'"):
+        __import__("mpo_jax.control").control.nope

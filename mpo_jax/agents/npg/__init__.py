@@ -8,11 +8,18 @@ default: every iteration takes the full step ``beta x`` of eq. (T5) in
 import dataclasses
 
 from mpo_jax.agents.trpo import PRESETS, TrainState, TRPOConfig, default_run_overrides, make_trainer
+from mpo_jax.configs import require
 
 
 @dataclasses.dataclass(frozen=True)
 class NPGConfig(TRPOConfig):
     line_search: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        # With the line search this would be TRPO under another name (and another run name).
+        require(self, not self.line_search, "line_search", "False (npg is TRPO without the line search; "
+                "--algo trpo has it)")
 
 
 Config = NPGConfig
