@@ -679,9 +679,10 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
         else:
             end = env_steps + -(-(run.total_env_steps - env_steps) // per_chunk) * per_chunk
             rounded = f"; whole chunks end at {end}" if end != run.total_env_steps else ""
+            start = f"{env_steps}" if prepared.resumed or not env_steps else f"{env_steps} (collected before learning)"
             progress.message(
                 f"{'resuming' if prepared.resumed else 'training'} {run.algo} on {run.env} -> {paths.root} "
-                f"({per_chunk} env steps per chunk, from {env_steps} to {run.total_env_steps}{rounded})"
+                f"({per_chunk} env steps per chunk, from {start} to {run.total_env_steps}{rounded})"
             )
             for note in prepared.notes:
                 progress.message(note)

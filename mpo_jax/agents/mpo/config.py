@@ -47,19 +47,28 @@ class MPOConfig:
 
     # E-step (non-parametric q, temperature dual).
     epsilon: float = 0.1  # KL(q||pi) bound (paper, Acme: 0.1)
-    init_temperature: float = 10.0  # softplus(10) in Acme's log-space parameterisation
+    # Acme: 10. Settles at 0.15-0.55 on the builtin tasks; from 10 the E-step is slack
+    # (KL(q||pi) ~ 0 against its 0.1 bound) for the first ~8k env steps (RESULTS.md, MPO dual defaults).
+    init_temperature: float = 1.0
 
     # M-step (decoupled KL constraints).
     epsilon_mean: float = 0.0025  # Acme: 0.0025 (paper range 0.0025-0.1)
-    epsilon_std: float = 1e-6  # Acme: 1e-6 (paper range 1e-6-5e-4)
-    init_alpha_mean: float = 10.0  # Acme
-    init_alpha_std: float = 1000.0  # Acme
+    # Acme: 1e-6 (paper range 1e-6-5e-4). At 1e-6 the policy std stays at init_std for a
+    # whole run (0.50 -> 0.497); at 1e-4 it adapts (0.50 -> 0.32-0.43 on the builtin tasks).
+    epsilon_std: float = 1e-4
+    init_alpha_mean: float = 10.0  # Acme (comes down to its working value within a chunk or two)
+    # Acme: 1000. A softplus dual above ~3 moves ~0.01 per Adam step, so 1000 never comes down to
+    # the 6-23 that epsilon_std=1e-4 needs: the std would stay frozen. The three values here are
+    # the ones the GPU benchmarks ran with (RESULTS.md); Acme's: --set init_temperature=10
+    # --set epsilon_std=1e-6 --set init_alpha_std=1000.
+    init_alpha_std: float = 10.0
     per_dim_constraining: bool = True  # Acme: one multiplier per action dimension
     policy_learning_rate: float = 3e-4  # Acme: 1e-4
     dual_learning_rate: float = 1e-2  # Acme
     dual_floor: float = 1e-8  # duals are softplus(raw) + floor (or exp(raw) + floor, below)
     # "softplus" (Acme) or "log" (exp(raw) + floor: Adam moves the duals by a relative amount per step,
-    # V-MPO's default; mpo_jax.duals). Acme's init_alpha_std=1000 starts the std multiplier high instead.
+    # V-MPO's default; mpo_jax.duals). Not MPO's default: with log, one KL spike ran alpha_mean /
+    # alpha_std up to 1e2-6e4 in 5 of 6 pendulum and cartpole runs (RESULTS.md, MPO dual defaults).
     dual_parametrization: str = "softplus"
     grad_norm_clip: float = 40.0  # Acme
 
@@ -135,8 +144,8 @@ def default_run_overrides() -> dict[str, Any]:
 # Named bundles of overrides, applied under the user's ``--set`` values. ``cpu``
 # shrinks networks and batches so one SGD step costs milliseconds on a laptop CPU
 # and raises the update-to-data ratio so learning is visible within minutes
-# (measured: brax:inverted_pendulum reaches the maximum return 1000 after ~90k env
-# steps, ~45 s of training on 2 cores); ``gpu`` keeps the paper-sized defaults at
+# (measured 2026-12-21: brax:inverted_pendulum reaches the maximum return 1000 after ~53k
+# env steps, ~2 minutes on 2 cores with compilation); ``gpu`` keeps the paper-sized defaults at
 # Brax SAC's batch shape (128 envs, 8 SGD steps of 512 samples per env step).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cpu": {
@@ -153,10 +162,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "replay_capacity": 200_000,
             "min_replay_size": 2_000,
             "epsilon_mean": 0.01,
-            "epsilon_std": 1e-4,
             "critic_learning_rate": 1e-3,
             "policy_learning_rate": 1e-3,
-            "init_temperature": 1.0,
             "target_update_period": 0,
             "target_update_tau": 0.01,
         },
