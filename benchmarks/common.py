@@ -170,19 +170,42 @@ class _PeerOutOfTime(Exception):
 
 
 class Terminated(Exception):
-    """Raised in the main thread on SIGTERM once :func:`stop_on_sigterm` is installed."""
+    """Raised by :func:`check_sigterm` once SIGTERM came (see :func:`stop_on_sigterm`)."""
+
+
+_sigterm_pending = False
+
+
+def _on_sigterm(signum, frame) -> None:
+    global _sigterm_pending
+    if _sigterm_pending:  # a second SIGTERM: stop wherever the main thread is
+        raise Terminated
+    _sigterm_pending = True
 
 
 def stop_on_sigterm() -> None:
-    """Turns SIGTERM (what ``timeout`` sends) into :class:`Terminated`: the run in
-    progress returns what it has (``terminated: True``) and the script writes its JSON
-    and stops, instead of dying with the run's results unwritten."""
+    """Turns SIGTERM (what ``timeout`` sends) into :class:`Terminated` at the next safe
+    point (:func:`check_sigterm`: between chunks of our runs, in the Brax peers' progress
+    callback): the run in progress returns what it has (``terminated: True``) and the
+    script writes its JSON and stops, instead of dying with the run's results unwritten.
+
+    The handler only sets a flag. Raising from it directly, wherever the main thread
+    happened to be inside JAX's dispatch and compilation code, crashed the process once
+    (a segfault in CI, session 13). A second SIGTERM still raises at once."""
     import signal
 
-    def handler(signum, frame):
-        raise Terminated
+    global _sigterm_pending
+    _sigterm_pending = False
+    signal.signal(signal.SIGTERM, _on_sigterm)
 
-    signal.signal(signal.SIGTERM, handler)
+
+def check_sigterm() -> None:
+    """Raises :class:`Terminated` if SIGTERM came since :func:`stop_on_sigterm` (and
+    its handler is still the one installed)."""
+    import signal
+
+    if _sigterm_pending and signal.getsignal(signal.SIGTERM) is _on_sigterm:
+        raise Terminated
 
 
 def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_wall_s: float | None = None,
@@ -256,6 +279,7 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
         print(f"[brax_{algo} {task}] step={step} return={ret:.1f} wall={wall:.0f}s", flush=True)
         if on_update is not None:
             on_update(result())
+        check_sigterm()
         timed_epochs = sum(p["sps"] is not None for p in progress)
         if max_wall_s is not None and wall > max_wall_s and timed_epochs >= 2 and step < num_timesteps:
             raise _PeerOutOfTime
@@ -347,6 +371,7 @@ def run_ours(algo: str, task: str, num_envs: int, total_env_steps: int, seed: in
 
     try:
         while True:
+            check_sigterm()
             steps = int(state.env_steps)
             out_of_time = (max_wall_s is not None and len(chunk_rates) > 0
                            and time.perf_counter() - start > max_wall_s)

@@ -151,11 +151,14 @@ _TORN_SAVE_MARK = ".orbax-checkpoint-tmp"  # orbax names a save in progress "<st
 
 
 def _remove_torn_saves(directory: Path) -> None:
-    """Deletes the temporary directories of saves that never finished."""
-    if directory.is_dir():
-        for p in directory.iterdir():
-            if _TORN_SAVE_MARK in p.name and p.is_dir():
-                shutil.rmtree(p)
+    """Deletes the temporary directories of saves that never finished. Only the primary
+    process does it (as orbax's own cleanup): every process of a multi-host run opens the
+    same directory."""
+    if jax.process_index() != 0 or not directory.is_dir():
+        return
+    for p in directory.iterdir():
+        if _TORN_SAVE_MARK in p.name and p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
 
 
 class CheckpointStore:

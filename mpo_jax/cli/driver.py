@@ -332,6 +332,8 @@ def prepare_new_run(
             raise UsageError(f"{flag} {value} and --set {name}={getattr(run, name)} disagree; give only one of them")
     try:
         algo_config = apply_overrides(algorithm.config_cls(**preset_values.get("algo", {})), algo_sets)
+        # Checks for new runs only (a saved run that predates one still resumes and evaluates).
+        getattr(algo_config, "check_new_run", lambda: None)()
     except (ConfigError, ValueError) as e:
         raise UsageError(f"{algorithm.name} config: {one_line(e)}") from None
     root = Path(out) if out is not None else default_run_dir(algorithm.name, run.env, seed=run.seed)

@@ -136,8 +136,9 @@ def check_sweep_out(sweep: Sweep, out: Path, runs: Sequence[RunSpec]) -> None:
         try:
             name = json.loads(recorded.read_text())["sweep"]["name"]
         except (OSError, ValueError, KeyError, TypeError) as e:
-            raise UsageError(f"{recorded} cannot be read ({type(e).__name__}: {e}); it is kept as it is: "
-                             "delete it to continue the sweep in this directory, or choose another --out") from None
+            raise UsageError(f"{recorded} cannot be read ({type(e).__name__}: {e}); it is kept as it is. To "
+                             f"continue the sweep here, write {{\"sweep\": {{\"name\": \"{sweep.name}\"}}}} into it (the "
+                             "start rewrites it in full); or choose another --out") from None
         if name != sweep.name:
             raise UsageError(f"--out {out} holds the sweep {name!r}, not {sweep.name!r}; choose another --out "
                              "(a sweep continues only in its own directory)")

@@ -237,7 +237,8 @@ def test_mpo_learns_point_mass(train_until):
 def test_mpo_learns_pendulum_swingup(train_until):
     # Known answers: uniform random 2.8, the energy-pumping + PD hand controller 147.
     # Spinning the pendulum round is a local optimum worth ~85-95; passing 140 means
-    # MPO learned to swing up and balance (it reaches ~152 at ~50k env steps here).
+    # MPO learned to swing up and balance (~152 at ~50k env steps here, measured with the dual
+    # defaults before session 13; with today's, the cpu preset passed 140 at 53-59k: RESULTS.md).
     trainer = _trainer(_learning_config(), task="builtin:pendulum", num_envs=16)
     before, returns, steps = train_until(trainer, 140.0, max_chunks=30)
     print("pendulum eval returns", before, returns, "env steps", steps)

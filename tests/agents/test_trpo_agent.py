@@ -72,7 +72,11 @@ def test_npg_module_is_trpo_without_line_search():
     trpo = registry.get_algorithm("trpo")
     assert npg.config_cls().line_search is False and trpo.config_cls().line_search is True
     with pytest.raises(ValueError, match=r"line_search=True is invalid; allowed: False \(npg is TRPO without"):
-        npg.config_cls(line_search=True)  # would be TRPO under npg's name
+        npg.config_cls(line_search=True).check_new_run()  # would be TRPO under npg's name
+    from mpo_jax.configs import config_from_saved_dict
+
+    saved = config_from_saved_dict(npg.config_cls, {"line_search": True})  # an NPG run saved before: still loads
+    assert saved.line_search is True
     assert "cpu" in npg.presets and "cpu" in trpo.presets
     trainer = npg.make_trainer(npg.config_cls(**TINY), make_env("builtin:cartpole", 8), make_env("builtin:cartpole", 4))
     state, metrics = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))

@@ -55,6 +55,23 @@ def test_write_json_is_atomic(tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["r.json"]
 
 
+def test_sigterm_is_deferred_to_a_safe_point_and_a_second_one_stops_at_once():
+    import os
+    import signal
+
+    common.stop_on_sigterm()
+    try:
+        common.check_sigterm()  # nothing came: no-op
+        os.kill(os.getpid(), signal.SIGTERM)  # the handler only records it ...
+        with pytest.raises(common.Terminated):
+            common.check_sigterm()  # ... and the next safe point raises
+        with pytest.raises(common.Terminated):
+            os.kill(os.getpid(), signal.SIGTERM)  # a second one raises where it lands
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    common.check_sigterm()  # the handler is gone: a stale flag no longer raises
+
+
 def test_run_ours_returns_what_it_has_on_sigterm_and_reports_progress():
     import os
     import signal

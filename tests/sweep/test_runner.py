@@ -319,17 +319,20 @@ def test_an_out_directory_that_cannot_take_the_sweep_is_refused_before_writing(t
     with pytest.raises(UsageError, match="is a training run's directory"):
         run_sweep(sweep, run, log=quiet)
     (other / "sweep.json").write_text("{not json")
-    with pytest.raises(UsageError, match="sweep.json cannot be read"):
+    with pytest.raises(UsageError, match="sweep.json cannot be read") as e:
         run_sweep(parse_sweep(_sweep_doc(seeds=1, steps=32), name="u"), other, log=quiet)
+    assert '{"sweep": {"name": "u"}}' in str(e.value)
     clutter = tmp_path / "clutter"
     clutter.mkdir()
     (clutter / "notes.txt").write_text("mine")
     with pytest.raises(UsageError, match="non-empty directory that holds no sweep"):
         run_sweep(sweep, clutter, log=quiet)
     assert sorted(p.name for p in clutter.iterdir()) == ["notes.txt"]
-    (other / "sweep.json").unlink()
     assert {k: v for k, v in _tree_bytes(other).items() if k != "sweep.json"} == {
         k: v for k, v in before.items() if k != "sweep.json"}
+    (other / "sweep.json").write_text('{"sweep": {"name": "u"}}')  # as the message says: the sweep continues
+    again = run_sweep(parse_sweep(_sweep_doc(seeds=1, steps=32), name="u"), other, log=quiet)
+    assert again.counts == {"completed": 1} and len(again.skipped) == 1
     # The CLI turns these into exit code 2 with the message, no traceback.
     spec_file = tmp_path / "t.toml"
     spec_file.write_text('name = "t"\nalgo = "sweepfake"\npreset = "none"\ntasks = ["builtin:point_mass"]\n'

@@ -15,9 +15,9 @@ from mpo_jax.configs import require
 class NPGConfig(TRPOConfig):
     line_search: bool = False
 
-    def __post_init__(self):
-        super().__post_init__()
-        # With the line search this would be TRPO under another name (and another run name).
+    def check_new_run(self) -> None:
+        """Refuses ``line_search=True`` for a new run: that is TRPO under NPG's name. Not in
+        ``__post_init__``, so an NPG run saved with it (accepted before) still resumes."""
         require(self, not self.line_search, "line_search", "False (npg is TRPO without the line search; "
                 "--algo trpo has it)")
 
