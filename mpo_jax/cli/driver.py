@@ -506,12 +506,12 @@ def check_trained_config(host: Mapping[str, Any], run: RunConfig, algo_config: A
     saved = host.get("config")
     if not isinstance(saved, Mapping):
         return
-    now = json.loads(json.dumps(trained_config(run, algo_config)))  # tuples -> lists, as saved
     trained_algo = saved.get("run", {}).get("algo")
     if trained_algo is not None and trained_algo != run.algo:  # say that first, not every key of two configs
         raise UsageError(f"checkpoint {where} was trained with algo {trained_algo!r}, but {paths.config} is a "
                          f"{run.algo!r} run; a run continues and evaluates only with the algorithm it was trained "
                          f"with (move the checkpoint back to its own run directory)")
+    now = json.loads(json.dumps(trained_config(run, algo_config)))  # tuples -> lists, as saved
     # A field added to a config after the checkpoint was written is absent from its record:
     # at its saved default (the legacy value where the config declares one) it is the
     # behaviour the checkpoint was trained with.

@@ -202,7 +202,7 @@ def _sweep(args: argparse.Namespace) -> int:
         from pathlib import Path
 
         runs = expand(sweep)
-        check_sweep_out(sweep, Path(out), runs)
+        check_sweep_out(sweep, Path(out))  # each run is validated below
         prepared = [(r, _prepare(r, _check_dir(run_dir_of(Path(out), r)))) for r in runs]
         units = plan_units(prepared, sweep.vmap and not args.no_vmap, sweep.max_batch)
         print(f"{len(runs)} run{'s' * (len(runs) != 1)} in {len(units)} program{'s' * (len(units) != 1)} -> {out}")
@@ -274,15 +274,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "control":
             from mpo_jax.cli.control import ControlRunConfig, run_control
 
-            flm = {"epsilon": args.epsilon, "num_samples": args.samples,
-                   "adapt_epsilon": None if args.fixed_epsilon is None else not args.fixed_epsilon}
-            given = {k: v for k, v in flm.items() if v is not None}
+            # (flag, ControlRunConfig field, value); --fixed-epsilon is None or True.
+            flm = [("--epsilon", "epsilon", args.epsilon), ("--samples", "num_samples", args.samples),
+                   ("--fixed-epsilon", "adapt_epsilon", None if args.fixed_epsilon is None else False)]
+            given = [(flag, field, value) for flag, field, value in flm if value is not None]
             if args.method == "ilqr" and given:
-                flags = {"epsilon": "--epsilon", "num_samples": "--samples", "adapt_epsilon": "--fixed-epsilon"}
-                raise UsageError(f"{', '.join(flags[k] for k in given)}: lqr-flm options; --method ilqr "
+                raise UsageError(f"{', '.join(flag for flag, _, _ in given)}: lqr-flm options; --method ilqr "
                                  "optimises the task's exact dynamics and takes none of them")
             config = ControlRunConfig(method=args.method, env=args.env, iterations=args.iterations,
-                                      horizon=args.horizon, seed=args.seed, **given)
+                                      horizon=args.horizon, seed=args.seed,
+                                      **{field: value for _, field, value in given})
             return run_control(config, out=args.out)
         if args.command == "sweep":
             return _sweep(args)

@@ -119,19 +119,17 @@ def check_launcher(sweep: Sweep, launcher: str) -> None:
                          "configs); give preset = \"gpu\", \"cpu\" or \"none\" in the sweep file")
 
 
-def check_sweep_out(sweep: Sweep, out: Path, runs: Sequence[RunSpec]) -> None:
+def check_sweep_out(sweep: Sweep, out: Path) -> bool:
     """Refuses, before anything is written, an ``out`` that cannot take this sweep: a
     file, a training run's directory, a non-empty directory that holds no sweep, or the
-    directory of a sweep of another name. Into a new (or empty) ``out`` it also refuses a
-    sweep none of whose runs is valid (a misspelt task or a bad ``[config]`` value), naming
-    the first problem, rather than filling a directory with ``invalid`` runs.
+    directory of a sweep of another name. Returns whether ``out`` is new (or empty).
     """
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a directory; choose another --out")
-    recorded = out / "sweep.json"
     if (out / "config.json").exists():
         raise UsageError(f"--out {out} is a training run's directory (it holds config.json), not a sweep's; "
                          "choose another --out")
+    recorded = out / "sweep.json"
     if recorded.exists():
         try:
             name = json.loads(recorded.read_text())["sweep"]["name"]
@@ -142,10 +140,17 @@ def check_sweep_out(sweep: Sweep, out: Path, runs: Sequence[RunSpec]) -> None:
         if name != sweep.name:
             raise UsageError(f"--out {out} holds the sweep {name!r}, not {sweep.name!r}; choose another --out "
                              "(a sweep continues only in its own directory)")
-        return
+        return False
     if out.is_dir() and any(out.iterdir()):
         raise UsageError(f"--out {out} is a non-empty directory that holds no sweep (no sweep.json); choose an "
                          "empty or new directory")
+    return True
+
+
+def _refuse_if_no_run_is_valid(sweep: Sweep, out: Path, runs: Sequence[RunSpec]) -> None:
+    """Refuses a sweep none of whose runs is valid (a misspelt task or a bad ``[config]``
+    value), naming the first problem, rather than filling a new directory with ``invalid``
+    runs. Stops at the first valid run."""
     first: tuple[RunSpec, UsageError] | None = None
     for spec in runs:
         try:
@@ -448,8 +453,9 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
       gpus_per_trial: Ray resources per trial (default: 1 if the cluster has GPUs).
 
     Raises:
-      UsageError: a bad sweep (no task, unknown launcher), an ``out`` that cannot take it,
-        or no valid run at all (:func:`check_sweep_out`); nothing is written then. Other
+      UsageError: a bad sweep (no task, unknown launcher), an ``out`` that cannot take it
+        (:func:`check_sweep_out`), or, into a new ``out``, no valid run at all; nothing is
+        written then. Other
         per-run problems never raise: they are reported in the summary.
       KeyboardInterrupt: after the interrupted run has written its summary.
     """
@@ -460,7 +466,8 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
     vmap = sweep.vmap if vmap is None else vmap
     out = Path(out)
     runs = expand(sweep)
-    check_sweep_out(sweep, out, runs)
+    if check_sweep_out(sweep, out):
+        _refuse_if_no_run_is_valid(sweep, out, runs)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "sweep.json", {"sweep": sweep.to_dict(), "runs": [r.to_dict() for r in runs]})
     finished = FINISHED_OK + (() if retry_failed else FINISHED_FAILED)
