@@ -1,10 +1,14 @@
-"""``mpo-jax control``: trajectory optimisation runs (iLQR, LQR with fitted local models).
+"""``mpo-jax control``: trajectory optimisation runs (iLQR, LQR with fitted local models,
+guided policy search).
 
 A run directory holds ``config.json``, ``metrics.jsonl`` (one record per
 iteration: ``control/cost`` and the method's own diagnostics), ``cost_curve.png``
 and ``summary.json``, like a training run. ``env_steps`` counts real environment
-transitions sampled (LQR-FLM: iterations x rollouts x horizon); iLQR plans through
-the known model and samples none, so there it counts iterations.
+transitions sampled (LQR-FLM: iterations x rollouts x horizon; GPS: iterations x
+conditions x rollouts x horizon); iLQR plans through the known model and samples
+none, so there it counts iterations. GPS's ``control/cost`` is its global policy's
+(the mean over conditions of the deterministic policy's total cost), its local
+controllers' is ``control/local_cost``.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from mpo_jax.cli.errors import EXIT_NAN, EXIT_OK, UsageError
 from mpo_jax.cli.metrics import MetricsWriter, first_non_finite
 from mpo_jax.cli.run_dir import RunPaths, check_new_run_dir, claim_run_dir, default_run_dir, versions, write_json
 
-METHODS = ("ilqr", "lqr-flm")
+METHODS = ("ilqr", "lqr-flm", "gps")
+SAMPLED = ("lqr-flm", "gps")  # methods that fit dynamics to rollouts
 # --env name -> (module of mpo_jax.control, problem constructor). ``mjx:`` problems
 # step a small MuJoCo MJX model (``mpo_jax.control.mjx_tasks``; compiling them takes
 # tens of seconds on a CPU).
@@ -40,34 +45,36 @@ class ControlRunConfig:
     iterations: int = 50
     horizon: int = 100
     seed: int = 0
-    epsilon: float = 1.0  # lqr-flm: KL bound per iteration
-    num_samples: int = 8  # lqr-flm: rollouts per iteration
+    epsilon: float = 1.0  # lqr-flm, gps: KL bound per iteration (gps: of each local controller to the policy)
+    num_samples: int = 8  # lqr-flm, gps: rollouts per iteration (gps: per condition)
     adapt_epsilon: bool = True  # lqr-flm: adapt the bound from predicted vs actual improvement
-    action_std: float = 0.3  # lqr-flm: std of the initial controller
+    action_std: float = 0.3  # lqr-flm, gps: std of the initial (local) controller
+    conditions: int = 4  # gps: initial states the one policy is trained from (x0 and draws around it)
+    condition_spread: float = 0.3  # gps: std of those draws around the task's x0
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise UsageError(f"unknown method {self.method!r}; allowed: {', '.join(METHODS)}")
         if self.env not in TASKS:
             raise UsageError(f"control task {self.env!r} is not available; allowed: {', '.join(TASKS)}")
-        for name in ("iterations", "horizon", "num_samples"):
+        for name in ("iterations", "horizon", "num_samples", "conditions"):
             if getattr(self, name) < 1:
                 raise UsageError(f"{name}={getattr(self, name)} is invalid; allowed: >= 1")
-        if self.method == "lqr-flm" and self.num_samples < 2:
-            raise UsageError("num_samples must be >= 2 for lqr-flm (the dynamics fit needs several rollouts)")
-        for name in ("epsilon", "action_std"):
+        if self.method in SAMPLED and self.num_samples < 2:
+            raise UsageError(f"num_samples must be >= 2 for {self.method} (the dynamics fit needs several rollouts)")
+        for name in ("epsilon", "action_std", "condition_spread"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise UsageError(f"{name}={value!r} is invalid; allowed: finite and > 0")
         if not 0 <= self.seed < 2**32:
             raise UsageError(f"seed={self.seed} is invalid; allowed: 0 to {2**32 - 1}")
-        if self.method == "lqr-flm":
+        if self.method in SAMPLED:
             from mpo_jax.control.lqr_flm import LQRFLMConfig
 
             components = LQRFLMConfig().num_components
             if self.num_samples * self.horizon < components:
                 raise UsageError(f"samples x horizon = {self.num_samples} x {self.horizon} transitions are fewer than "
-                                 f"the {components} mixture components of lqr-flm's dynamics prior; allowed: "
+                                 f"the {components} mixture components of {self.method}'s dynamics prior; allowed: "
                                  f"samples x horizon >= {components}")
 
 
@@ -127,6 +134,35 @@ def _lqr_flm_records(config: ControlRunConfig):
     yield {"summary": {"iterations": config.iterations, "samples": config.iterations * config.num_samples}}
 
 
+def _gps_records(config: ControlRunConfig):
+    import jax
+
+    from mpo_jax.control import gps
+
+    problem = _problem(config)
+    key = jax.random.PRNGKey(config.seed)
+    k_cond, k_init, key = jax.random.split(key, 3)
+    conditions = gps.default_conditions(problem, config.conditions, config.condition_spread, k_cond)
+    gps_config = gps.GPSConfig(num_samples=config.num_samples, epsilon=config.epsilon,
+                               initial_controller_std=config.action_std)
+    init, step, mean_fn = gps.make_gps(problem, conditions, gps_config)
+    step = jax.jit(step)
+    state = init(k_init)
+    per_iteration = config.conditions * config.num_samples * problem.horizon
+    for i in range(config.iterations):
+        key, sub = jax.random.split(key)
+        state, m = step(sub, state)
+        m = jax.device_get(m)
+        yield {"env_steps": (i + 1) * per_iteration, "iteration": i + 1, "control/cost": float(m.policy_cost),
+               "control/local_cost": float(m.local_cost), "control/kl": float(m.kl), "control/eta": float(m.eta),
+               "control/success": float(m.success), "control/s_loss": float(m.s_loss_after),
+               "control/policy_std": float(m.policy_std)}
+    per_condition = jax.vmap(lambda x0: gps.policy_rollout_cost(problem, lambda x: mean_fn(state.params, x), x0))(
+        conditions)
+    yield {"summary": {"iterations": config.iterations, "conditions": [[float(v) for v in c] for c in conditions],
+                       "policy_cost_per_condition": [float(c) for c in jax.device_get(per_condition)]}}
+
+
 def _plot(records: list[dict[str, Any]], path: Path, title: str) -> None:
     import matplotlib
 
@@ -155,7 +191,7 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
     write_json(paths.config, {"kind": "control", "control_config": dataclasses.asdict(config), "versions": versions()})
     records: list[dict[str, Any]] = []
     summary: dict[str, Any] = {"status": "done"}
-    generator = _ilqr_records(config) if config.method == "ilqr" else _lqr_flm_records(config)
+    generator = {"ilqr": _ilqr_records, "lqr-flm": _lqr_flm_records, "gps": _gps_records}[config.method](config)
     exit_code = EXIT_OK
     with MetricsWriter(paths.metrics) as writer:
         try:

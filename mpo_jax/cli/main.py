@@ -94,8 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--step", type=_count, metavar="N", help="checkpoint env step (default: latest)")
     e.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
-    c = sub.add_parser("control", help="trajectory optimisation: iLQR or LQR with fitted local models (LQR-FLM)")
-    c.add_argument("--method", default="ilqr", help="ilqr or lqr-flm")
+    c = sub.add_parser("control", help="trajectory optimisation: iLQR, LQR with fitted local models (LQR-FLM), "
+                       "or guided policy search (GPS: a neural policy trained from LQR-FLM's local controllers)")
+    c.add_argument("--method", default="ilqr", help="ilqr, lqr-flm or gps")
     c.add_argument("--env", default="builtin:pendulum",
                    help="builtin:pendulum, builtin:cartpole_swingup, builtin:point_mass, "
                         "mjx:pendulum or mjx:cartpole_swingup (MuJoCo MJX dynamics)")
@@ -103,10 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--horizon", type=_count, default=100, metavar="T")
     c.add_argument("--seed", type=_count, default=0, metavar="S")
     # None = not given: the lqr-flm options are refused with --method ilqr rather than ignored.
-    c.add_argument("--epsilon", type=float, default=None, help="lqr-flm: KL bound per iteration (default 1.0)")
+    c.add_argument("--epsilon", type=float, default=None,
+                   help="lqr-flm, gps: KL bound per iteration and local controller (default 1.0)")
     c.add_argument("--samples", type=_count, default=None, metavar="N",
-                   help="lqr-flm: rollouts per iteration (default 8)")
+                   help="lqr-flm, gps: rollouts per iteration (gps: per condition; default 8)")
     c.add_argument("--fixed-epsilon", action="store_true", default=None, help="lqr-flm: do not adapt the KL bound")
+    c.add_argument("--conditions", type=_count, default=None, metavar="M",
+                   help="gps: initial states the policy is trained from (default 4)")
     c.add_argument("--out", metavar="DIR", help="run directory (must be new or empty)")
     w = sub.add_parser("sweep", help="train every run of a sweep file (grid / random axes, tasks, seeds)",
                        description="Train a sweep: vmapped batches where configs differ only in seed and float "
@@ -274,16 +278,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "control":
             from mpo_jax.cli.control import ControlRunConfig, run_control
 
-            # (flag, ControlRunConfig field, value); --fixed-epsilon is None or True.
-            flm = [("--epsilon", "epsilon", args.epsilon), ("--samples", "num_samples", args.samples),
-                   ("--fixed-epsilon", "adapt_epsilon", None if args.fixed_epsilon is None else False)]
-            given = [(flag, field, value) for flag, field, value in flm if value is not None]
-            if args.method == "ilqr" and given:
-                raise UsageError(f"{', '.join(flag for flag, _, _ in given)}: lqr-flm options; --method ilqr "
-                                 "optimises the task's exact dynamics and takes none of them")
+            # (flag, ControlRunConfig field, value, methods that take it); --fixed-epsilon is None or True.
+            options = [("--epsilon", "epsilon", args.epsilon, ("lqr-flm", "gps")),
+                       ("--samples", "num_samples", args.samples, ("lqr-flm", "gps")),
+                       ("--fixed-epsilon", "adapt_epsilon", None if args.fixed_epsilon is None else False,
+                        ("lqr-flm",)),
+                       ("--conditions", "conditions", args.conditions, ("gps",))]
+            given = [option for option in options if option[2] is not None]
+            from mpo_jax.cli.control import METHODS
+
+            refused = [option for option in given if args.method in METHODS and args.method not in option[3]]
+            if refused:
+                flags = ", ".join(f"{flag} ({'/'.join(methods)} only)" for flag, _, _, methods in refused)
+                raise UsageError(f"{flags}: not an option of --method {args.method}")
             config = ControlRunConfig(method=args.method, env=args.env, iterations=args.iterations,
                                       horizon=args.horizon, seed=args.seed,
-                                      **{field: value for _, field, value in given})
+                                      **{field: value for _, field, value, _ in given})
             return run_control(config, out=args.out)
         if args.command == "sweep":
             return _sweep(args)

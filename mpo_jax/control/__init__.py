@@ -8,6 +8,9 @@ Modules:
                        normal-inverse-Wishart prior from a Gaussian mixture).
   ``kl_lqr``           KL-constrained trajectory update (LQR on ``c / eta - log p_bar``).
   ``lqr_flm``          sample -> fit local models -> KL-constrained update iterations.
+  ``gps``              guided policy search (mirror descent): a neural policy trained
+                       by supervised learning from LQR-FLM-style local controllers
+                       that are KL-bounded to it.
   ``tasks``            differentiable task definitions built on ``envs.builtin``.
   ``mjx_tasks``        problems whose dynamics is a MuJoCo MJX step (small MJCF
                        pendulum and cart-pole; ``mujoco`` is imported on use).
@@ -15,7 +18,7 @@ Modules:
 
 import importlib as _importlib
 
-_SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "tasks", "mjx_tasks")
+_SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "gps", "tasks", "mjx_tasks")
 __all__ = list(_SUBMODULES)
 
 

@@ -44,6 +44,21 @@ def test_ilqr_through_mjx_dynamics(tmp_path):
     assert config["env"] == "mjx:pendulum" and config["horizon"] == 60
 
 
+def test_gps_trains_one_policy_from_several_conditions(tmp_path):
+    run = tmp_path / "gps"
+    assert main(["control", "--method", "gps", "--env", "builtin:point_mass", "--horizon", "30", "--iterations", "8",
+                 "--conditions", "3", "--samples", "4", "--out", str(run)]) == 0
+    records = _records(run)
+    assert records[-1]["env_steps"] == 8 * 3 * 4 * 30  # iterations x conditions x rollouts x horizon
+    assert records[-1]["control/cost"] < 0.7 * records[0]["control/cost"]  # the global policy's cost
+    assert all(r["control/success"] == 1.0 and "control/local_cost" in r for r in records)
+    summary = json.loads((run / "summary.json").read_text())
+    assert len(summary["conditions"]) == 3 and len(summary["policy_cost_per_condition"]) == 3
+    # The summary's per-condition costs are the last record's, averaged.
+    assert math.isclose(sum(summary["policy_cost_per_condition"]) / 3, records[-1]["control/cost"], rel_tol=1e-5)
+    assert json.loads((run / "config.json").read_text())["control_config"]["method"] == "gps"
+
+
 def test_lqr_flm_lowers_the_sample_cost(tmp_path):
     run = tmp_path / "flm"
     assert main(["control", "--method", "lqr-flm", "--env", "builtin:point_mass", "--horizon", "30",
@@ -54,7 +69,7 @@ def test_lqr_flm_lowers_the_sample_cost(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["control", "--method", "ddp"], "unknown method 'ddp'; allowed: ilqr, lqr-flm"),
+    (["control", "--method", "ddp"], "unknown method 'ddp'; allowed: ilqr, lqr-flm, gps"),
     (["control", "--env", "dmc:CheetahRun"], "control task 'dmc:CheetahRun' is not available"),
     (["control", "--env", "mjx:humanoid"], "allowed: builtin:pendulum, builtin:cartpole_swingup, "
                                            "builtin:point_mass, mjx:pendulum, mjx:cartpole_swingup"),
@@ -64,7 +79,11 @@ def test_lqr_flm_lowers_the_sample_cost(tmp_path):
     (["control", "--method", "lqr-flm", "--horizon", "1", "--samples", "2"],
      "samples x horizon = 2 x 1 transitions are fewer than the 4 mixture components"),
     (["control", "--samples", "4", "--fixed-epsilon"],
-     "--samples, --fixed-epsilon: lqr-flm options; --method ilqr optimises the task's exact dynamics"),
+     "--samples (lqr-flm/gps only), --fixed-epsilon (lqr-flm only): not an option of --method ilqr"),
+    (["control", "--method", "lqr-flm", "--conditions", "3"], "--conditions (gps only): not an option of --method lqr-flm"),
+    (["control", "--method", "gps", "--fixed-epsilon"], "--fixed-epsilon (lqr-flm only): not an option of --method gps"),
+    (["control", "--method", "gps", "--conditions", "0"], "conditions=0 is invalid; allowed: >= 1"),
+    (["control", "--method", "gps", "--samples", "1"], "num_samples must be >= 2 for gps"),
 ])
 def test_bad_control_input_exits_2(argv, message, capsys, tmp_path):
     out = tmp_path / "run"
