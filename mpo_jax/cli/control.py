@@ -1,5 +1,5 @@
 """``mpo-jax control``: trajectory optimisation runs (iLQR, LQR with fitted local models,
-guided policy search).
+guided policy search, DAgger and PLATO with iLQR experts).
 
 A run directory holds ``config.json``, ``metrics.jsonl`` (one record per
 iteration: ``control/cost`` and the method's own diagnostics), ``cost_curve.png``
@@ -8,7 +8,9 @@ transitions sampled (LQR-FLM: iterations x rollouts x horizon; GPS: iterations x
 conditions x rollouts x horizon); iLQR plans through the known model and samples
 none, so there it counts iterations. GPS's ``control/cost`` is its global policy's
 (the mean over conditions of the deterministic policy's total cost), its local
-controllers' is ``control/local_cost``.
+controllers' is ``control/local_cost``; so is DAgger's and PLATO's learner's (the
+experts' is ``control/expert_cost``), and their ``env_steps`` count iterations x
+conditions x rollouts x horizon as GPS's do.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from mpo_jax.cli.errors import EXIT_NAN, EXIT_OK, UsageError
 from mpo_jax.cli.metrics import MetricsWriter, first_non_finite
 from mpo_jax.cli.run_dir import RunPaths, check_new_run_dir, claim_run_dir, default_run_dir, versions, write_json
 
-METHODS = ("ilqr", "lqr-flm", "gps")
+METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato")
+IMITATION = ("gps", "dagger", "plato")  # methods that train one policy from several initial states
 SAMPLED = ("lqr-flm", "gps")  # methods that fit dynamics to rollouts
 # --env name -> (module of mpo_jax.control, problem constructor). ``mjx:`` problems
 # step a small MuJoCo MJX model (``mpo_jax.control.mjx_tasks``; compiling them takes
@@ -49,8 +52,8 @@ class ControlRunConfig:
     num_samples: int = 8  # lqr-flm, gps: rollouts per iteration (gps: per condition)
     adapt_epsilon: bool = True  # lqr-flm: adapt the bound from predicted vs actual improvement
     action_std: float = 0.3  # lqr-flm, gps: std of the initial (local) controller
-    conditions: int = 4  # gps: initial states the one policy is trained from (x0 and draws around it)
-    condition_spread: float = 0.3  # gps: std of those draws around the task's x0
+    conditions: int = 4  # gps, dagger, plato: initial states the one policy is trained from (x0 and draws around it)
+    condition_spread: float = 0.3  # gps, dagger, plato: std of those draws around the task's x0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -157,10 +160,45 @@ def _gps_records(config: ControlRunConfig):
                "control/local_cost": float(m.local_cost), "control/kl": float(m.kl), "control/eta": float(m.eta),
                "control/success": float(m.success), "control/s_loss": float(m.s_loss_after),
                "control/policy_std": float(m.policy_std)}
-    per_condition = jax.vmap(lambda x0: gps.policy_rollout_cost(problem, lambda x: mean_fn(state.params, x), x0))(
-        conditions)
-    yield {"summary": {"iterations": config.iterations, "conditions": [[float(v) for v in c] for c in conditions],
-                       "policy_cost_per_condition": [float(c) for c in jax.device_get(per_condition)]}}
+    yield _policy_summary(config, problem, conditions, lambda x: mean_fn(state.params, x))
+
+
+def _policy_summary(config: ControlRunConfig, problem, conditions, policy) -> dict:
+    import jax
+
+    from mpo_jax.control.gps import policy_rollout_cost
+
+    per_condition = jax.vmap(lambda x0: policy_rollout_cost(problem, policy, x0))(conditions)
+    return {"summary": {"iterations": config.iterations, "conditions": [[float(v) for v in c] for c in conditions],
+                        "policy_cost_per_condition": [float(c) for c in jax.device_get(per_condition)]}}
+
+
+def _dagger_records(config: ControlRunConfig):
+    import jax
+
+    from mpo_jax.control import dagger, gps
+
+    problem = _problem(config)
+    key = jax.random.PRNGKey(config.seed)
+    k_cond, k_init, key = jax.random.split(key, 3)
+    conditions = gps.default_conditions(problem, config.conditions, config.condition_spread, k_cond)
+    per_iteration = config.conditions * config.num_samples * problem.horizon
+    dagger_config = dagger.DAggerConfig(method=config.method, num_samples=config.num_samples,
+                                        capacity=max(dagger.DAggerConfig().capacity, per_iteration * config.iterations))
+    init, step, mean_fn, experts = dagger.make_dagger(problem, conditions, dagger_config)
+    step = jax.jit(step)
+    state = init(k_init)
+    for i in range(config.iterations):
+        key, sub = jax.random.split(key)
+        state, m = step(sub, state)
+        m = jax.device_get(m)
+        yield {"env_steps": (i + 1) * per_iteration, "iteration": i + 1, "control/cost": float(m.policy_cost),
+               "control/expert_cost": float(m.expert_cost), "control/rollout_cost": float(m.rollout_cost),
+               "control/loss": float(m.loss), "control/dataset_size": float(m.dataset_size),
+               "control/beta": float(m.beta), "control/teacher_kl": float(m.teacher_kl)}
+    summary = _policy_summary(config, problem, conditions, lambda x: mean_fn(state.params, x))
+    summary["summary"]["expert_cost_per_condition"] = [float(c) for c in jax.device_get(experts.cost)]
+    yield summary
 
 
 def _plot(records: list[dict[str, Any]], path: Path, title: str) -> None:
@@ -191,7 +229,8 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
     write_json(paths.config, {"kind": "control", "control_config": dataclasses.asdict(config), "versions": versions()})
     records: list[dict[str, Any]] = []
     summary: dict[str, Any] = {"status": "done"}
-    generator = {"ilqr": _ilqr_records, "lqr-flm": _lqr_flm_records, "gps": _gps_records}[config.method](config)
+    generator = {"ilqr": _ilqr_records, "lqr-flm": _lqr_flm_records, "gps": _gps_records,
+                 "dagger": _dagger_records, "plato": _dagger_records}[config.method](config)
     exit_code = EXIT_OK
     with MetricsWriter(paths.metrics) as writer:
         try:

@@ -95,8 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
     c = sub.add_parser("control", help="trajectory optimisation: iLQR, LQR with fitted local models (LQR-FLM), "
-                       "or guided policy search (GPS: a neural policy trained from LQR-FLM's local controllers)")
-    c.add_argument("--method", default="ilqr", help="ilqr, lqr-flm or gps")
+                       "guided policy search (GPS: a neural policy trained from LQR-FLM's local controllers), "
+                       "DAgger or PLATO (a neural policy imitating iLQR experts)")
+    c.add_argument("--method", default="ilqr", help="ilqr, lqr-flm, gps, dagger or plato")
     c.add_argument("--env", default="builtin:pendulum",
                    help="builtin:pendulum, builtin:cartpole_swingup, builtin:point_mass, "
                         "mjx:pendulum or mjx:cartpole_swingup (MuJoCo MJX dynamics)")
@@ -107,10 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--epsilon", type=float, default=None,
                    help="lqr-flm, gps: KL bound per iteration and local controller (default 1.0)")
     c.add_argument("--samples", type=_count, default=None, metavar="N",
-                   help="lqr-flm, gps: rollouts per iteration (gps: per condition; default 8)")
+                   help="lqr-flm, gps, dagger, plato: rollouts per iteration (per condition but for lqr-flm; "
+                        "default 8)")
     c.add_argument("--fixed-epsilon", action="store_true", default=None, help="lqr-flm: do not adapt the KL bound")
     c.add_argument("--conditions", type=_count, default=None, metavar="M",
-                   help="gps: initial states the policy is trained from (default 4)")
+                   help="gps, dagger, plato: initial states the policy is trained from (default 4)")
     c.add_argument("--out", metavar="DIR", help="run directory (must be new or empty)")
     w = sub.add_parser("sweep", help="train every run of a sweep file (grid / random axes, tasks, seeds)",
                        description="Train a sweep: vmapped batches where configs differ only in seed and float "
@@ -280,10 +282,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             # (flag, ControlRunConfig field, value, methods that take it); --fixed-epsilon is None or True.
             options = [("--epsilon", "epsilon", args.epsilon, ("lqr-flm", "gps")),
-                       ("--samples", "num_samples", args.samples, ("lqr-flm", "gps")),
+                       ("--samples", "num_samples", args.samples, ("lqr-flm", "gps", "dagger", "plato")),
                        ("--fixed-epsilon", "adapt_epsilon", None if args.fixed_epsilon is None else False,
                         ("lqr-flm",)),
-                       ("--conditions", "conditions", args.conditions, ("gps",))]
+                       ("--conditions", "conditions", args.conditions, ("gps", "dagger", "plato"))]
             given = [option for option in options if option[2] is not None]
             from mpo_jax.cli.control import METHODS
 

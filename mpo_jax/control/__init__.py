@@ -11,6 +11,8 @@ Modules:
   ``gps``              guided policy search (mirror descent): a neural policy trained
                        by supervised learning from LQR-FLM-style local controllers
                        that are KL-bounded to it.
+  ``dagger``           DAgger and PLATO: a neural policy imitating iLQR experts on
+                       an aggregated dataset of the states its rollouts visit.
   ``tasks``            differentiable task definitions built on ``envs.builtin``.
   ``mjx_tasks``        problems whose dynamics is a MuJoCo MJX step (small MJCF
                        pendulum and cart-pole; ``mujoco`` is imported on use).
@@ -18,7 +20,7 @@ Modules:
 
 import importlib as _importlib
 
-_SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "gps", "tasks", "mjx_tasks")
+_SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "gps", "dagger", "tasks", "mjx_tasks")
 __all__ = list(_SUBMODULES)
 
 

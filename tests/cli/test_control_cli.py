@@ -59,6 +59,23 @@ def test_gps_trains_one_policy_from_several_conditions(tmp_path):
     assert json.loads((run / "config.json").read_text())["control_config"]["method"] == "gps"
 
 
+@pytest.mark.parametrize("method", ["dagger", "plato"])
+def test_imitation_of_ilqr_experts_through_the_cli(method, tmp_path):
+    run = tmp_path / method
+    assert main(["control", "--method", method, "--env", "builtin:point_mass", "--horizon", "20", "--iterations", "3",
+                 "--conditions", "2", "--samples", "2", "--out", str(run)]) == 0
+    records = _records(run)
+    assert [r["control/dataset_size"] for r in records] == [80, 160, 240]  # aggregated: 2 x 2 x 20 rows a time
+    assert records[-1]["env_steps"] == 3 * 2 * 2 * 20
+    assert records[0]["control/beta"] == 1.0 and records[1]["control/beta"] == (0.5 if method == "dagger" else 0.0)
+    summary = json.loads((run / "summary.json").read_text())
+    assert len(summary["expert_cost_per_condition"]) == 2
+    assert math.isclose(sum(summary["expert_cost_per_condition"]) / 2, records[-1]["control/expert_cost"],
+                        rel_tol=1e-5)
+    # The learner ends within 10% of the experts here (point mass, 3 iterations).
+    assert records[-1]["control/cost"] < 1.1 * records[-1]["control/expert_cost"]
+
+
 def test_lqr_flm_lowers_the_sample_cost(tmp_path):
     run = tmp_path / "flm"
     assert main(["control", "--method", "lqr-flm", "--env", "builtin:point_mass", "--horizon", "30",
@@ -69,7 +86,7 @@ def test_lqr_flm_lowers_the_sample_cost(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["control", "--method", "ddp"], "unknown method 'ddp'; allowed: ilqr, lqr-flm, gps"),
+    (["control", "--method", "ddp"], "unknown method 'ddp'; allowed: ilqr, lqr-flm, gps, dagger, plato"),
     (["control", "--env", "dmc:CheetahRun"], "control task 'dmc:CheetahRun' is not available"),
     (["control", "--env", "mjx:humanoid"], "allowed: builtin:pendulum, builtin:cartpole_swingup, "
                                            "builtin:point_mass, mjx:pendulum, mjx:cartpole_swingup"),
@@ -79,8 +96,9 @@ def test_lqr_flm_lowers_the_sample_cost(tmp_path):
     (["control", "--method", "lqr-flm", "--horizon", "1", "--samples", "2"],
      "samples x horizon = 2 x 1 transitions are fewer than the 4 mixture components"),
     (["control", "--samples", "4", "--fixed-epsilon"],
-     "--samples (lqr-flm/gps only), --fixed-epsilon (lqr-flm only): not an option of --method ilqr"),
-    (["control", "--method", "lqr-flm", "--conditions", "3"], "--conditions (gps only): not an option of --method lqr-flm"),
+     "--samples (lqr-flm/gps/dagger/plato only), --fixed-epsilon (lqr-flm only): not an option of --method ilqr"),
+    (["control", "--method", "lqr-flm", "--conditions", "3"], "--conditions (gps/dagger/plato only): not an option of --method lqr-flm"),
+    (["control", "--method", "dagger", "--epsilon", "0.5"], "--epsilon (lqr-flm/gps only): not an option of --method dagger"),
     (["control", "--method", "gps", "--fixed-epsilon"], "--fixed-epsilon (lqr-flm only): not an option of --method gps"),
     (["control", "--method", "gps", "--conditions", "0"], "conditions=0 is invalid; allowed: >= 1"),
     (["control", "--method", "gps", "--samples", "1"], "num_samples must be >= 2 for gps"),

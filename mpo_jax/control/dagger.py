@@ -1,0 +1,282 @@
+"""Imitating local controllers: DAgger and PLATO with iLQR experts.
+
+Shape legend:
+  M  conditions (initial states);  N  rollouts per condition;  T  horizon;
+  X  state;  U  action;  Z  X + U;  B  dataset rows
+
+Seed 004 ("Imitating local controllers with DAgger", "Imitating MPC: PLATO").
+The expert of condition ``i`` is iLQR's time-varying feedback controller around
+its optimised trajectory, ``u* = K_t (x - x̂_t) + û_t``, solved once with the
+task's exact dynamics; it labels any state the rollouts visit. The learner is one
+time-invariant MLP ``u = μ_θ(x)`` for all conditions, fitted by squared error to
+the labels of the aggregated dataset ``D <- D ∪ D_π``. Iteration 0 rolls out the
+experts (behaviour cloning data); later iterations roll out:
+
+- ``method="dagger"`` (Ross et al. 2011): the mixture that takes the expert's
+  action with probability ``β_k = beta_decay^k`` and the learner's otherwise —
+  the learner has to be run, partially trained, on the system;
+- ``method="plato"`` (Kahn et al. 2017): the adaptive teacher
+  ``π̂ = argmin_π̂  sum_t E_π̂[c] + λ KL(π̂(u|x) || π_θ(u|x))``, solved as the
+  maximum-entropy LQR of :func:`kl_lqr.solve_for_eta` with ``eta = λ`` on the
+  dynamics and cost expanded around the expert's trajectory and the learner
+  linearised there (``π_θ = N(μ_θ(x), σ² I)``): it stays near what the
+  learner would do (so the visited states are the learner's) while still
+  heading for low cost, and it is the teacher, not the learner, that runs.
+  Labels are still the unregularised expert's.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Sequence
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+from jax import lax
+
+from mpo_jax.control import kl_lqr
+from mpo_jax.control import linear_gaussian as lg
+from mpo_jax.control.gps import PolicyMean, linearise_policy, policy_rollout_cost
+from mpo_jax.control.ilqr import ILQRConfig, make_ilqr
+from mpo_jax.control.lqr_flm import quadratise_cost, to_linear_gaussian
+from mpo_jax.control.tasks import ControlProblem
+
+METHODS = ("dagger", "plato")
+
+
+class DAggerConfig(NamedTuple):
+    """Settings of :func:`make_dagger` (all static).
+
+    Attributes:
+      method: ``"dagger"`` or ``"plato"`` (see the module docstring).
+      num_samples: ``N`` rollouts per condition per iteration.
+      initial_state_std: std of the noise around each condition's initial state.
+      capacity: rows the aggregated dataset keeps (the oldest are overwritten
+        once it is full; DAgger proper keeps all, so make it hold every iteration).
+      beta_decay: DAgger's expert probability in iteration ``k`` is ``beta_decay^k``.
+      plato_lambda: PLATO's ``λ`` (KL weight of the teacher towards the learner).
+      plato_policy_std: ``σ`` of the learner's Gaussian in PLATO's KL.
+      hidden_sizes: the learner's hidden layers (tanh); ``()`` is a linear policy.
+      learning_rate: Adam's step.
+      sgd_steps: Adam steps per iteration.
+      batch_size: rows per Adam step, drawn uniformly from the filled dataset.
+      ilqr_iterations: iterations of each expert's iLQR solve.
+    """
+
+    method: str = "dagger"
+    num_samples: int = 4
+    initial_state_std: float = 0.05
+    capacity: int = 50_000
+    beta_decay: float = 0.5
+    plato_lambda: float = 1.0
+    plato_policy_std: float = 0.3
+    hidden_sizes: Sequence[int] = (32, 32)
+    learning_rate: float = 3e-3
+    sgd_steps: int = 300
+    batch_size: int = 512
+    ilqr_iterations: int = 100
+
+
+class DAggerState(NamedTuple):
+    """``params``/``opt_state`` of the learner; the dataset ``obs [B, X]``, ``labels [B, U]``;
+    ``filled`` (rows holding data), ``cursor`` (next row written), ``iteration``."""
+
+    params: Any
+    opt_state: Any
+    obs: jax.Array
+    labels: jax.Array
+    filled: jax.Array
+    cursor: jax.Array
+    iteration: jax.Array
+
+
+class DAggerMetrics(NamedTuple):
+    """``policy_cost`` (the learner's deterministic cost, mean over conditions),
+    ``expert_cost`` (iLQR's, the same mean), ``rollout_cost`` (of the policy that
+    ran this iteration), ``loss`` (squared error on the dataset after training),
+    ``dataset_size``, ``beta`` (expert probability; 1 in iteration 0, 0 for PLATO
+    afterwards), ``teacher_kl`` (PLATO: ``sum_t E KL(π̂ || π_θ)`` of the teacher
+    on the local model; 0 otherwise)."""
+
+    policy_cost: jax.Array
+    expert_cost: jax.Array
+    rollout_cost: jax.Array
+    loss: jax.Array
+    dataset_size: jax.Array
+    beta: jax.Array
+    teacher_kl: jax.Array
+
+
+class Experts(NamedTuple):
+    """The iLQR experts: ``controller`` (:class:`lg.LinearGaussianController`, leading ``M``),
+    ``cost [M]`` and the trajectories ``xs [M, T + 1, X]``, ``us [M, T, U]``."""
+
+    controller: lg.LinearGaussianController
+    cost: jax.Array
+    xs: jax.Array
+    us: jax.Array
+
+
+def solve_experts(problem: ControlProblem, conditions: jax.Array, iterations: int = 100,
+                  key: jax.Array | None = None) -> Experts:
+    """iLQR from every condition (vmapped), with the task's exact dynamics.
+
+    Started from small random controls (hanging down with zero controls is a
+    stationary point of the swing-up costs).
+    """
+    solve = make_ilqr(problem.dynamics, problem.cost, problem.final_cost, ILQRConfig(max_iterations=iterations))
+    key = jax.random.PRNGKey(0) if key is None else key
+    us_init = 0.1 * jax.random.normal(key, (problem.horizon, problem.action_size))
+    result = jax.vmap(lambda x0: solve(x0, us_init))(conditions)
+    controller = jax.vmap(lg.controller_from_ilqr)(result)
+    return Experts(controller=controller, cost=result.cost, xs=result.xs, us=result.us)
+
+
+def expert_labels(controller: lg.LinearGaussianController, xs: jax.Array) -> jax.Array:
+    """The expert's action ``[T, U]`` at each visited state ``xs [T, X]`` (step ``t`` at row ``t``)."""
+    return jax.vmap(lambda t, x: lg.controller_mean(controller, t, x))(jnp.arange(xs.shape[0]), xs)
+
+
+def local_model(problem: ControlProblem, xs: jax.Array, us: jax.Array, noise: float = 1e-6):
+    """Exact first-order dynamics and second-order cost around ``(xs [T + 1, X], us [T, U])``.
+
+    Returns ``(LinearGaussianDynamics, C, c, V_final, v_final)`` in absolute coordinates.
+    """
+    X = problem.state_size
+    ts = jnp.arange(us.shape[0])
+    z = jnp.concatenate([xs[:-1], us], -1)
+    F = jax.vmap(jax.jacfwd(lambda z, t: problem.dynamics(z[:X], z[X:], t)))(z, ts)
+    f = xs[1:] - jnp.einsum("txz,tz->tx", F, z)
+    dyn = lg.LinearGaussianDynamics(F=F, f=f, cov=jnp.broadcast_to(noise * jnp.eye(X), (us.shape[0], X, X)))
+    C, c, V, v, _ = quadratise_cost(problem, z, xs[-1])
+    return dyn, C, c, V, v
+
+
+def plato_teacher(problem: ControlProblem, expert_xs: jax.Array, expert_us: jax.Array, mean_fn, policy_std: float,
+                  lam: float | jax.Array, x0_cov: jax.Array) -> tuple[kl_lqr.AffineGaussianController, jax.Array]:
+    """PLATO's teacher ``argmin E[c] + λ KL(π̂ || π_θ)`` on the model around the expert's trajectory.
+
+    Returns ``(teacher, KL(π̂(τ) || π_θ(τ)))`` with the learner ``N(μ_θ(x), policy_std² I)``
+    linearised at the expert's states. ``λ -> 0`` gives the expert's LQR
+    controller, ``λ -> ∞`` the linearised learner.
+    """
+    dyn, C, c, V, v = local_model(problem, expert_xs, expert_us)
+    U = problem.action_size
+    learner = linearise_policy(mean_fn, jnp.full((U,), jnp.log(policy_std)), expert_xs[:-1])
+    res = kl_lqr.solve_for_eta(jnp.asarray(lam, jnp.float32), dyn, C, c, learner, expert_xs[0], x0_cov, V, v)
+    return res.controller, res.kl
+
+
+def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerConfig = DAggerConfig()):
+    """Builds ``(init(key) -> DAggerState, step(key, state) -> (DAggerState, DAggerMetrics), mean_fn, experts)``.
+
+    The experts are solved here, once (jitted, vmapped over conditions); ``step``
+    is jittable and does one whole iteration: rollouts, labels, aggregation, training.
+    """
+    if config.method not in METHODS:
+        raise ValueError(f"DAggerConfig.method {config.method!r} is unknown; allowed: {', '.join(METHODS)}")
+    conditions = jnp.asarray(conditions, jnp.float32)
+    if conditions.ndim != 2 or conditions.shape[1] != problem.state_size:
+        raise ValueError(f"conditions must have shape [M, {problem.state_size}] (initial states), "
+                         f"got {tuple(conditions.shape)}")
+    M, N, T, X, U = conditions.shape[0], config.num_samples, problem.horizon, problem.state_size, problem.action_size
+    rows = M * N * T
+    if config.num_samples < 1 or config.sgd_steps < 1 or config.batch_size < 1:
+        raise ValueError("DAggerConfig.num_samples, sgd_steps and batch_size must be >= 1")
+    if config.capacity < rows:
+        raise ValueError(f"DAggerConfig.capacity={config.capacity} cannot hold one iteration's {rows} rows "
+                         f"(conditions x samples x horizon = {M} x {N} x {T})")
+    if not 0 <= config.beta_decay <= 1:
+        raise ValueError(f"DAggerConfig.beta_decay must be in [0, 1], got {config.beta_decay}")
+    for name in ("plato_lambda", "plato_policy_std", "learning_rate"):
+        if not getattr(config, name) > 0:
+            raise ValueError(f"DAggerConfig.{name} must be > 0, got {getattr(config, name)}")
+    experts = jax.jit(lambda c: solve_experts(problem, c, config.ilqr_iterations))(conditions)
+    net = PolicyMean(tuple(config.hidden_sizes), U)
+    optimiser = optax.adam(config.learning_rate)
+
+    def mean_fn(params, x):
+        return net.apply(params, x)
+
+    def init(key) -> DAggerState:
+        params = net.init(key, jnp.zeros((X,)))
+        return DAggerState(params=params, opt_state=optimiser.init(params),
+                           obs=jnp.zeros((config.capacity, X)), labels=jnp.zeros((config.capacity, U)),
+                           filled=jnp.zeros((), jnp.int32), cursor=jnp.zeros((), jnp.int32),
+                           iteration=jnp.zeros((), jnp.int32))
+
+    def trajectory_cost(xs, us):
+        return jnp.sum(jax.vmap(problem.cost)(xs[:-1], us, jnp.arange(T))) + problem.final_cost(xs[-1])
+
+    def mixture_rollout(key, params, expert, x0, beta):
+        def one_step(x, inputs):
+            t, k = inputs
+            u = jnp.where(jax.random.uniform(k) < beta, lg.controller_mean(expert, t, x), mean_fn(params, x))
+            return problem.dynamics(x, u, t), (x, u)
+
+        x_last, (xs, us) = lax.scan(one_step, x0, (jnp.arange(T), jax.random.split(key, T)))
+        return jnp.concatenate([xs, x_last[None]]), us
+
+    def loss_fn(params, obs, labels):
+        return jnp.mean(jnp.sum(jnp.square(jax.vmap(lambda x: mean_fn(params, x))(obs) - labels), -1))
+
+    def step(key, state: DAggerState):
+        chex.assert_shape(state.obs, (config.capacity, X))
+        k_x0, k_roll, k_sgd = jax.random.split(key, 3)
+        x0s = conditions[:, None] + config.initial_state_std * jax.random.normal(k_x0, (M, N, X))
+        first = state.iteration == 0
+        beta = jnp.where(first, 1.0, config.beta_decay ** state.iteration.astype(jnp.float32))
+        roll_keys = jax.random.split(k_roll, M * N).reshape(M, N, -1)
+        if config.method == "dagger":
+            xs, us = jax.vmap(lambda ks, e, x0s_i: jax.vmap(
+                lambda k, x0: mixture_rollout(k, state.params, e, x0, beta))(ks, x0s_i))(
+                roll_keys, experts.controller, x0s)
+            teacher_kl = jnp.zeros(())
+        else:
+            x0_cov = config.initial_state_std ** 2 * jnp.eye(X) + 1e-6 * jnp.eye(X)
+            teachers, kls = jax.vmap(lambda exs, eus: plato_teacher(
+                problem, exs, eus, lambda x: mean_fn(state.params, x), config.plato_policy_std,
+                config.plato_lambda, x0_cov))(experts.xs, experts.us)
+            teacher_kl = jnp.mean(kls)
+
+            def run_teacher(ks, teacher, expert, x0s_i):
+                # Iteration 0 runs the expert itself (as DAgger does): there is no learner to stay near yet.
+                samples = lg.sample_rollouts(ks[0], to_linear_gaussian(teacher), problem.dynamics, x0s_i)
+                expert_xs, expert_us = jax.vmap(lambda k, x0: mixture_rollout(k, state.params, expert, x0, 1.0))(
+                    ks, x0s_i)
+                return (jnp.where(first, expert_xs, samples.xs), jnp.where(first, expert_us, samples.us))
+
+            xs, us = jax.vmap(run_teacher)(roll_keys, teachers, experts.controller, x0s)
+            beta = jnp.where(first, 1.0, 0.0)
+        rollout_cost = jnp.mean(jax.vmap(jax.vmap(trajectory_cost))(xs, us))
+        labels = jax.vmap(lambda e, xs_i: jax.vmap(lambda x: expert_labels(e, x))(xs_i))(
+            experts.controller, xs[:, :, :-1])
+        # Aggregate: write this iteration's rows at the cursor (wrapping once the dataset is full).
+        idx = (state.cursor + jnp.arange(rows)) % config.capacity
+        obs = state.obs.at[idx].set(xs[:, :, :-1].reshape(rows, X))
+        all_labels = state.labels.at[idx].set(labels.reshape(rows, U))
+        filled = jnp.minimum(state.filled + rows, config.capacity)
+
+        def sgd(carry, k):
+            params, opt_state = carry
+            batch = jax.random.randint(k, (config.batch_size,), 0, filled)
+            grads = jax.grad(loss_fn)(params, obs[batch], all_labels[batch])
+            updates, opt_state = optimiser.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), None
+
+        (params, opt_state), _ = lax.scan(sgd, (state.params, state.opt_state),
+                                          jax.random.split(k_sgd, config.sgd_steps))
+        valid = (jnp.arange(config.capacity) < filled).astype(jnp.float32)
+        err = jnp.sum(jnp.square(jax.vmap(lambda x: mean_fn(params, x))(obs) - all_labels), -1)
+        loss = jnp.sum(err * valid) / filled
+        policy_cost = jnp.mean(jax.vmap(lambda x0: policy_rollout_cost(problem, lambda x: mean_fn(params, x), x0))(
+            conditions))
+        new_state = DAggerState(params=params, opt_state=opt_state, obs=obs, labels=all_labels, filled=filled,
+                                cursor=(state.cursor + rows) % config.capacity, iteration=state.iteration + 1)
+        metrics = DAggerMetrics(policy_cost=policy_cost, expert_cost=jnp.mean(experts.cost),
+                                rollout_cost=rollout_cost, loss=loss, dataset_size=filled, beta=beta,
+                                teacher_kl=teacher_kl)
+        return new_state, metrics
+
+    return init, step, mean_fn, experts
