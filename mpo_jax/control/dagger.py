@@ -128,7 +128,7 @@ def solve_experts(problem: ControlProblem, conditions: jax.Array, iterations: in
     solve = make_ilqr(problem.dynamics, problem.cost, problem.final_cost, ILQRConfig(max_iterations=iterations))
     key = jax.random.PRNGKey(0) if key is None else key
     us_init = 0.1 * jax.random.normal(key, (problem.horizon, problem.action_size))
-    result = jax.vmap(lambda x0: solve(x0, us_init))(conditions)
+    result = jax.jit(jax.vmap(lambda x0: solve(x0, us_init)))(conditions)
     controller = jax.vmap(lg.controller_from_ilqr)(result)
     return Experts(controller=controller, cost=result.cost, xs=result.xs, us=result.us)
 
@@ -192,7 +192,7 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
     for name in ("plato_lambda", "plato_policy_std", "learning_rate"):
         if not getattr(config, name) > 0:
             raise ValueError(f"DAggerConfig.{name} must be > 0, got {getattr(config, name)}")
-    experts = jax.jit(lambda c: solve_experts(problem, c, config.ilqr_iterations))(conditions)
+    experts = solve_experts(problem, conditions, config.ilqr_iterations)
     net = PolicyMean(tuple(config.hidden_sizes), U)
     optimiser = optax.adam(config.learning_rate)
 

@@ -39,23 +39,24 @@ def test_plato_teacher_is_the_expert_for_small_lambda_and_the_learner_for_large(
     params = net.init(jax.random.PRNGKey(3), jnp.zeros(problem.state_size))
     mean_fn = lambda x: net.apply(params, x)  # noqa: E731
     x0_cov = 1e-4 * jnp.eye(problem.state_size)
+    teacher = jax.jit(lambda lam: dagger.plato_teacher(problem, xs, us, mean_fn, 0.3, lam, x0_cov))  # one compile
     # lambda -> 0: plain LQR on the expansion around iLQR's trajectory, i.e. iLQR's own
     # last pass there: its mean on the plan's states is the plan plus iLQR's remaining
     # Newton step k (iLQR stops at a relative tolerance), its gains are iLQR's.
-    near_expert, _ = dagger.plato_teacher(problem, xs, us, mean_fn, 0.3, 1e-6, x0_cov)
+    near_expert, _ = teacher(1e-6)
     mean_on_plan = jnp.einsum("tux,tx->tu", near_expert.K, xs[:-1]) + near_expert.k
     np.testing.assert_allclose(mean_on_plan, us + result.k, atol=2e-3)
     # (iLQR's gains come from a pass at its smallest workable regularisation mu, ~5e-4 off here.)
     np.testing.assert_allclose(near_expert.K, result.K, rtol=5e-3, atol=1e-3)
     # lambda -> infinity: the learner linearised on the expert's states (KL -> 0).
-    near_learner, kl = dagger.plato_teacher(problem, xs, us, mean_fn, 0.3, 1e6, x0_cov)
+    near_learner, kl = teacher(1e6)
     learner = gps.linearise_policy(mean_fn, jnp.full((problem.action_size,), jnp.log(0.3)), xs[:-1])
     np.testing.assert_allclose(near_learner.K, learner.K, atol=1e-3)
     np.testing.assert_allclose(near_learner.k, learner.k, atol=1e-3)
     np.testing.assert_allclose(near_learner.cov, learner.cov, rtol=1e-3, atol=1e-6)
     assert float(kl) < 1e-3
     # In between, the teacher's KL to the learner falls as lambda grows.
-    kls = [float(dagger.plato_teacher(problem, xs, us, mean_fn, 0.3, lam, x0_cov)[1]) for lam in (0.1, 1.0, 10.0)]
+    kls = [float(teacher(lam)[1]) for lam in (0.1, 1.0, 10.0)]
     assert kls[0] > kls[1] > kls[2] > 0
 
 
