@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--iterations", type=_count, default=50, metavar="N")
     c.add_argument("--horizon", type=_count, default=100, metavar="T")
     c.add_argument("--seed", type=_count, default=0, metavar="S")
-    # None = not given: the lqr-flm options are refused with --method ilqr rather than ignored.
+    # None = not given: a method's options are refused with another method rather than ignored.
     c.add_argument("--epsilon", type=float, default=None,
                    help="lqr-flm, gps: KL bound per iteration and local controller (default 1.0)")
     c.add_argument("--samples", type=_count, default=None, metavar="N",
@@ -278,17 +278,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "eval":
             return _eval(args)
         if args.command == "control":
-            from mpo_jax.cli.control import ControlRunConfig, run_control
+            from mpo_jax.cli.control import METHODS, ControlRunConfig, run_control
 
             # (flag, ControlRunConfig field, value, methods that take it); --fixed-epsilon is None or True.
+            # An option given to a method that does not take it is refused by name (an unknown method is
+            # left to ControlRunConfig, which lists the methods).
             options = [("--epsilon", "epsilon", args.epsilon, ("lqr-flm", "gps")),
                        ("--samples", "num_samples", args.samples, ("lqr-flm", "gps", "dagger", "plato")),
                        ("--fixed-epsilon", "adapt_epsilon", None if args.fixed_epsilon is None else False,
                         ("lqr-flm",)),
                        ("--conditions", "conditions", args.conditions, ("gps", "dagger", "plato"))]
             given = [option for option in options if option[2] is not None]
-            from mpo_jax.cli.control import METHODS
-
             refused = [option for option in given if args.method in METHODS and args.method not in option[3]]
             if refused:
                 flags = ", ".join(f"{flag} ({'/'.join(methods)} only)" for flag, _, _, methods in refused)
