@@ -40,7 +40,7 @@ from mpo_jax.control import linear_gaussian as lg
 from mpo_jax.control.gps import PolicyMean, linearise_policy, policy_rollout_cost
 from mpo_jax.control.ilqr import ILQRConfig, make_ilqr
 from mpo_jax.control.lqr_flm import quadratise_cost, to_linear_gaussian
-from mpo_jax.control.tasks import ControlProblem
+from mpo_jax.control.tasks import ControlProblem, trajectory_cost
 
 METHODS = ("dagger", "plato")
 
@@ -206,9 +206,6 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
                            filled=jnp.zeros((), jnp.int32), cursor=jnp.zeros((), jnp.int32),
                            iteration=jnp.zeros((), jnp.int32))
 
-    def trajectory_cost(xs, us):
-        return jnp.sum(jax.vmap(problem.cost)(xs[:-1], us, jnp.arange(T))) + problem.final_cost(xs[-1])
-
     def mixture_rollout(key, params, expert, x0, beta):
         def one_step(x, inputs):
             t, k = inputs
@@ -249,7 +246,7 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
 
             xs, us = jax.vmap(run_teacher)(roll_keys, teachers, experts.controller, x0s)
             beta = jnp.where(first, 1.0, 0.0)
-        rollout_cost = jnp.mean(jax.vmap(jax.vmap(trajectory_cost))(xs, us))
+        rollout_cost = jnp.mean(jax.vmap(jax.vmap(lambda xs_n, us_n: trajectory_cost(problem, xs_n, us_n)))(xs, us))
         labels = jax.vmap(lambda e, xs_i: jax.vmap(lambda x: expert_labels(e, x))(xs_i))(
             experts.controller, xs[:, :, :-1])
         # Aggregate: write this iteration's rows at the cursor (wrapping once the dataset is full).

@@ -44,8 +44,14 @@ from jax import lax
 
 from mpo_jax.control import kl_lqr
 from mpo_jax.control import linear_gaussian as lg
-from mpo_jax.control.lqr_flm import initial_controller, quadratise_cost, to_linear_gaussian
-from mpo_jax.control.tasks import ControlProblem
+from mpo_jax.control.lqr_flm import (
+    fit_local_dynamics,
+    initial_controller,
+    initial_state_gaussian,
+    quadratise_cost,
+    to_linear_gaussian,
+)
+from mpo_jax.control.tasks import ControlProblem, trajectory_cost
 
 
 class GPSConfig(NamedTuple):
@@ -241,9 +247,6 @@ def make_gps(problem: ControlProblem, conditions: jax.Array, config: GPSConfig =
         controllers = jax.tree.map(lambda a: jnp.broadcast_to(a, (M,) + a.shape), local)
         return GPSState(controllers=controllers, params=params, opt_state=optimiser.init(params))
 
-    def sample_cost(xs, us):
-        return jnp.sum(jax.vmap(problem.cost)(xs[:-1], us, jnp.arange(T))) + problem.final_cost(xs[-1])
-
     def s_loss(params, xs, target_mean, target_cov):
         mean = jax.vmap(lambda x: mean_fn(params, x))(xs)
         return jnp.mean(supervised_kl(mean, params.log_std, target_mean, target_cov))
@@ -257,20 +260,18 @@ def make_gps(problem: ControlProblem, conditions: jax.Array, config: GPSConfig =
             return lg.sample_rollouts(k, to_linear_gaussian(controller), problem.dynamics, x0s_i)
 
         samples = jax.vmap(rollouts)(jax.random.split(k_roll, M), state.controllers, x0s)  # xs [M, N, T+1, X]
-        local_cost = jnp.mean(jax.vmap(jax.vmap(sample_cost))(samples.xs, samples.us))
+        costs = jax.vmap(jax.vmap(lambda xs, us: trajectory_cost(problem, xs, us)))(samples.xs, samples.us)  # [M, N]
+        local_cost = jnp.mean(costs)
         joint = jax.vmap(lg.joint_samples)(samples).reshape(M * N * T, -1)
         gmm = lg.fit_gmm(k_gmm, joint, config.num_components, config.em_iterations)
 
         def c_step(samples_i, x0s_i, controller):
-            dyn = lg.fit_dynamics_with_prior(samples_i, gmm, config.prior_strength)
-            dyn = dyn._replace(cov=dyn.cov + config.dynamics_noise_floor * jnp.eye(X))
+            dyn = fit_local_dynamics(samples_i, gmm, config.prior_strength, config.dynamics_noise_floor)
             x_bar = jnp.mean(samples_i.xs, axis=0)  # [T + 1, X]
             z_bar = jnp.concatenate([x_bar[:-1], jnp.mean(samples_i.us, axis=0)], -1)
             C, c, V, v, _ = quadratise_cost(problem, z_bar, x_bar[-1])
             reference = linearise_policy(lambda x: mean_fn(state.params, x), state.params.log_std, x_bar[:-1])
-            mu_x0 = jnp.mean(x0s_i, axis=0)
-            d = x0s_i - mu_x0
-            sigma_x0 = d.T @ d / N + config.dynamics_noise_floor * jnp.eye(X)
+            mu_x0, sigma_x0 = initial_state_gaussian(x0s_i, config.dynamics_noise_floor)
             res = kl_lqr.kl_constrained_update(dyn, C, c, reference, mu_x0, sigma_x0, config.epsilon, V, v)
             new = jax.tree.map(lambda a, b: jnp.where(res.success, a, b), res.controller, controller)
             return new, res

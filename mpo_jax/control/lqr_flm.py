@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from mpo_jax.control import kl_lqr
 from mpo_jax.control import linear_gaussian as lg
-from mpo_jax.control.tasks import ControlProblem
+from mpo_jax.control.tasks import ControlProblem, trajectory_cost
 
 
 class LQRFLMConfig(NamedTuple):
@@ -162,6 +162,20 @@ def to_linear_gaussian(controller: kl_lqr.AffineGaussianController) -> lg.Linear
     )
 
 
+def fit_local_dynamics(samples: lg.Samples, gmm: lg.GaussianMixture, prior_strength: float,
+                       noise_floor: float) -> lg.LinearGaussianDynamics:
+    """:func:`lg.fit_dynamics_with_prior` with ``noise_floor`` added to the covariance's diagonal."""
+    dyn = lg.fit_dynamics_with_prior(samples, gmm, prior_strength)
+    return dyn._replace(cov=dyn.cov + noise_floor * jnp.eye(dyn.cov.shape[-1], dtype=dyn.cov.dtype))
+
+
+def initial_state_gaussian(x0s: jax.Array, noise_floor: float) -> tuple[jax.Array, jax.Array]:
+    """Mean ``[X]`` and (biased, floored) covariance ``[X, X]`` of the initial states ``x0s [N, X]``."""
+    mu = jnp.mean(x0s, axis=0)
+    d = x0s - mu
+    return mu, d.T @ d / x0s.shape[0] + noise_floor * jnp.eye(x0s.shape[1], dtype=x0s.dtype)
+
+
 def quadratise_cost(problem: ControlProblem, z_bar: jax.Array, x_final: jax.Array):
     """Second-order expansion of the cost in absolute coordinates around ``z_bar [T, Z]``.
 
@@ -208,10 +222,6 @@ def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConf
         raise ValueError(f"LQRFLMConfig.epsilon must be > 0, got {config.epsilon}")
     X, N = problem.state_size, config.num_samples
 
-    def sample_cost(xs, us):
-        ts = jnp.arange(us.shape[0])
-        return jnp.sum(jax.vmap(problem.cost)(xs[:-1], us, ts)) + problem.final_cost(xs[-1])
-
     window_shape = (config.prior_history * N * problem.horizon, 2 * X + problem.action_size)
 
     def step(key, state: LQRFLMState):
@@ -225,7 +235,7 @@ def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConf
         k_x0, k_roll, k_gmm = jax.random.split(key, 3)
         x0s = problem.x0 + config.initial_state_std * jax.random.normal(k_x0, (N, X))
         samples = lg.sample_rollouts(k_roll, to_linear_gaussian(controller), problem.dynamics, x0s)
-        costs = jax.vmap(sample_cost)(samples.xs, samples.us)
+        costs = jax.vmap(lambda xs, us: trajectory_cost(problem, xs, us))(samples.xs, samples.us)
         # The window of recent samples, newest first: this iteration's replace the oldest.
         joint = lg.joint_samples(samples).astype(state.prior_samples.dtype)
         kept = window_shape[0] - joint.shape[0]  # rows of earlier iterations that stay
@@ -233,13 +243,10 @@ def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConf
         window_weights = jnp.concatenate([jnp.ones((joint.shape[0],), state.prior_weights.dtype),
                                           state.prior_weights[:kept]])
         gmm = lg.fit_gmm(k_gmm, window, config.num_components, config.em_iterations, sample_weights=window_weights)
-        dyn = lg.fit_dynamics_with_prior(samples, gmm, config.prior_strength)
-        dyn = dyn._replace(cov=dyn.cov + config.dynamics_noise_floor * jnp.eye(X))
+        dyn = fit_local_dynamics(samples, gmm, config.prior_strength, config.dynamics_noise_floor)
         z_bar = jnp.mean(jnp.concatenate([samples.xs[:, :-1], samples.us], -1), axis=0)
         C, c, V, v, constant = quadratise_cost(problem, z_bar, jnp.mean(samples.xs[:, -1], axis=0))
-        mu_x0 = jnp.mean(x0s, axis=0)
-        d = x0s - mu_x0
-        sigma_x0 = d.T @ d / N + config.dynamics_noise_floor * jnp.eye(X)
+        mu_x0, sigma_x0 = initial_state_gaussian(x0s, config.dynamics_noise_floor)
         sample_cost_now = jnp.mean(costs)
         # The controller that just ran, under the model fitted to its samples
         # (without the expansion's constant; with it, a cost estimate).

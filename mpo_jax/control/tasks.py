@@ -46,6 +46,11 @@ class ControlProblem(NamedTuple):
     action: Callable
 
 
+def trajectory_cost(problem: ControlProblem, xs: jax.Array, us: jax.Array) -> jax.Array:
+    """Total cost ``sum_t cost(x_t, u_t, t) + final_cost(x_T)`` of ``xs [T + 1, X]``, ``us [T, U]``."""
+    return jnp.sum(jax.vmap(problem.cost)(xs[:-1], us, jnp.arange(us.shape[0]))) + problem.final_cost(xs[-1])
+
+
 def pendulum_swingup(
     horizon: int = 100,
     angle_weight: float = 1.0,
