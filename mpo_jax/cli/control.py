@@ -27,7 +27,6 @@ from mpo_jax.cli.metrics import MetricsWriter, first_non_finite
 from mpo_jax.cli.run_dir import RunPaths, check_new_run_dir, claim_run_dir, default_run_dir, versions, write_json
 
 METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato")
-IMITATION = ("gps", "dagger", "plato")  # methods that train one policy from several initial states
 SAMPLED = ("lqr-flm", "gps")  # methods that fit dynamics to rollouts
 # --env name -> (module of mpo_jax.control, problem constructor). ``mjx:`` problems
 # step a small MuJoCo MJX model (``mpo_jax.control.mjx_tasks``; compiling them takes
@@ -137,15 +136,24 @@ def _lqr_flm_records(config: ControlRunConfig):
     yield {"summary": {"iterations": config.iterations, "samples": config.iterations * config.num_samples}}
 
 
+def _conditions(config: ControlRunConfig):
+    """``(problem, conditions [M, X], init key, loop key)`` of a run that trains one policy from
+    several initial states (gps, dagger, plato): the task's x0 and draws around it."""
+    import jax
+
+    from mpo_jax.control.gps import default_conditions
+
+    problem = _problem(config)
+    k_cond, k_init, key = jax.random.split(jax.random.PRNGKey(config.seed), 3)
+    return problem, default_conditions(problem, config.conditions, config.condition_spread, k_cond), k_init, key
+
+
 def _gps_records(config: ControlRunConfig):
     import jax
 
     from mpo_jax.control import gps
 
-    problem = _problem(config)
-    key = jax.random.PRNGKey(config.seed)
-    k_cond, k_init, key = jax.random.split(key, 3)
-    conditions = gps.default_conditions(problem, config.conditions, config.condition_spread, k_cond)
+    problem, conditions, k_init, key = _conditions(config)
     gps_config = gps.GPSConfig(num_samples=config.num_samples, epsilon=config.epsilon,
                                initial_controller_std=config.action_std)
     init, step, mean_fn = gps.make_gps(problem, conditions, gps_config)
@@ -176,12 +184,9 @@ def _policy_summary(config: ControlRunConfig, problem, conditions, policy) -> di
 def _dagger_records(config: ControlRunConfig):
     import jax
 
-    from mpo_jax.control import dagger, gps
+    from mpo_jax.control import dagger
 
-    problem = _problem(config)
-    key = jax.random.PRNGKey(config.seed)
-    k_cond, k_init, key = jax.random.split(key, 3)
-    conditions = gps.default_conditions(problem, config.conditions, config.condition_spread, k_cond)
+    problem, conditions, k_init, key = _conditions(config)
     per_iteration = config.conditions * config.num_samples * problem.horizon
     dagger_config = dagger.DAggerConfig(method=config.method, num_samples=config.num_samples,
                                         capacity=max(dagger.DAggerConfig().capacity, per_iteration * config.iterations))

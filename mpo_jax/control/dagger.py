@@ -237,14 +237,19 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
                 config.plato_lambda, x0_cov))(experts.xs, experts.us)
             teacher_kl = jnp.mean(kls)
 
-            def run_teacher(ks, teacher, expert, x0s_i):
-                # Iteration 0 runs the expert itself (as DAgger does): there is no learner to stay near yet.
-                samples = lg.sample_rollouts(ks[0], to_linear_gaussian(teacher), problem.dynamics, x0s_i)
-                expert_xs, expert_us = jax.vmap(lambda k, x0: mixture_rollout(k, state.params, expert, x0, 1.0))(
-                    ks, x0s_i)
-                return (jnp.where(first, expert_xs, samples.xs), jnp.where(first, expert_us, samples.us))
+            def run_experts(_):
+                return jax.vmap(lambda ks, e, x0s_i: jax.vmap(
+                    lambda k, x0: mixture_rollout(k, state.params, e, x0, 1.0))(ks, x0s_i))(
+                    roll_keys, experts.controller, x0s)
 
-            xs, us = jax.vmap(run_teacher)(roll_keys, teachers, experts.controller, x0s)
+            def run_teachers(_):
+                samples = jax.vmap(lambda ks, teacher, x0s_i: lg.sample_rollouts(
+                    ks[0], to_linear_gaussian(teacher), problem.dynamics, x0s_i))(roll_keys, teachers, x0s)
+                return samples.xs, samples.us
+
+            # Iteration 0 runs the experts themselves (as DAgger does): there is no learner to stay near yet.
+            # One branch runs (state.iteration is a scalar, not batched).
+            xs, us = lax.cond(first, run_experts, run_teachers, None)
             beta = jnp.where(first, 1.0, 0.0)
         rollout_cost = jnp.mean(jax.vmap(jax.vmap(lambda xs_n, us_n: trajectory_cost(problem, xs_n, us_n)))(xs, us))
         labels = jax.vmap(lambda e, xs_i: jax.vmap(lambda x: expert_labels(e, x))(xs_i))(
