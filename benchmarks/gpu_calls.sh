@@ -6,6 +6,7 @@
 #   bash benchmarks/gpu_calls.sh cartpole-short  # the same within ~5.5 minutes (shorter wall limits)
 #   bash benchmarks/gpu_calls.sh cheetah    # the same on dmc:CheetahRun at 5M steps
 #   bash benchmarks/gpu_calls.sh walker     # the same on dmc:WalkerWalk at 5M steps
+#   bash benchmarks/gpu_calls.sh walker-short  # V-MPO + PPO on dmc:WalkerWalk at 5M steps, no TRPO or ceiling
 #   bash benchmarks/gpu_calls.sh sac        # MPO vs Brax SAC on dmc:CartpoleSwingup + MPO cost breakdown
 #   bash benchmarks/gpu_calls.sh rates      # short (~6 min): V-MPO/TRPO rates + ceiling on dmc:CheetahRun at
 #                                           # 2048 envs x unroll 30 (no PPO), V-MPO with PPO's minibatch size,
@@ -33,9 +34,9 @@ quiet() { grep -v -i warn "$1" | grep -v '^\[' | tail -"${2:-14}"; }
 MPO_SPS="python3 -m benchmarks.sps --algos mpo --envs dmc:CheetahRun --num-envs 128 --chunks 2 --peers none"
 ONPOLICY_SPS="python3 -m benchmarks.sps --envs dmc:CheetahRun --num-envs 2048 --chunks 2 --set unroll_length=30 --peers none"
 
-on_policy() {  # task steps ours_wall peer_wall step_timeout
+on_policy() {  # task steps ours_wall peer_wall step_timeout [algos [ceiling flag]]
   local task=$1
-  timeout "$5" python3 -m benchmarks.learn_vs_ppo --algo vmpo,trpo --envs "dmc:$task" --steps "$2" --ceiling \
+  timeout "$5" python3 -m benchmarks.learn_vs_ppo --algo "${6:-vmpo,trpo}" --envs "dmc:$task" --steps "$2" ${7---ceiling} \
     --max-wall-s "$3" --peer-max-wall-s "$4" --out "$out/ppo_$task.json" >"$out/log_$task.txt" 2>&1
   quiet "$out/log_$task.txt"
   echo "== $task done at $(($(date +%s) - t0)) s"
@@ -50,6 +51,8 @@ case "${1:-}" in
   cartpole-short) on_policy CartpoleSwingup 20000000 45 100 300 ;;
   cheetah) on_policy CheetahRun 5000000 80 200 540 ;;
   walker) on_policy WalkerWalk 5000000 80 220 540 ;;
+  # V-MPO and PPO only, no ceiling (~6.5 minutes), for a call with ~7.5 minutes of device time left.
+  walker-short) on_policy WalkerWalk 5000000 70 215 390 vmpo "" ;;
   sac)
     timeout 330 python3 -m benchmarks.learn_vs_sac --envs dmc:CartpoleSwingup --steps 400000 \
       --set init_alpha_std=10 --set epsilon_std=1e-4 --set init_temperature=1 --max-wall-s 100 \
@@ -83,6 +86,6 @@ case "${1:-}" in
     timeout 170 $ONPOLICY_SPS --algos vmpo,trpo --out "$out/sps_onpolicy.json" >"$out/log_rates.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_rates.txt" || quiet "$out/log_rates.txt" 6
     ;;
-  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|sac|rates|rates-short" >&2; exit 2 ;;
+  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"

@@ -36,6 +36,18 @@ def _select(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
     return jax.tree.map(pick, on_true, on_false)
 
 
+def _strong_types(tree: Any) -> Any:
+    """The same pytree with every weakly typed leaf made strong (same dtype).
+
+    Simulators build some reset fields from Python scalars (MJX's ``data.time``), which
+    JAX types weakly, while the stepped state is strongly typed. A jitted chunk that takes
+    the reset state and returns a stepped one would then compile twice, once for each
+    kind; canonicalising both sides makes the env state's avals the same before and after
+    a step (free in XLA: only the abstract type changes).
+    """
+    return jax.tree.map(lambda x: jnp.asarray(x, x.dtype), tree)
+
+
 class VecEnv:
     """``num_envs`` copies of a task, stepped in lock-step, with auto-reset.
 
@@ -125,7 +137,7 @@ class VecEnv:
 
     def _reset_tasks(self, key: jax.Array) -> tuple[Any, jax.Array]:
         task_state, obs = jax.vmap(self.task.reset)(jax.random.split(key, self.num_envs))
-        return task_state, jnp.asarray(obs, jnp.float32)
+        return _strong_types(task_state), jnp.asarray(obs, jnp.float32)
 
     def reset(self, key: jax.Array, obs_stats: RunningStats | None = None) -> VecEnvState:
         """Starts a new episode in every env.
@@ -219,6 +231,7 @@ class VecEnv:
         task_state, next_obs, reward, terminated = jax.vmap(self._repeated_step)(
             state.task_state, action
         )
+        task_state = _strong_types(task_state)
         next_obs = jnp.asarray(next_obs, jnp.float32)
         length = state.episode_length + 1
         ret = state.episode_return + reward

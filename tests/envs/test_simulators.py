@@ -10,10 +10,26 @@ from mpo_jax.envs import make_env
 pytestmark = pytest.mark.simulator
 
 
+def _avals(tree):
+    return [(x.shape, x.dtype, x.weak_type) for x in jax.tree.leaves(tree)]
+
+
+def _assert_step_keeps_avals(env):
+    """Abstract evaluation only (tracing, no compile)."""
+    reset_aval = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    zero_action = jnp.zeros((env.num_envs, env.spec.action_size))
+    stepped_aval, _ = jax.eval_shape(env.step, reset_aval, zero_action)
+    assert _avals(stepped_aval) == _avals(reset_aval)
+
+
 def _smoke(env, steps=4):
     """Reset and a few random steps in one jitted program; returns the transitions."""
     spec = env.spec
     low, high = jnp.asarray(spec.action_low), jnp.asarray(spec.action_high)
+    # The state a step returns has the reset state's exact avals (weak types included),
+    # else a jitted chunk fed the reset state compiles a second time for the stepped one
+    # (MJX types data.time weakly after reset: it cost one extra compile per run on GPU).
+    _assert_step_keeps_avals(env)
 
     @jax.jit
     def unroll(key):
@@ -61,6 +77,14 @@ def test_dmc_cartpole_balance():
     assert np.all(tr.reward > 0.0) and np.all(tr.reward <= 2.0)  # two repeats of [0, 1]
     with pytest.raises(ValueError, match=r"Did you mean dmc:CartpoleBalance"):
         make_env("dmc:cartpolebalance", 2)
+
+
+def test_dmc_cheetah_stepped_state_has_the_reset_state_types():
+    # CheetahRun's reset sets data.time from a Python float (weakly typed); CartpoleBalance's
+    # does not. Without the env layer's canonicalisation this fails on .task_state.data.time.
+    env = make_env("dmc:CheetahRun", 2)
+    assert not [x for x in jax.tree.leaves(jax.eval_shape(env.reset, jax.random.PRNGKey(0))) if x.weak_type]
+    _assert_step_keeps_avals(env)
 
 
 def test_list_envs_reads_the_simulator_registries():
