@@ -48,7 +48,9 @@ class ControlRunConfig:
     horizon: int = 100
     seed: int = 0
     epsilon: float = 1.0  # lqr-flm, gps: KL bound per iteration (gps: of each local controller to the policy)
-    num_samples: int = 8  # lqr-flm, gps: rollouts per iteration (gps: per condition)
+    # lqr-flm, gps, dagger, plato: rollouts per iteration (per condition but for lqr-flm); None = the
+    # method's library default (LQRFLMConfig 8, GPSConfig 5, DAggerConfig 4), resolved in __post_init__.
+    num_samples: int | None = None
     adapt_epsilon: bool = True  # lqr-flm: adapt the bound from predicted vs actual improvement
     action_std: float = 0.3  # lqr-flm, gps: std of the initial (local) controller
     conditions: int = 4  # gps, dagger, plato: initial states the one policy is trained from (x0 and draws around it)
@@ -59,6 +61,8 @@ class ControlRunConfig:
             raise UsageError(f"unknown method {self.method!r}; allowed: {', '.join(METHODS)}")
         if self.env not in TASKS:
             raise UsageError(f"control task {self.env!r} is not available; allowed: {', '.join(TASKS)}")
+        if self.num_samples is None:
+            object.__setattr__(self, "num_samples", default_num_samples(self.method))
         for name in ("iterations", "horizon", "num_samples", "conditions"):
             if getattr(self, name) < 1:
                 raise UsageError(f"{name}={getattr(self, name)} is invalid; allowed: >= 1")
@@ -78,6 +82,24 @@ class ControlRunConfig:
                 raise UsageError(f"samples x horizon = {self.num_samples} x {self.horizon} transitions are fewer than "
                                  f"the {components} mixture components of {self.method}'s dynamics prior; allowed: "
                                  f"samples x horizon >= {components}")
+
+
+def default_num_samples(method: str) -> int:
+    """The rollouts per iteration that ``method``'s own config class defaults to (the CLI's
+    default, so ``mpo-jax control`` and the library agree); ilqr samples nothing (1)."""
+    if method == "lqr-flm":
+        from mpo_jax.control.lqr_flm import LQRFLMConfig
+
+        return LQRFLMConfig().num_samples
+    if method == "gps":
+        from mpo_jax.control.gps import GPSConfig
+
+        return GPSConfig().num_samples
+    if method in ("dagger", "plato"):
+        from mpo_jax.control.dagger import DAggerConfig
+
+        return DAggerConfig().num_samples
+    return 1
 
 
 def _problem(config: ControlRunConfig):

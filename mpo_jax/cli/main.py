@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lqr-flm, gps: KL bound per iteration and local controller (default 1.0)")
     c.add_argument("--samples", type=_count, default=None, metavar="N",
                    help="lqr-flm, gps, dagger, plato: rollouts per iteration (per condition but for lqr-flm; "
-                        "default 8)")
+                        "default: the method's config, lqr-flm 8, gps 5, dagger/plato 4)")
     c.add_argument("--fixed-epsilon", action="store_true", default=None, help="lqr-flm: do not adapt the KL bound")
     c.add_argument("--conditions", type=_count, default=None, metavar="M",
                    help="gps, dagger, plato: initial states the policy is trained from (default 4)")

@@ -163,3 +163,13 @@ def test_control_refusal_of_a_training_run_gives_no_resume_hint(tmp_path, capsys
     assert main(["control", "--out", str(run)]) == 2
     err = capsys.readouterr().err
     assert "already holds a training run; choose another --out" in err and "--resume" not in err  # control has none
+
+
+@pytest.mark.parametrize("method,expected", [("lqr-flm", 8), ("gps", 5), ("dagger", 4), ("plato", 4)])
+def test_samples_default_is_the_methods_library_default(method, expected):
+    # Without --samples the CLI runs what LQRFLMConfig / GPSConfig / DAggerConfig default to
+    # (it used to run 8 for every method); --samples still overrides it.
+    from mpo_jax.cli.control import ControlRunConfig
+
+    assert ControlRunConfig(method=method).num_samples == expected
+    assert ControlRunConfig(method=method, num_samples=3).num_samples == 3
