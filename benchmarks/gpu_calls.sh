@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU runs that issues 2-5 still need, cut into calls of at most ~9.5 minutes each
+# The GPU runs of issues 2-5 (cartpole, cheetah, walker-short ran on an H100 on 2026-12-21: RESULTS.md), cut into calls of at most ~9.5 minutes each
 # (the device tool's limit is 10 minutes per command).
 #
 #   bash benchmarks/gpu_calls.sh cartpole   # V-MPO + TRPO + Brax PPO + ceiling, dmc:CartpoleSwingup, 20M steps
@@ -12,6 +12,7 @@
 #                                           # 2048 envs x unroll 30 (no PPO), V-MPO with PPO's minibatch size,
 #                                           # then the MPO step A/B if .ab_base holds the old code (carry it)
 #   bash benchmarks/gpu_calls.sh rates-short  # its first step alone (~3 min): V-MPO/TRPO rates + ceiling
+#   bash benchmarks/gpu_calls.sh vmpo-net   # (~4 min) V-MPO at 2 minibatches with PPO's network sizes
 #
 # Results go to $OUT (the device tool's output folder) or ./results. Each step has its
 # own `timeout` and wall limit, and each script rewrites its JSON after every evaluation
@@ -82,10 +83,18 @@ case "${1:-}" in
       grep -E '^dmc|^task' "$out/log_ab.txt" || quiet "$out/log_ab.txt" 6
     fi
     ;;
+  vmpo-net)  # (~4 min) is the rest of V-MPO's gap to PPO its policy network? 2 minibatches, with PPO's policy
+    # (4 x 32) and then also PPO's value (5 x 256); RESULTS.md predicts ~PPO's 648k for the first.
+    S="$ONPOLICY_SPS --algos vmpo --skip-ceiling --set num_minibatches=2"
+    timeout 100 $S --set 'policy_hidden_sizes=(32,32,32,32)' --out "$out/sps_vmpo_pol32.json" >"$out/log_net.txt" 2>&1
+    timeout 100 $S --set 'policy_hidden_sizes=(32,32,32,32)' --set 'value_hidden_sizes=(256,256,256,256,256)' \
+      --out "$out/sps_vmpo_ppo_nets.json" >>"$out/log_net.txt" 2>&1
+    grep -E '^dmc|^task' "$out/log_net.txt" || quiet "$out/log_net.txt" 6
+    ;;
   rates-short)  # the first step of `rates` alone (~3 min), for a call with ~6 minutes of device time left
     timeout 170 $ONPOLICY_SPS --algos vmpo,trpo --out "$out/sps_onpolicy.json" >"$out/log_rates.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_rates.txt" || quiet "$out/log_rates.txt" 6
     ;;
-  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short" >&2; exit 2 ;;
+  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"
