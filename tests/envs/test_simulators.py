@@ -28,7 +28,7 @@ def _smoke(env, steps=4):
     low, high = jnp.asarray(spec.action_low), jnp.asarray(spec.action_high)
     # The state a step returns has the reset state's exact avals (weak types included),
     # else a jitted chunk fed the reset state compiles a second time for the stepped one
-    # (MJX types data.time weakly after reset: it cost one extra compile per run on GPU).
+    # (dmc:CheetahRun's reset types data.time weakly: one extra compile per run on the GPU, 2026-12-21).
     _assert_step_keeps_avals(env)
 
     @jax.jit
