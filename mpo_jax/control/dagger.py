@@ -153,15 +153,17 @@ def local_model(problem: ControlProblem, xs: jax.Array, us: jax.Array, noise: fl
     return dyn, C, c, V, v
 
 
-def plato_teacher(problem: ControlProblem, expert_xs: jax.Array, expert_us: jax.Array, mean_fn, policy_std: float,
+def plato_teacher(problem: ControlProblem, expert_xs: jax.Array, model, mean_fn, policy_std: float,
                   lam: float | jax.Array, x0_cov: jax.Array) -> tuple[kl_lqr.AffineGaussianController, jax.Array]:
     """PLATO's teacher ``argmin E[c] + λ KL(π̂ || π_θ)`` on the model around the expert's trajectory.
 
+    ``model`` is :func:`local_model` of the expert's trajectory ``(expert_xs, us)``; it does
+    not change between iterations, so :func:`make_dagger` computes it once.
     Returns ``(teacher, KL(π̂(τ) || π_θ(τ)))`` with the learner ``N(μ_θ(x), policy_std² I)``
     linearised at the expert's states. ``λ -> 0`` gives the expert's LQR
     controller, ``λ -> ∞`` the linearised learner.
     """
-    dyn, C, c, V, v = local_model(problem, expert_xs, expert_us)
+    dyn, C, c, V, v = model
     U = problem.action_size
     learner = linearise_policy(mean_fn, jnp.full((U,), jnp.log(policy_std)), expert_xs[:-1])
     res = kl_lqr.solve_for_eta(jnp.asarray(lam, jnp.float32), dyn, C, c, learner, expert_xs[0], x0_cov, V, v)
@@ -193,6 +195,8 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
         if not getattr(config, name) > 0:
             raise ValueError(f"DAggerConfig.{name} must be > 0, got {getattr(config, name)}")
     experts = solve_experts(problem, conditions, config.ilqr_iterations)
+    if config.method == "plato":  # the exact local models around the (fixed) expert trajectories
+        expert_models = jax.jit(jax.vmap(lambda xs, us: local_model(problem, xs, us)))(experts.xs, experts.us)
     net = PolicyMean(tuple(config.hidden_sizes), U)
     optimiser = optax.adam(config.learning_rate)
 
@@ -232,9 +236,9 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
             teacher_kl = jnp.zeros(())
         else:
             x0_cov = config.initial_state_std ** 2 * jnp.eye(X) + 1e-6 * jnp.eye(X)
-            teachers, kls = jax.vmap(lambda exs, eus: plato_teacher(
-                problem, exs, eus, lambda x: mean_fn(state.params, x), config.plato_policy_std,
-                config.plato_lambda, x0_cov))(experts.xs, experts.us)
+            teachers, kls = jax.vmap(lambda exs, model: plato_teacher(
+                problem, exs, model, lambda x: mean_fn(state.params, x), config.plato_policy_std,
+                config.plato_lambda, x0_cov))(experts.xs, expert_models)
             teacher_kl = jnp.mean(kls)
 
             def run_experts(_):

@@ -55,7 +55,7 @@ from mpo_jax.control.tasks import ControlProblem, trajectory_cost
 
 
 class GPSConfig(NamedTuple):
-    """Settings of :func:`make_gps_step` (all static).
+    """Settings of :func:`make_gps` (all static).
 
     Attributes:
       num_samples: ``N`` rollouts of each local controller per iteration (the

@@ -39,7 +39,8 @@ def test_plato_teacher_is_the_expert_for_small_lambda_and_the_learner_for_large(
     params = net.init(jax.random.PRNGKey(3), jnp.zeros(problem.state_size))
     mean_fn = lambda x: net.apply(params, x)  # noqa: E731
     x0_cov = 1e-4 * jnp.eye(problem.state_size)
-    teacher = jax.jit(lambda lam: dagger.plato_teacher(problem, xs, us, mean_fn, 0.3, lam, x0_cov))  # one compile
+    model = dagger.local_model(problem, xs, us)
+    teacher = jax.jit(lambda lam: dagger.plato_teacher(problem, xs, model, mean_fn, 0.3, lam, x0_cov))  # one compile
     # lambda -> 0: plain LQR on the expansion around iLQR's trajectory, i.e. iLQR's own
     # last pass there: its mean on the plan's states is the plan plus iLQR's remaining
     # Newton step k (iLQR stops at a relative tolerance), its gains are iLQR's.
