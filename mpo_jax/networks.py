@@ -28,27 +28,43 @@ def activation_by_name(name: str) -> Callable[[jax.Array], jax.Array]:
     return _ACTIVATIONS[name]
 
 
-class LayerNormMLP(nn.Module):
-    """MLP whose first layer is followed by layer norm and tanh.
+LAYER_NORMS = ("first", "all")
 
-    The normalised first layer keeps the scale of the features fixed whatever the
-    observation scale, which is what makes MPO's critic stable at the learning
-    rates the paper uses (Acme's ``LayerNormMLP`` makes the same choice).
+
+class LayerNormMLP(nn.Module):
+    """MLP with layer norm after the first layer (``"first"``) or after every layer (``"all"``).
+
+    ``"first"``: the first layer is followed by layer norm and tanh, the others by
+    ``activation``. The normalised first layer keeps the scale of the features fixed
+    whatever the observation scale, which is what makes MPO's critic stable at the
+    learning rates the paper uses (Acme's ``LayerNormMLP`` makes the same choice).
+
+    ``"all"``: every hidden layer is ``Dense -> LayerNorm -> activation``, the critic
+    torso of Brax/Playground's tuned SAC; it keeps every layer's pre-activations at unit
+    scale, which lets a critic train at a higher learning rate and update-to-data ratio.
     """
 
     hidden_sizes: Sequence[int]
     activation: str = "elu"
     activate_final: bool = True
+    layer_norm: str = "first"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        if self.layer_norm not in LAYER_NORMS:
+            raise ValueError(f"unknown layer_norm {self.layer_norm!r}; allowed: {', '.join(LAYER_NORMS)}")
         act = activation_by_name(self.activation)
         init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+        last = len(self.hidden_sizes) - 1
         for i, size in enumerate(self.hidden_sizes):
             x = nn.Dense(size, kernel_init=init)(x)
-            if i == 0:
+            if self.layer_norm == "all":
+                x = nn.LayerNorm()(x)
+                if i < last or self.activate_final:
+                    x = act(x)
+            elif i == 0:
                 x = nn.tanh(nn.LayerNorm()(x))
-            elif i < len(self.hidden_sizes) - 1 or self.activate_final:
+            elif i < last or self.activate_final:
                 x = act(x)
         return x
 
@@ -69,10 +85,11 @@ class GaussianPolicy(nn.Module):
     init_std: float = 0.5
     min_std: float = 1e-4
     tanh_mean: bool = True
+    layer_norm: str = "first"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        h = LayerNormMLP(self.hidden_sizes, self.activation)(obs)
+        h = LayerNormMLP(self.hidden_sizes, self.activation, layer_norm=self.layer_norm)(obs)
         small = nn.initializers.variance_scaling(1e-4, "fan_in", "uniform")
         mean = nn.Dense(self.action_size, kernel_init=small)(h)
         if self.tanh_mean:
@@ -87,12 +104,35 @@ class QCritic(nn.Module):
 
     hidden_sizes: Sequence[int] = (256, 256, 256)
     activation: str = "elu"
+    layer_norm: str = "first"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        h = LayerNormMLP(self.hidden_sizes, self.activation)(x)
+        h = LayerNormMLP(self.hidden_sizes, self.activation, layer_norm=self.layer_norm)(x)
         return nn.Dense(1)(h)[..., 0]
+
+
+class QEnsemble(nn.Module):
+    """``num_critics`` independent :class:`QCritic` s (own parameters, own initialisation)
+    evaluated on the same inputs: ``(obs [..., O], action [..., A]) -> [K, ...]``.
+
+    The members' parameters are stacked on a leading axis (``nn.vmap``), so K critics
+    cost one batched matmul per layer instead of K launches.
+    """
+
+    num_critics: int = 2
+    hidden_sizes: Sequence[int] = (256, 256, 256)
+    activation: str = "elu"
+    layer_norm: str = "first"
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        ensemble = nn.vmap(
+            QCritic, variable_axes={"params": 0}, split_rngs={"params": True},
+            in_axes=None, out_axes=0, axis_size=self.num_critics,
+        )
+        return ensemble(self.hidden_sizes, self.activation, self.layer_norm, name="members")(obs, action)
 
 
 class CategoricalPolicy(nn.Module):

@@ -22,6 +22,7 @@ from mpo_jax.losses.mpo import (
     MStepExtras,
     TemperatureExtras,
     decoupled_gaussian_m_step,
+    action_penalty,
     gaussian_m_step,
     temperature_loss,
 )
@@ -38,6 +39,7 @@ __all__ = [
     "GaussianMStepExtras",
     "MStepExtras",
     "TemperatureExtras",
+    "action_penalty",
     "decoupled_gaussian_m_step",
     "gaussian_m_step",
     "temperature_loss",

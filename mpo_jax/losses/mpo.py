@@ -202,7 +202,6 @@ def temperature_loss(
     temperature = jnp.asarray(temperature, dtype)
     num_samples = q_values.shape[0]
 
-    tempered_q = q_values / temperature
     # (E3): log (1/N) sum_j exp(Q_j / eta), per state: [B]. The sample mean stands
     # in for E_{pi_target} because the a_j were drawn from pi_target. Written as
     # eta * lme(Q / eta) = max_j Q_j + eta * lme((Q - max_j Q_j) / eta): the same
@@ -215,8 +214,10 @@ def temperature_loss(
     mean_b = lambda x: _mean_b(x, mask, axis_name)
     loss = temperature * epsilon * _any_kept(mask, axis_name) + mean_b(q_max) + temperature * mean_b(shifted_lme)
 
-    # (E2) on the samples: pi_target's density is absorbed by sampling from it.
-    log_weights = sg(jax.nn.log_softmax(tempered_q, axis=0))
+    # (E2) on the samples: pi_target's density is absorbed by sampling from it. The
+    # softmax takes the shifted values too: Q / eta itself (1e4 / 0.05 = 2e5) has a
+    # float32 spacing of ~0.02, which would put errors of that size into the weights.
+    log_weights = sg(jax.nn.log_softmax((q_values - q_max) / temperature, axis=0))
     normalized_weights = jnp.exp(log_weights)
     # KL(q || uniform over the N samples) = sum_j w_j log(N w_j).
     kl_q_pi = mean_b(jnp.sum(normalized_weights * (log_weights + math.log(num_samples)), axis=0))
@@ -226,6 +227,33 @@ def temperature_loss(
         temperature=sg(temperature),
     )
     return loss, extras
+
+
+@jax.jit
+def action_penalty(actions: Array) -> Array:
+    """The out-of-box cost of MO-MPO's action penalisation, as a second "Q".
+
+    ``-|| a - clip(a, -1, 1) ||_2`` per sampled action: zero inside the normalised
+    box ``[-1, 1]^D`` and falling linearly with the distance outside it. Fed to
+    :func:`temperature_loss` with its own (small) bound, its E-step weights pull the
+    fitted policy back towards the box, which a critic that only ever sees clipped
+    actions (flat beyond the box) cannot do. MO-MPO (Abdolmaleki et al. 2020, "A
+    distributional view on multi-objective policy optimization") treats such a
+    penalty as an objective with its own KL bound; Acme's MPO turns it on for the
+    control suite.
+
+    Args:
+      actions: ``[N, B, D]`` sampled actions in normalised units.
+
+    Returns:
+      ``[N, B]`` penalties (<= 0).
+    """
+    chex.assert_rank(actions, 3)
+    excess = actions - jnp.clip(actions, -1.0, 1.0)
+    # sqrt(sum x^2) with a zero-safe gradient (the norm's gradient at 0 is NaN).
+    sq = jnp.sum(jnp.square(excess), axis=-1)
+    safe = jnp.where(sq > 0, sq, 1.0)
+    return -jnp.where(sq > 0, jnp.sqrt(safe), 0.0)
 
 
 def _check_alpha(alpha: Array, per_dimension: bool, num_dims: int, name: str) -> None:

@@ -27,7 +27,7 @@ VMAPPABLE_FIELDS: dict[str, frozenset[str]] = {
     "mpo": frozenset({
         "discount", "retrace_lambda", "reward_scale", "critic_learning_rate", "target_update_tau", "epsilon",
         "init_temperature", "epsilon_mean", "epsilon_std", "init_alpha_mean", "init_alpha_std",
-        "policy_learning_rate", "dual_learning_rate", "grad_norm_clip",
+        "policy_learning_rate", "dual_learning_rate", "grad_norm_clip", "epsilon_penalty",
     }),
     "vmpo": frozenset({
         "discount", "reward_scale", "learning_rate", "dual_learning_rate", "grad_norm_clip", "value_loss_scale",

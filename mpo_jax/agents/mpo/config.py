@@ -11,10 +11,11 @@ the same update-to-data ratio.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 from mpo_jax import duals
 from mpo_jax.configs import require
+from mpo_jax.networks import LAYER_NORMS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,6 +27,13 @@ class MPOConfig:
     init_std: float = 0.5  # policy std at initialisation, in normalised action units (Acme: 0.3-0.7)
     min_std: float = 1e-4  # floor on the policy std
     tanh_mean: bool = True  # squash the mean into the action box (False: linear mean, Acme's choice)
+    # "first": layer norm + tanh after the first layer only (Acme's LayerNormMLP); "all": layer norm
+    # after every hidden layer (Brax/Playground SAC's critic), which tolerates higher critic learning rates.
+    critic_layer_norm: str = "first"
+    policy_layer_norm: str = "first"
+    # Independent critics; with 2 (SAC, TD3) the Retrace targets and the E-step use the minimum of the
+    # target critics, which counters the over-estimation a max-seeking E-step feeds on.
+    num_critics: int = 1
 
     # Sampling / batching (static).
     num_samples: int = 20  # N actions sampled per state for the E-step (Acme: 20; paper: 20-128)
@@ -44,6 +52,11 @@ class MPOConfig:
     critic_learning_rate: float = 3e-4  # Acme: 1e-4; 3e-4 learns faster at our update-to-data ratio
     target_update_period: int = 100  # hard target copy every N SGD steps (Acme: 100); 0 = Polyak
     target_update_tau: float = 0.005  # Polyak rate when target_update_period == 0
+    # The policy anchor pi_old (E-step samples, KL trust region): copied every N SGD steps, 0 = Polyak at
+    # target_update_tau, None = on the critic's schedule (Acme: both every 100 steps). The trust region
+    # bounds each SGD step's move away from the anchor, so the anchor's period sets how far the policy can
+    # move per env step.
+    policy_target_update_period: int | None = None
 
     # E-step (non-parametric q, temperature dual).
     epsilon: float = 0.1  # KL(q||pi) bound (paper, Acme: 0.1)
@@ -63,6 +76,11 @@ class MPOConfig:
     # --set epsilon_std=1e-6 --set init_alpha_std=1000.
     init_alpha_std: float = 10.0
     per_dim_constraining: bool = True  # Acme: one multiplier per action dimension
+    # MO-MPO's action penalisation (Acme's default on the control suite): a second E-step on the
+    # out-of-box cost -||a - clip(a)|| with its own temperature and bound epsilon_penalty, whose weights
+    # are added to the M-step's. It keeps a linear mean (tanh_mean=False) inside the box.
+    action_penalization: bool = False
+    epsilon_penalty: float = 1e-3  # Acme: 0.001
     policy_learning_rate: float = 3e-4  # Acme: 1e-4
     dual_learning_rate: float = 1e-2  # Acme
     dual_floor: float = 1e-8  # duals are softplus(raw) + floor (or exp(raw) + floor, below)
@@ -72,6 +90,13 @@ class MPOConfig:
     dual_parametrization: str = "softplus"
     grad_norm_clip: float = 40.0  # Acme
 
+    # Evaluation also acts greedily on the critic (the best of the mean and this many policy samples,
+    # eval/greedy_q_return_mean): the gap to the mean's return tells an actor that lags its critic. 0: off.
+    greedy_eval_samples: int = 64
+
+    # What a key missing from a run saved before it existed was trained with.
+    LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {}
+
     def __post_init__(self):
         def need(cond: bool, field: str, allowed: str):
             require(self, cond, field, allowed)
@@ -80,12 +105,18 @@ class MPOConfig:
             sizes = getattr(self, f)
             need(len(sizes) >= 1 and all(int(s) >= 1 for s in sizes), f, "a non-empty tuple of positive ints")
         need(self.activation in ("elu", "relu", "swish", "tanh", "gelu"), "activation", "elu, relu, swish, tanh, gelu")
+        for f in ("critic_layer_norm", "policy_layer_norm"):
+            need(getattr(self, f) in LAYER_NORMS, f, ", ".join(LAYER_NORMS))
+        need(int(self.num_critics) in (1, 2), "num_critics", "1 or 2")
+        need(self.policy_target_update_period is None or self.policy_target_update_period >= 0,
+             "policy_target_update_period", ">= 0 (0 selects Polyak averaging) or None (the critic's schedule)")
         need(self.init_std > 0, "init_std", "> 0")
         need(0 <= self.min_std < self.init_std, "min_std", "0 <= min_std < init_std")
         for f in ("num_samples", "batch_sequences", "sequence_length", "unroll_length",
                   "sgd_steps_per_iteration", "iterations_per_chunk", "replay_capacity"):
             need(int(getattr(self, f)) >= 1, f, ">= 1")
         need(self.min_replay_size >= 1, "min_replay_size", ">= 1")
+        need(self.greedy_eval_samples >= 0, "greedy_eval_samples", ">= 0 (0: no greedy-critic evaluation)")
         need(self.min_replay_size <= self.replay_capacity, "min_replay_size", f"<= replay_capacity ({self.replay_capacity})")
         need(0.0 <= self.discount <= 1.0, "discount", "[0, 1]")
         need(0.0 <= self.retrace_lambda <= 1.0, "retrace_lambda", "[0, 1]")
@@ -94,7 +125,7 @@ class MPOConfig:
         need(0.0 < self.target_update_tau <= 1.0, "target_update_tau", "(0, 1]")
         for f in ("epsilon", "epsilon_mean", "epsilon_std", "init_temperature", "init_alpha_mean",
                   "init_alpha_std", "critic_learning_rate", "policy_learning_rate",
-                  "dual_learning_rate", "dual_floor", "grad_norm_clip"):
+                  "dual_learning_rate", "dual_floor", "grad_norm_clip", "epsilon_penalty"):
             need(getattr(self, f) > 0, f, "> 0")
         need(self.dual_parametrization in duals.PARAMETRIZATIONS, "dual_parametrization",
              ", ".join(duals.PARAMETRIZATIONS))

@@ -56,10 +56,10 @@ from mpo_jax.agents.base import Trainer
 from mpo_jax.agents.policy_ops import evaluate_policy, make_policy_ops
 from mpo_jax.agents.mpo.config import MPOConfig
 from mpo_jax.distributions import gaussian_log_prob, gaussian_sample
-from mpo_jax.envs import VecEnv
+from mpo_jax.envs import VecEnv, evaluate_episodes
 from mpo_jax.losses import mpo as mpo_losses
 from mpo_jax.losses import retrace as retrace_lib
-from mpo_jax.networks import GaussianPolicy, QCritic
+from mpo_jax.networks import GaussianPolicy, QCritic, QEnsemble
 from mpo_jax.running_stats import normalize
 
 
@@ -74,6 +74,8 @@ class DualParams(NamedTuple):
     temperature: jax.Array  # []
     alpha_mean: jax.Array  # [D] per-dimension, else []
     alpha_std: jax.Array  # [D] per-dimension, else []
+    # [] with action_penalization, else None (no leaf: runs without it keep their state layout).
+    temperature_penalty: jax.Array | None = None
 
 
 class OptStates(NamedTuple):
@@ -139,9 +141,13 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
 
     policy_net = GaussianPolicy(
         action_size, config.policy_hidden_sizes, config.activation, config.init_std, config.min_std,
-        config.tanh_mean,
+        config.tanh_mean, config.policy_layer_norm,
     )
-    critic_net = QCritic(config.critic_hidden_sizes, config.activation)
+    if config.num_critics == 1:  # the parameter tree of runs saved before num_critics existed
+        critic_net = QCritic(config.critic_hidden_sizes, config.activation, config.critic_layer_norm)
+    else:
+        critic_net = QEnsemble(config.num_critics, config.critic_hidden_sizes, config.activation,
+                               config.critic_layer_norm)
 
     def clip_grads_adam(lr):
         return optax.chain(optax.clip_by_global_norm(config.grad_norm_clip), optax.adam(lr))
@@ -156,8 +162,14 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
     def policy_apply(params, obs):
         return policy_net.apply(params, obs)
 
+    def critics_apply(params, obs, action):
+        """``[K, ...]`` values of the ``num_critics`` critics; actions are clipped to the box."""
+        q = critic_net.apply(params, obs, jnp.clip(action, -1.0, 1.0))
+        return q[None] if config.num_critics == 1 else q
+
     def critic_apply(params, obs, action):
-        return critic_net.apply(params, obs, jnp.clip(action, -1.0, 1.0))
+        """The critics' pessimistic value: the minimum over the ensemble (the critic itself for K=1)."""
+        return jnp.min(critics_apply(params, obs, action), axis=0)
 
     def act(policy_params, obs_stats, obs, key):
         mean, std = policy_apply(policy_params, normalize(obs_stats, obs))
@@ -213,13 +225,14 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         q_target_t, q_sampled = q_all[0], q_all[1:]  # [L, B], [N, L, B]
         v_tp1 = jnp.mean(q_sampled, axis=0)  # E_{a~pi_old} Q'(x'_t, a)
 
-        # Critic: regress Q(x_t, a_t) on Retrace targets.
+        # Critic: regress every Q_k(x_t, a_t) on the same Retrace targets (from min_k Q'_k).
         targets = retrace_lib.retrace_targets(
             batch.reward * config.reward_scale, batch.discount, batch.done,
             q_target_t, v_tp1, log_rhos, config.discount, config.retrace_lambda,
         )
-        q_online = critic_apply(params.critic, obs, batch.action)
-        critic_loss = 0.5 * jnp.mean(jnp.square(q_online - targets))
+        q_online_k = critics_apply(params.critic, obs, batch.action)  # [K, L, B]
+        q_online = q_online_k[0]
+        critic_loss = 0.5 * jnp.sum(jnp.mean(jnp.square(q_online_k - targets), axis=(1, 2)))
 
         # E-step: q(a|x) proportional to pi_old(a|x) exp(Q(x,a)/eta) on the N samples,
         # at the states x'_t (their Q'(x', a~pi_old) samples also gave the bootstrap
@@ -233,12 +246,25 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         temperature = project(raw_duals.temperature)
         temperature_loss, e_extras = mpo_losses.temperature_loss(
             q_nb, temperature, config.epsilon, live, axis_name=dp.axis_name)
+        m_weights = e_extras.normalized_weights
+        sampled_nbd = sampled.reshape((num_samples, -1, action_size))
+        penalty_metrics = {}
+        if config.action_penalization:
+            # A second objective, the out-of-box cost, with its own E-step; the M-step fits the sum
+            # of both objectives' weights (MO-MPO: the sum of the two weighted likelihoods).
+            temperature_penalty = project(raw_duals.temperature_penalty)
+            penalty_loss, p_extras = mpo_losses.temperature_loss(
+                mpo_losses.action_penalty(sampled_nbd), temperature_penalty, config.epsilon_penalty, live,
+                axis_name=dp.axis_name)
+            temperature_loss = temperature_loss + penalty_loss
+            m_weights = m_weights + p_extras.normalized_weights
+            penalty_metrics = {"dual/temperature_penalty": temperature_penalty, "kl/q_pi_penalty": p_extras.kl_q_pi}
 
         # M-step: fit the online policy to the weighted samples under KL(pi_old || pi) bounds.
         online_mean, online_std = policy_apply(params.policy, next_obs)
         m_loss, m_extras = mpo_losses.decoupled_gaussian_m_step(
-            e_extras.normalized_weights,
-            sampled.reshape((num_samples, -1, action_size)),
+            m_weights,
+            sampled_nbd,
             flat(online_mean), flat(online_std),
             jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_std)),
             project(raw_duals.alpha_mean), project(raw_duals.alpha_std),
@@ -264,6 +290,10 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             "critic/target_mean": jnp.mean(targets),
             "policy/std_mean": jnp.mean(online_std),
             "policy/log_rho_mean": jnp.mean(log_rhos),
+            # Mean components at (or, with a linear mean, beyond) the box edge: a tanh mean's
+            # gradient there is < 2% of its peak, a linear one acts as the edge.
+            "policy/mean_saturated": jnp.mean((jnp.abs(online_mean) >= 0.99).astype(jnp.float32)),
+            **penalty_metrics,
         }
         if with_targets:
             return total, metrics, {"targets": targets, "log_rhos": log_rhos}
@@ -271,11 +301,21 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         # (the masked E- and M-step terms are global already; pmean leaves them be).
         return dp.pmean((total, metrics))
 
-    def update_targets(target: Params, online: Params, sgd_steps) -> Params:
-        if config.target_update_period > 0:
-            copy = (sgd_steps % config.target_update_period) == 0
+    def update_target(target, online, sgd_steps, period: int):
+        if period > 0:
+            copy = (sgd_steps % period) == 0
             return jax.tree.map(lambda t, o: jnp.where(copy, o, t), target, online)
         return optax.incremental_update(online, target, config.target_update_tau)
+
+    policy_period = config.target_update_period if config.policy_target_update_period is None \
+        else config.policy_target_update_period
+
+    def update_targets(target: Params, online: Params, sgd_steps) -> Params:
+        """The critic target on ``target_update_period``, the policy anchor on its own period."""
+        return Params(
+            policy=update_target(target.policy, online.policy, sgd_steps, policy_period),
+            critic=update_target(target.critic, online.critic, sgd_steps, config.target_update_period),
+        )
 
     def sgd_step(state: TrainState, key) -> tuple[TrainState, dict]:
         sample_key, loss_key = jax.random.split(key)
@@ -352,7 +392,8 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
                                        parametrization=config.dual_parametrization)
 
         raw_duals = DualParams(dual(config.init_temperature), dual(config.init_alpha_mean, dual_shape),
-                               dual(config.init_alpha_std, dual_shape))
+                               dual(config.init_alpha_std, dual_shape),
+                               dual(config.init_temperature) if config.action_penalization else None)
         opt_states = OptStates(
             policy_opt.init(params.policy), critic_opt.init(params.critic), dual_opt.init(raw_duals)
         )
@@ -386,9 +427,26 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             last_episode_return=rollout_lib.mean_episode_return(prefill_episodes, jnp.zeros(())),
         )
 
+    def greedy_q_action(params: Params, obs, key):
+        """The best of the policy mean and ``greedy_eval_samples`` policy samples under the critic."""
+        mean, std = policy_apply(params.policy, obs)  # [E, D]
+        samples = gaussian_sample(key, mean, std, (config.greedy_eval_samples,))  # [M, E, D]
+        candidates = jnp.concatenate([mean[None], samples], 0)  # [M + 1, E, D]
+        q = critic_apply(params.critic, jnp.broadcast_to(obs, candidates.shape[:2] + obs.shape[1:]), candidates)
+        best = jnp.argmax(q, axis=0)  # [E]
+        return jnp.take_along_axis(candidates, best[None, :, None], axis=0)[0]
+
     def evaluate(state: TrainState, key: jax.Array) -> dict:
         policy_fn = lambda obs: policy_apply(state.params.policy, obs)
-        return evaluate_policy(eval_env, ops, policy_fn, state.env_state.obs_stats, key)
+        out = evaluate_policy(eval_env, ops, policy_fn, state.env_state.obs_stats, key)
+        if config.greedy_eval_samples > 0:
+            # Acting greedily on the critic, same resets: a return well above the policy mean's says
+            # the actor lags what the critic already knows (actor-limited), equal ones critic-limited.
+            stats = state.env_state.obs_stats
+            act_fn = lambda obs, k: to_env_action(greedy_q_action(state.params, normalize(stats, obs), k))
+            greedy = evaluate_episodes(eval_env, act_fn, key)
+            out["eval/greedy_q_return_mean"] = greedy["return_mean"]
+        return out
 
     def state_specs(state: TrainState) -> TrainState:
         """Per-env leaves (replay columns, env state) split over devices, the rest replicated."""
@@ -405,5 +463,6 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         state_sharding=dp.state_sharding(state_specs),
         init_env_steps=prefill_steps * num_envs,
         internals={"losses": losses, "update_targets": update_targets, "policy_apply": policy_apply,
-                   "critic_apply": critic_apply},
+                   "critic_apply": critic_apply, "critics_apply": critics_apply,
+                   "greedy_q_action": greedy_q_action},
     )
