@@ -101,7 +101,7 @@ case "${1:-}" in
   mpo-ab)  # at most 8 files come back from the device: logs and sweep dirs stay in /tmp, tails are printed
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
     commit=${COMMIT:-unknown}
-    timeout 170 python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds 0 \
+    timeout 180 python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds 0 \
       --steps 500000 --evals 5 --out /tmp/sac_cheetah.json >/tmp/log_sac.txt 2>&1
     quiet /tmp/log_sac.txt 4
     cp /tmp/sac_cheetah.json "$out/" 2>/dev/null
@@ -109,7 +109,7 @@ case "${1:-}" in
       --out "$out/sac_cheetahrun.csv"
     echo "== sac done at $(($(date +%s) - t0)) s"
     for f in base sac_critic; do
-      timeout 200 python3 -m mpo_jax sweep "experiments/mpo_cheetah_ab_$f.toml" --out "/tmp/sweep_$f" \
+      timeout 190 python3 -m mpo_jax sweep "experiments/mpo_cheetah_ab_$f.toml" --out "/tmp/sweep_$f" \
         >"/tmp/log_$f.txt" 2>&1
       quiet "/tmp/log_$f.txt" 3
       python3 -m benchmarks.results_csv "/tmp/sweep_$f" --card "$card" --commit "$commit" \
