@@ -13,9 +13,10 @@
 #                                           # then the MPO step A/B if .ab_base holds the old code (carry it)
 #   bash benchmarks/gpu_calls.sh rates-short  # its first step alone (~3 min): V-MPO/TRPO rates + ceiling
 #   bash benchmarks/gpu_calls.sh vmpo-net   # (~4 min) V-MPO at 2 minibatches with PPO's network sizes
-#   bash benchmarks/gpu_calls.sh mpo-ab     # (~8 min) Brax SAC, then the two MPO CheetahRun sweeps
-#                                           # experiments/mpo_cheetah_ab_*.toml (500k steps, 2 seeds each);
-#                                           # CSV rows of every evaluation + a one-line-per-run summary
+#   bash benchmarks/gpu_calls.sh mpo-ab     # (~8 min) Brax SAC, then the MPO CheetahRun sweeps
+#                                           # experiments/mpo_cheetah_ab_{base,sac_critic}.toml (500k steps, 2 seeds
+#                                           # each); CSV rows of every evaluation + a one-line-per-run summary
+#   bash benchmarks/gpu_calls.sh mpo-ab2    # (~8 min) the sweeps mpo_cheetah_ab_{seq1,seq2,criticln}.toml, no SAC
 #
 # Results go to $OUT (the device tool's output folder) or ./results. Each step has its
 # own `timeout` and wall limit, and each script rewrites its JSON after every evaluation
@@ -98,26 +99,29 @@ case "${1:-}" in
     timeout 170 $ONPOLICY_SPS --algos vmpo,trpo --out "$out/sps_onpolicy.json" >"$out/log_rates.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_rates.txt" || quiet "$out/log_rates.txt" 6
     ;;
-  mpo-ab)  # at most 8 files come back from the device: logs and sweep dirs stay in /tmp, tails are printed
+  mpo-ab|mpo-ab2)  # at most 8 files come back from the device: logs and sweep dirs stay in /tmp, tails are printed
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
     commit=${COMMIT:-unknown}
-    timeout 180 python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds 0 \
+    if [ "$1" = mpo-ab ]; then variants="base sac_critic"; else variants="seq1 seq2 criticln"; fi
+    [ "$1" = mpo-ab ] && timeout 180 python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds 0 \
       --steps 500000 --evals 5 --out /tmp/sac_cheetah.json >/tmp/log_sac.txt 2>&1
-    quiet /tmp/log_sac.txt 4
-    cp /tmp/sac_cheetah.json "$out/" 2>/dev/null
-    python3 -m benchmarks.results_csv /tmp/sac_cheetah.json --card "$card" --commit "$commit" \
-      --out "$out/sac_cheetahrun.csv"
-    echo "== sac done at $(($(date +%s) - t0)) s"
-    for f in base sac_critic; do
-      timeout 190 python3 -m mpo_jax sweep "experiments/mpo_cheetah_ab_$f.toml" --out "/tmp/sweep_$f" \
+    if [ "$1" = mpo-ab ]; then
+      quiet /tmp/log_sac.txt 4
+      cp /tmp/sac_cheetah.json "$out/" 2>/dev/null
+      python3 -m benchmarks.results_csv /tmp/sac_cheetah.json --card "$card" --commit "$commit" \
+        --out "$out/sac_cheetahrun.csv"
+      echo "== sac done at $(($(date +%s) - t0)) s"
+    fi
+    for f in $variants; do
+      timeout 178 python3 -m mpo_jax sweep "experiments/mpo_cheetah_ab_$f.toml" --out "/tmp/sweep_$f" \
         >"/tmp/log_$f.txt" 2>&1
       quiet "/tmp/log_$f.txt" 3
       python3 -m benchmarks.results_csv "/tmp/sweep_$f" --card "$card" --commit "$commit" \
-        --out "$out/mpo_cheetahrun_$f.csv"
+        --out "$out/mpo_cheetahrun_${f}_{variant}.csv"
       echo "== $f done at $(($(date +%s) - t0)) s"
     done
-    python3 -m benchmarks.summarize_runs /tmp/sweep_base /tmp/sweep_sac_critic | tee "$out/summary.txt"
+    python3 -m benchmarks.summarize_runs $(for f in $variants; do echo /tmp/sweep_$f; done) | tee "$out/summary.txt"
     ;;
-  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab" >&2; exit 2 ;;
+  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"

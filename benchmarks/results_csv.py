@@ -17,6 +17,11 @@ files (the columns do not say the config; the file name does).
 
     python -m benchmarks.results_csv SWEEP_DIR [PEERS.json ...] --card H100 --commit abc1234 \\
         --out benchmarks/results/mpo_cheetahrun.csv [--append]
+
+An ``--out`` containing ``{variant}`` writes one file per variant of a sweep: the run
+name between the task and the seed (``dmc_CheetahRun__epsilon_mean=0.05__s1`` ->
+``epsilon_mean=0.05``, written ``epsilon_mean-0.05`` in the file name; ``base`` for a run
+without axes).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import argparse
 import csv
 import json
 import math
+import re
 import sys
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -49,7 +55,15 @@ def run_dir_rows(run_dir: Path) -> Iterator[dict]:
             continue
         seen.add(record["env_steps"])  # a resumed run may log its last evaluation twice
         yield {"algo": config["algo"], "task": run["env"], "seed": run["seed"], "env_steps": record["env_steps"],
-               "wall_s": record.get("train/wall_s", math.nan), "return": record["eval/return_mean"]}
+               "wall_s": record.get("train/wall_s", math.nan), "return": record["eval/return_mean"],
+               "variant": variant_of(run_dir.name)}
+
+
+def variant_of(run_name: str) -> str:
+    """``<task>__<axis values>__s<seed>`` -> ``<axis values>`` (``base`` when there are none)."""
+    parts = run_name.split("__")
+    middle = parts[1:-1] if len(parts) >= 3 and parts[-1].startswith("s") else parts[1:]
+    return "__".join(middle) or "base"
 
 
 def run_dirs(path: Path) -> list[Path]:
@@ -90,10 +104,18 @@ def collect(inputs: Iterable[str]) -> list[dict]:
 
 
 def write_rows(rows: list[dict], out: Path, card: str, commit: str, append: bool = False) -> int:
+    """Writes ``rows`` to ``out``; an ``out`` with ``{variant}`` in its name gets one file per variant."""
+    if "{variant}" in out.name:
+        groups: dict[str, list[dict]] = {}
+        for row in rows:
+            groups.setdefault(row.get("variant", "base"), []).append(row)
+        safe = lambda v: re.sub(r"[^A-Za-z0-9._-]+", "-", v)  # epsilon_mean=0.05 -> epsilon_mean-0.05
+        return sum(write_rows(g, out.with_name(out.name.replace("{variant}", safe(v))), card, commit, append)
+                   for v, g in groups.items())
     out.parent.mkdir(parents=True, exist_ok=True)
     new_file = not (append and out.exists())
     with out.open("w" if new_file else "a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
         if new_file:
             writer.writeheader()
         for row in rows:
