@@ -102,14 +102,16 @@ case "${1:-}" in
   mpo-ab|mpo-ab2)  # at most 8 files come back from the device: logs and sweep dirs stay in /tmp, tails are printed
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
     commit=${COMMIT:-unknown}
-    if [ "$1" = mpo-ab ]; then variants="base sac_critic"; else variants="seq1 seq2 criticln"; fi
-    [ "$1" = mpo-ab ] && timeout 180 python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds 0 \
-      --steps 500000 --evals 5 --out /tmp/sac_cheetah.json >/tmp/log_sac.txt 2>&1
-    if [ "$1" = mpo-ab ]; then
+    # VARIANTS / SAC_SEED override what runs (e.g. VARIANTS="seq1 criticln" SAC_SEED=1); SAC_SEED=none: no SAC.
+    if [ "$1" = mpo-ab ]; then variants=${VARIANTS:-base sac_critic}; sac_seed=${SAC_SEED:-0}
+    else variants=${VARIANTS:-seq1 seq2 criticln}; sac_seed=${SAC_SEED:-none}; fi
+    if [ "$sac_seed" != none ]; then
+      timeout 180 python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds "$sac_seed" \
+        --steps 500000 --evals 5 --out /tmp/sac_cheetah.json >/tmp/log_sac.txt 2>&1
       quiet /tmp/log_sac.txt 4
       cp /tmp/sac_cheetah.json "$out/" 2>/dev/null
       python3 -m benchmarks.results_csv /tmp/sac_cheetah.json --card "$card" --commit "$commit" \
-        --out "$out/sac_cheetahrun.csv"
+        --out "$out/sac_cheetahrun_s$sac_seed.csv"
       echo "== sac done at $(($(date +%s) - t0)) s"
     fi
     for f in $variants; do
