@@ -1,8 +1,6 @@
-"""Errors the command line reports as one line, without a traceback, and its exit codes."""
+"""Errors the command line reports as one line, without a traceback."""
 
 from __future__ import annotations
-
-import os
 
 
 class UsageError(Exception):
@@ -11,25 +9,8 @@ class UsageError(Exception):
     The CLI prints the message and exits with :data:`EXIT_USAGE`."""
 
 
-class RunWriteError(Exception):
-    """Writing a file of a run or sweep failed (a read-only directory, a full disk, a
-    file-size limit). ``path`` is the file, ``reason`` the operating system's words
-    (``OSError.strerror``). The CLI exits with :data:`EXIT_IO`."""
-
-    def __init__(self, path: str | os.PathLike, cause: OSError | str):
-        self.path = str(path)
-        if isinstance(cause, OSError):
-            reason = cause.strerror or (os.strerror(cause.errno) if cause.errno else str(cause)) or type(cause).__name__
-        else:
-            reason = cause
-        self.reason = reason
-        super().__init__(f"cannot write {self.path} ({reason})")
-
-
 EXIT_OK = 0
 EXIT_USAGE = 2
 EXIT_NAN = 3
 EXIT_SWEEP_FAILED = 4  # mpo-jax sweep: every run ended, some failed (see summary.md)
-EXIT_IO = 74  # EX_IOERR (sysexits.h): a file of the run could not be written
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
-EXIT_TERMINATED = 143  # 128 + SIGTERM
+EXIT_INTERRUPTED = 130

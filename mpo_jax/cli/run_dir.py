@@ -9,7 +9,6 @@
       checkpoints/<env_steps>/   orbax checkpoints (TrainState + host state)
       learning_curve.png  eval return vs env steps (written at the end)
       summary.json        status, final numbers, last checkpoint (written at the end)
-      .mpo-jax.lock       held (flock) by the process writing the run (mpo_jax.cli.run_lock)
 """
 
 from __future__ import annotations
@@ -23,7 +22,6 @@ import re
 from pathlib import Path
 from typing import Any
 
-from mpo_jax.cli import run_lock
 from mpo_jax.cli.errors import UsageError
 from mpo_jax.configs import ConfigError, RunConfig, config_from_saved_dict, config_to_dict
 
@@ -60,19 +58,9 @@ class RunPaths:
     def summary(self) -> Path:
         return self.root / "summary.json"
 
-    @property
-    def lock(self) -> Path:
-        return self.root / run_lock.LOCK_NAME
-
     def has_checkpoint(self) -> bool:
         """Whether ``checkpoints/`` holds at least one step directory."""
         return self.checkpoints.is_dir() and any(c.name.isdigit() for c in self.checkpoints.iterdir())
-
-
-def entries(path: Path) -> list[Path]:
-    """What a directory holds besides its lock file (left behind by every run: only a live
-    process's lock means the directory is in use, see :func:`run_lock.check_unlocked`)."""
-    return [p for p in path.iterdir() if p.name != run_lock.LOCK_NAME]
 
 
 def _slug(text: str) -> str:
@@ -125,9 +113,7 @@ def check_new_run_dir(path: Path, *, resumable: bool = True) -> None:
     """
     if path.exists() and not path.is_dir():
         raise UsageError(f"--out {path} exists and is not a directory; choose another --out")
-    if path.is_dir():
-        run_lock.check_unlocked(path)
-    if path.is_dir() and entries(path):
+    if path.is_dir() and any(path.iterdir()):
         paths = RunPaths(path)
         if paths.config.exists():
             try:
@@ -211,9 +197,6 @@ def read_config(paths: RunPaths) -> tuple[RunConfig, dict[str, Any], dict[str, A
     Raises:
       UsageError: the directory is not a run, or ``config.json`` is unreadable.
     """
-    if paths.root.exists() and not paths.root.is_dir():
-        raise UsageError(f"{paths.root} is a file, not a run directory; give the directory of a run "
-                         "(runs/<algo>-<env>-s<seed>-<time>, or a train --out)")
     if not paths.root.is_dir():
         raise UsageError(f"run directory {paths.root} does not exist")
     if not paths.config.is_file():
