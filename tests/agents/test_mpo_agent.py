@@ -296,3 +296,72 @@ def test_replay_capacity_advice_is_a_capacity_that_works(capacity, num_envs, unr
         config.validate_for_env(num_envs)
     advised = int(re.search(r"at least (\d+)", str(e.value)).group(1))
     MPOConfig(**{**config.__dict__, "replay_capacity": advised}).validate_for_env(num_envs)
+
+
+def test_policy_anchor_has_its_own_update_period():
+    """policy_target_update_period copies pi_old on its own schedule; the critic target keeps
+    target_update_period (6 SGD steps per chunk: policy every 3, critic every 4)."""
+    config = MPOConfig(**{**TINY, "target_update_period": 4, "policy_target_update_period": 3})
+    trainer = _trainer(config)
+    state, _ = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))
+    assert int(state.sgd_steps) == 6
+    equal = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert equal(state.target_params.policy, state.params.policy)  # 6 % 3 == 0: just copied
+    assert not equal(state.target_params.critic, state.params.critic)  # 6 % 4 != 0
+    # None (the default) keeps both on the critic's schedule, as runs saved before the field.
+    assert MPOConfig().policy_target_update_period is None
+
+
+def test_default_config_keeps_the_state_layout_of_earlier_runs():
+    """One critic and no action penalisation leave the parameter and dual trees as they were, so
+    checkpoints written before num_critics / action_penalization existed still restore."""
+    trainer = _trainer(MPOConfig(**TINY))
+    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+    assert "members" not in str(jax.tree_util.tree_structure(state.params.critic))
+    assert len(jax.tree.leaves(state.duals)) == 3 and state.duals.temperature_penalty is None
+
+
+def test_twin_critics_are_independent_and_the_targets_use_their_minimum():
+    import jax.numpy as jnp
+
+    config = MPOConfig(**{**TINY, "num_critics": 2, "critic_layer_norm": "all"})
+    trainer = _trainer(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    kernels = [x for x in jax.tree.leaves(state.params.critic) if x.ndim == 3]
+    assert kernels and all(k.shape[0] == 2 for k in kernels)
+    assert not np.allclose(kernels[0][0], kernels[0][1])  # own initialisation
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, trainer.spec.obs_size))
+    act = jax.random.uniform(jax.random.PRNGKey(2), (5, trainer.spec.action_size), minval=-1, maxval=1)
+    both = trainer.internals["critics_apply"](state.params.critic, obs, act)
+    assert both.shape == (2, 5) and not np.allclose(both[0], both[1])
+    np.testing.assert_allclose(trainer.internals["critic_apply"](state.params.critic, obs, act),
+                               jnp.min(both, axis=0), rtol=1e-6)
+    state, metrics = trainer.train_chunk(state)
+    assert np.isfinite(float(metrics["loss/critic"]))
+
+
+def test_action_penalization_adds_its_own_temperature_and_runs():
+    config = MPOConfig(**{**TINY, "action_penalization": True, "tanh_mean": False})
+    trainer = _trainer(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    assert state.duals.temperature_penalty is not None
+    state, metrics = trainer.train_chunk(state)
+    for key in ("dual/temperature_penalty", "kl/q_pi_penalty", "policy/mean_saturated"):
+        assert np.isfinite(float(metrics[key])), key
+    assert 0.0 <= float(metrics["policy/mean_saturated"]) <= 1.0
+
+
+def test_greedy_critic_action_is_the_best_candidate_under_the_critic():
+    config = MPOConfig(**{**TINY, "greedy_eval_samples": 16})
+    trainer = _trainer(config)
+    state, _ = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))
+    obs = jax.random.normal(jax.random.PRNGKey(4), (6, trainer.spec.obs_size))
+    action = trainer.internals["greedy_q_action"](state.params, obs, jax.random.PRNGKey(5))
+    q = lambda a: np.asarray(trainer.internals["critic_apply"](state.params.critic, obs, a))
+    mean, _ = trainer.internals["policy_apply"](state.params.policy, obs)
+    assert action.shape == mean.shape
+    assert np.all(q(action) >= q(mean) - 1e-6)  # the mean is one of the candidates
+    out = trainer.evaluate(state, jax.random.PRNGKey(3))
+    assert np.isfinite(float(out["eval/greedy_q_return_mean"]))
+    off = _trainer(MPOConfig(**{**TINY, "greedy_eval_samples": 0})).evaluate(state, jax.random.PRNGKey(3))
+    assert "eval/greedy_q_return_mean" not in off

@@ -507,3 +507,46 @@ def test_masked_losses_over_a_sharded_batch_equal_the_unsharded_losses(q_values)
     np.testing.assert_allclose(s_grads[0].reshape(om.shape) / 2, grads[0], rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(jnp.mean(s_grads[1]), grads[1], rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(jnp.mean(s_grads[2]), grads[2], rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e4, -3e4])
+def test_e_step_weights_and_kl_are_accurate_at_large_q_offsets(q_values, offset):
+    """The weights depend on Q only through differences: a critic whose float32 values sit at
+    1e4 must give the float64 weights of those same values to float32 rounding (Q / eta
+    itself, 2e5 at eta=0.05, has a float32 spacing of ~0.02, which put errors of ~1e-3
+    into the weights before they were computed from Q - max Q)."""
+    eta = 0.05
+    q = q_values * 0.05  # spreads of ~0.1 per state, so eta=0.05 gives non-trivial weights
+    q32 = (q + offset).astype(np.float32)  # the critic's output: the rounding of the input is given
+    _, extras = mpo.temperature_loss(jnp.asarray(q32), jnp.float32(eta), jnp.float32(0.1))
+    w = _np_weights(q32.astype(np.float64) - offset, eta)  # float64 from the same float32 values
+    np.testing.assert_allclose(extras.normalized_weights, w, atol=2e-6)
+    np.testing.assert_allclose(extras.kl_q_pi, _np_kl_to_uniform(w), rtol=1e-4, atol=1e-5)
+
+
+def test_action_penalty_is_minus_the_distance_to_the_box():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(5, 7, 3)) * 1.5
+    a[0, 0] = [0.2, -0.9, 1.0]  # inside (and on the edge): no penalty
+    ref = -np.linalg.norm(a - np.clip(a, -1.0, 1.0), axis=-1)
+    out = mpo.action_penalty(jnp.asarray(a, jnp.float32))
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
+    assert float(out[0, 0]) == 0.0
+    # The gradient is finite everywhere, zero inside the box, and points back into it outside.
+    g = jax.grad(lambda x: jnp.sum(mpo.action_penalty(x)))(jnp.asarray(a, jnp.float32))
+    assert np.all(np.isfinite(g))
+    inside = np.abs(a) <= 1.0
+    np.testing.assert_array_equal(np.asarray(g)[inside], 0.0)
+    assert np.all(np.sign(np.asarray(g)[~inside]) == -np.sign(a[~inside]))
+
+
+def test_action_penalty_weights_pull_an_out_of_box_policy_back():
+    """With a policy centred outside the box, the penalty objective's E-step weights favour the
+    samples nearer the box: the weighted-ML mean they give is inside the sample mean."""
+    rng = np.random.default_rng(0)
+    a = 1.5 + 0.5 * rng.normal(size=(64, 10, 2))
+    _, extras = mpo.temperature_loss(mpo.action_penalty(jnp.asarray(a, jnp.float32)), jnp.float32(0.1),
+                                     jnp.float32(1e-3))
+    w = np.asarray(extras.normalized_weights)
+    weighted_mean = np.einsum("nb,nbd->bd", w, a)
+    assert np.all(weighted_mean < a.mean(axis=0))
