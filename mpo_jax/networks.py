@@ -113,6 +113,22 @@ class QCritic(nn.Module):
         return nn.Dense(1)(h)[..., 0]
 
 
+class CategoricalQCritic(nn.Module):
+    """Logits ``[..., num_atoms]`` of a return distribution ``Z(s, a)`` on a fixed support
+    (:mod:`mpo_jax.losses.categorical`), from a layer-norm MLP on ``[obs, action]``."""
+
+    num_atoms: int = 51
+    hidden_sizes: Sequence[int] = (256, 256, 256)
+    activation: str = "elu"
+    layer_norm: str = "first"
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        h = LayerNormMLP(self.hidden_sizes, self.activation, layer_norm=self.layer_norm)(x)
+        return nn.Dense(self.num_atoms)(h)
+
+
 class QEnsemble(nn.Module):
     """``num_critics`` independent :class:`QCritic` s (own parameters, own initialisation)
     evaluated on the same inputs: ``(obs [..., O], action [..., A]) -> [K, ...]``.

@@ -365,3 +365,19 @@ def test_greedy_critic_action_is_the_best_candidate_under_the_critic():
     assert np.isfinite(float(out["eval/greedy_q_return_mean"]))
     off = _trainer(MPOConfig(**{**TINY, "greedy_eval_samples": 0})).evaluate(state, jax.random.PRNGKey(3))
     assert "eval/greedy_q_return_mean" not in off
+
+
+def test_categorical_critic_trains_and_its_value_is_the_distribution_mean():
+    import jax.numpy as jnp
+
+    config = MPOConfig(**{**TINY, "critic_type": "categorical", "num_atoms": 11, "v_min": -5.0, "v_max": 5.0})
+    trainer = _trainer(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    state, metrics = trainer.train_chunk(state)
+    assert np.isfinite(float(metrics["loss/critic"])) and float(metrics["loss/critic"]) > 0  # a cross-entropy
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, trainer.spec.obs_size))
+    act = jnp.zeros((5, trainer.spec.action_size))
+    q = trainer.internals["critic_apply"](state.params.critic, obs, act)
+    assert q.shape == (5,) and np.all(np.abs(np.asarray(q)) <= 5.0)  # a mean on the support
+    with pytest.raises(ValueError, match="num_critics"):
+        MPOConfig(critic_type="categorical", num_critics=2)

@@ -34,6 +34,14 @@ class MPOConfig:
     # Independent critics; with 2 (SAC, TD3) the Retrace targets and the E-step use the minimum of the
     # target critics, which counters the over-estimation a max-seeking E-step feeds on.
     num_critics: int = 1
+    # "scalar": Q regressed on Retrace targets; "categorical": a return distribution on num_atoms atoms
+    # spread over [v_min, v_max] (C51; Acme's DMPO), trained by cross-entropy to one-step projected
+    # targets r + gamma Z'(x', a' ~ pi_old) from every step of the sampled sequences (no traces). The
+    # support must cover the discounted returns: DM Control's rewards in [0, 1] at discount 0.99 give [0, 100].
+    critic_type: str = "scalar"
+    num_atoms: int = 51  # Acme DMPO
+    v_min: float = -150.0  # Acme DMPO (control suite)
+    v_max: float = 150.0
 
     # Sampling / batching (static).
     num_samples: int = 20  # N actions sampled per state for the E-step (Acme: 20; paper: 20-128)
@@ -108,6 +116,11 @@ class MPOConfig:
         for f in ("critic_layer_norm", "policy_layer_norm"):
             need(getattr(self, f) in LAYER_NORMS, f, ", ".join(LAYER_NORMS))
         need(int(self.num_critics) in (1, 2), "num_critics", "1 or 2")
+        need(self.critic_type in ("scalar", "categorical"), "critic_type", "scalar, categorical")
+        need(self.critic_type == "scalar" or self.num_critics == 1, "num_critics",
+             "1 with critic_type='categorical'")
+        need(int(self.num_atoms) >= 2, "num_atoms", ">= 2")
+        need(self.v_max > self.v_min, "v_max", f"> v_min ({self.v_min})")
         need(self.policy_target_update_period is None or self.policy_target_update_period >= 0,
              "policy_target_update_period", ">= 0 (0 selects Polyak averaging) or None (the critic's schedule)")
         need(self.init_std > 0, "init_std", "> 0")

@@ -59,7 +59,8 @@ from mpo_jax.distributions import gaussian_log_prob, gaussian_sample
 from mpo_jax.envs import VecEnv, evaluate_episodes
 from mpo_jax.losses import mpo as mpo_losses
 from mpo_jax.losses import retrace as retrace_lib
-from mpo_jax.networks import GaussianPolicy, QCritic, QEnsemble
+from mpo_jax.losses import categorical
+from mpo_jax.networks import CategoricalQCritic, GaussianPolicy, QCritic, QEnsemble
 from mpo_jax.running_stats import normalize
 
 
@@ -143,7 +144,12 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         action_size, config.policy_hidden_sizes, config.activation, config.init_std, config.min_std,
         config.tanh_mean, config.policy_layer_norm,
     )
-    if config.num_critics == 1:  # the parameter tree of runs saved before num_critics existed
+    distributional = config.critic_type == "categorical"
+    support = categorical.atoms(config.v_min, config.v_max, config.num_atoms) if distributional else None
+    if distributional:
+        critic_net = CategoricalQCritic(config.num_atoms, config.critic_hidden_sizes, config.activation,
+                                        config.critic_layer_norm)
+    elif config.num_critics == 1:  # the parameter tree of runs saved before num_critics existed
         critic_net = QCritic(config.critic_hidden_sizes, config.activation, config.critic_layer_norm)
     else:
         critic_net = QEnsemble(config.num_critics, config.critic_hidden_sizes, config.activation,
@@ -162,8 +168,15 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
     def policy_apply(params, obs):
         return policy_net.apply(params, obs)
 
+    def critic_logits(params, obs, action):
+        """``[..., num_atoms]`` logits of the categorical critic; actions are clipped to the box."""
+        return critic_net.apply(params, obs, jnp.clip(action, -1.0, 1.0))
+
     def critics_apply(params, obs, action):
-        """``[K, ...]`` values of the ``num_critics`` critics; actions are clipped to the box."""
+        """``[K, ...]`` values of the ``num_critics`` critics (a categorical one's mean); actions are
+        clipped to the box."""
+        if distributional:
+            return categorical.categorical_mean(critic_logits(params, obs, action), support)[None]
         q = critic_net.apply(params, obs, jnp.clip(action, -1.0, 1.0))
         return q[None] if config.num_critics == 1 else q
 
@@ -221,18 +234,31 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         # Q'(x_t, a_t) and Q'(x'_t, a~pi_old) for the N samples: rows [1 + N, L, B].
         q_obs = jnp.concatenate([obs[None], jnp.broadcast_to(next_obs, (num_samples,) + next_obs.shape)], 0)
         q_act = jnp.concatenate([batch.action[None], sampled], 0)
-        q_all = jax.lax.stop_gradient(critic_apply(target_params.critic, q_obs, q_act))
-        q_target_t, q_sampled = q_all[0], q_all[1:]  # [L, B], [N, L, B]
-        v_tp1 = jnp.mean(q_sampled, axis=0)  # E_{a~pi_old} Q'(x'_t, a)
+        if distributional:
+            # One-step categorical targets: Z'(x'_t, .) is the mixture over the N samples of pi_old.
+            probs = jax.lax.stop_gradient(jax.nn.softmax(critic_logits(target_params.critic, q_obs, q_act)))
+            q_all = jnp.sum(probs * support, axis=-1)  # [1 + N, L, B]: the means the E-step reads
+            q_sampled = q_all[1:]
+            target_probs = categorical.categorical_td_targets(
+                batch.reward * config.reward_scale, batch.discount, jnp.mean(probs[1:], axis=0), support,
+                config.discount)  # [L, B, K]
+            targets = jnp.sum(target_probs * support, axis=-1)
+            online_logits = critic_logits(params.critic, obs, batch.action)
+            q_online = categorical.categorical_mean(online_logits, support)
+            critic_loss = jnp.mean(categorical.categorical_cross_entropy(online_logits, target_probs))
+        else:
+            q_all = jax.lax.stop_gradient(critic_apply(target_params.critic, q_obs, q_act))
+            q_target_t, q_sampled = q_all[0], q_all[1:]  # [L, B], [N, L, B]
+            v_tp1 = jnp.mean(q_sampled, axis=0)  # E_{a~pi_old} Q'(x'_t, a)
 
-        # Critic: regress every Q_k(x_t, a_t) on the same Retrace targets (from min_k Q'_k).
-        targets = retrace_lib.retrace_targets(
-            batch.reward * config.reward_scale, batch.discount, batch.done,
-            q_target_t, v_tp1, log_rhos, config.discount, config.retrace_lambda,
-        )
-        q_online_k = critics_apply(params.critic, obs, batch.action)  # [K, L, B]
-        q_online = q_online_k[0]
-        critic_loss = 0.5 * jnp.sum(jnp.mean(jnp.square(q_online_k - targets), axis=(1, 2)))
+            # Critic: regress every Q_k(x_t, a_t) on the same Retrace targets (from min_k Q'_k).
+            targets = retrace_lib.retrace_targets(
+                batch.reward * config.reward_scale, batch.discount, batch.done,
+                q_target_t, v_tp1, log_rhos, config.discount, config.retrace_lambda,
+            )
+            q_online_k = critics_apply(params.critic, obs, batch.action)  # [K, L, B]
+            q_online = q_online_k[0]
+            critic_loss = 0.5 * jnp.sum(jnp.mean(jnp.square(q_online_k - targets), axis=(1, 2)))
 
         # E-step: q(a|x) proportional to pi_old(a|x) exp(Q(x,a)/eta) on the N samples,
         # at the states x'_t (their Q'(x', a~pi_old) samples also gave the bootstrap
