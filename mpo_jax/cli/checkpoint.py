@@ -13,13 +13,31 @@ config gives a message naming the first differing leaves instead of an orbax tra
 
 Keys must be raw ``uint32`` arrays (``jax.random.PRNGKey``), not typed key arrays,
 so that they are stored as plain arrays.
+
+Every checkpoint also gets ``checkpoints/<env_steps>/mpo_jax_checksums.json``: the size
+and sha256 of each of its files, written (atomically) once orbax has committed the save,
+in a background thread while training goes on. :meth:`CheckpointStore.restore` checks
+it before reading anything, so a checkpoint damaged after it was written (zeroed bytes,
+a bad copy) is refused as :class:`CorruptCheckpointError` instead of being loaded.
+Checkpoints without one (written before this existed, or by a process killed between
+the commit and the manifest) load unchecked.
+
+A save that fails on a write (a full disk, a file-size limit, a read-only directory)
+raises :class:`~mpo_jax.cli.errors.RunWriteError` naming the checkpoint; orbax commits
+a checkpoint only once all its files are written and deletes old ones only after a
+newer one committed, so the checkpoints already on disk stay as they were.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
+import os
+import re
 import shutil
 import sys
+import threading
 from pathlib import Path
 from typing import Any, Callable
 
@@ -27,9 +45,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.cli.errors import RunWriteError, UsageError
 
 HOST_FORMAT_VERSION = 1
+MANIFEST_NAME = "mpo_jax_checksums.json"
+MANIFEST_FORMAT_VERSION = 1
 
 
 def _quiet_orbax() -> None:
@@ -40,7 +60,9 @@ def _quiet_orbax() -> None:
         absl_logging.set_verbosity(absl_logging.ERROR)
     except ImportError:  # pragma: no cover
         pass
-    logging.getLogger("absl").setLevel(logging.ERROR)
+    # CRITICAL: orbax's background threads log each failed write as ERROR with a traceback;
+    # the failure itself reaches the caller (as RunWriteError), once.
+    logging.getLogger("absl").setLevel(logging.CRITICAL)
 
 
 def _path_str(path: tuple) -> str:
@@ -161,6 +183,106 @@ def _remove_torn_saves(directory: Path) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
+class CorruptCheckpointError(UsageError):
+    """A checkpoint's files differ from its checksum manifest (``reason`` says which)."""
+
+    def __init__(self, where: Path, reason: str):
+        self.where, self.reason = where, reason
+        super().__init__(f"checkpoint {where} is corrupt ({reason})")
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)  # releases the GIL for each block: training goes on meanwhile
+    return digest.hexdigest()
+
+
+def _checkpoint_files(step_dir: Path) -> list[Path]:
+    return sorted(p for p in step_dir.rglob("*")
+                  if p.is_file() and p.name not in (MANIFEST_NAME, f".{MANIFEST_NAME}.tmp"))
+
+
+def write_manifest(step_dir: Path) -> Path:
+    """Writes ``step_dir/mpo_jax_checksums.json`` (size and sha256 of every file of the
+    committed checkpoint ``step_dir``), atomically. Returns its path."""
+    from mpo_jax.cli.run_dir import atomic_write_text
+
+    files = {p.relative_to(step_dir).as_posix(): {"size": p.stat().st_size, "sha256": _sha256(p)}
+             for p in _checkpoint_files(step_dir)}
+    path = step_dir / MANIFEST_NAME
+    atomic_write_text(path, json.dumps({"format_version": MANIFEST_FORMAT_VERSION, "algorithm": "sha256",
+                                        "files": files}, indent=1) + "\n")
+    return path
+
+
+def verify_manifest(step_dir: Path) -> str | None:
+    """Checks checkpoint ``step_dir`` against its manifest: None when every listed file has
+    its recorded size and sha256, or when there is no manifest (an older checkpoint);
+    otherwise why not, in a few words naming the first bad file."""
+    path = step_dir / MANIFEST_NAME
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        files = doc["files"]
+        if not isinstance(files, dict) or doc.get("algorithm") != "sha256":
+            raise ValueError("not a sha256 manifest")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return f"its checksum manifest {MANIFEST_NAME} is unreadable: {type(e).__name__}"
+    for name, want in sorted(files.items()):
+        file = step_dir / name
+        try:
+            size = file.stat().st_size
+        except FileNotFoundError:
+            return f"{name} is missing"
+        except OSError as e:
+            return f"{name} cannot be read ({e.strerror or e})"
+        if not isinstance(want, dict) or size != want.get("size"):
+            return f"{name} has {size} bytes, its manifest {want.get('size') if isinstance(want, dict) else '?'}"
+        try:
+            digest = _sha256(file)
+        except OSError as e:
+            return f"{name} cannot be read ({e.strerror or e})"
+        if digest != want.get("sha256"):
+            return f"{name} differs from its sha256 in {MANIFEST_NAME}"
+    return None
+
+
+_OS_ERROR_CODE = re.compile(r"os_error_code='?(\d+)")
+
+
+def _chain(e: BaseException):
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        yield e
+        e = e.__cause__ or e.__context__
+
+
+def write_failure(e: BaseException, where: Path) -> RunWriteError | None:
+    """The :class:`RunWriteError` (naming ``where``) that exception ``e`` of a save stands
+    for, or None when it is not a failed write. Orbax reports tensorstore's failed writes
+    as ``ValueError``s whose text holds ``os_error_code='27'``; others are ``OSError``s.
+
+    After a failed save, orbax's pending writes die for a while in tensorstore's threads
+    ("Event loop is closed", "Future exception was never retrieved"): once the failure
+    is known, those messages are dropped (:func:`_drop_closed_loop_noise`)."""
+    _drop_closed_loop_noise()
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+    for exc in _chain(e):
+        if isinstance(exc, RunWriteError):
+            return exc
+        if isinstance(exc, OSError) and exc.errno:
+            return RunWriteError(where, exc)
+        match = _OS_ERROR_CODE.search(str(exc))
+        if match:
+            code = int(match.group(1))
+            return RunWriteError(where, os.strerror(code), errno=code)
+    return None
+
+
 class CheckpointStore:
     """Saves and restores checkpoints of one run with an orbax ``CheckpointManager``.
 
@@ -180,6 +302,11 @@ class CheckpointStore:
             raise ValueError(f"keep={keep} is invalid; allowed: >= 1")
         self.directory = Path(directory).absolute()
         self._ocp = ocp
+        self._read_only = read_only
+        self._keep = None if read_only else keep
+        self._unhashed: list[int] = []  # saved, not yet given a checksum manifest
+        self._hasher: threading.Thread | None = None
+        self._hash_error: RunWriteError | None = None
         if read_only:
             options = ocp.CheckpointManagerOptions(read_only=True)
         else:
@@ -190,11 +317,20 @@ class CheckpointStore:
             # and a process that exits soon after (a refused resume) printed its traceback.
             _remove_torn_saves(self.directory)
             options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
-        self._manager = ocp.CheckpointManager(
-            self.directory,
-            options=options,
-            item_handlers={"state": ocp.StandardCheckpointHandler(), "host": ocp.JsonCheckpointHandler()},
-        )
+            # A failed background write makes tensorstore's threads print "Event loop is
+            # closed" tracebacks from then on, before the failure reaches this thread.
+            _drop_closed_loop_noise()
+        try:
+            self._manager = ocp.CheckpointManager(
+                self.directory,
+                options=options,
+                item_handlers={"state": ocp.StandardCheckpointHandler(), "host": ocp.JsonCheckpointHandler()},
+            )
+        except Exception as e:  # create=True makes the directory
+            failure = None if read_only else write_failure(e, self.directory)
+            if failure is not None:
+                raise failure from None
+            raise
 
     def steps(self) -> list[int]:
         """Env steps of the checkpoints on disk, oldest first."""
@@ -209,23 +345,115 @@ class CheckpointStore:
 
     def save(self, step: int, state: Any, host: dict[str, Any]) -> Path:
         """Saves ``state`` and ``host`` as checkpoint ``step`` (asynchronously: arrays are
-        copied off the device before this returns; files are written in the background)."""
+        copied off the device before this returns; files are written in the background).
+
+        Raises:
+          RunWriteError: the previous save, or this one, could not be written.
+        """
         ocp = self._ocp
+        self._settle(starting=step)
         host = dict(host, format_version=HOST_FORMAT_VERSION)
-        self._manager.save(
-            int(step),
-            args=ocp.args.Composite(state=ocp.args.StandardSave(pack_state(state)), host=ocp.args.JsonSave(host)),
-            force=True,
-        )
+        try:
+            self._manager.save(
+                int(step),
+                args=ocp.args.Composite(state=ocp.args.StandardSave(pack_state(state)), host=ocp.args.JsonSave(host)),
+                force=True,
+            )
+        except Exception as e:
+            failure = write_failure(e, self.path(step))
+            if failure is not None:
+                raise failure from None
+            raise
+        self._unhashed.append(int(step))
         return self.path(step)
 
+    def _wait_for_orbax(self) -> None:
+        """Waits for the pending save; a failed one is a :class:`RunWriteError` naming it."""
+        try:
+            self._manager.wait_until_finished()
+        except Exception as e:
+            failed = self._unhashed[-1] if self._unhashed else None
+            self._unhashed = self._unhashed[:-1]
+            failure = write_failure(e, self.path(failed) if failed is not None else self.directory)
+            if failure is not None:
+                raise failure from None
+            raise
+
+    def _join_hasher(self) -> None:
+        if self._hasher is not None:
+            self._hasher.join()
+            self._hasher = None
+        if self._hash_error is not None:
+            error, self._hash_error = self._hash_error, None
+            raise error
+
+    def _settle(self, starting: int | None = None) -> None:
+        """Before a save: the previous one has committed (orbax waits for it anyway) and its
+        manifest is started in a background thread, unless this save is about to delete it
+        (``keep=1``). The thread hashing the one before has finished first, so that no save
+        deletes a checkpoint while it is being hashed."""
+        self._wait_for_orbax()
+        self._join_hasher()
+        steps, self._unhashed = self._unhashed, []
+        if starting is not None and self._keep is not None and self._keep <= 1:
+            steps = []  # the next commit deletes it: nothing to protect
+        if not steps:
+            return
+
+        def run() -> None:
+            try:
+                self._write_manifests(steps)
+            except RunWriteError as e:
+                self._hash_error = e
+
+        self._hasher = threading.Thread(target=run, name="mpo-jax-checksums", daemon=True)
+        self._hasher.start()
+
+    def _write_manifests(self, steps: list[int]) -> None:
+        if jax.process_index() != 0:
+            return
+        for step in steps:
+            where = self.path(step)
+            if not where.is_dir():
+                continue  # deleted by the keep policy already
+            try:
+                write_manifest(where)
+            except FileNotFoundError:
+                continue
+            except RunWriteError:
+                raise
+            except OSError as e:
+                raise RunWriteError(where / MANIFEST_NAME, e) from None
+
     def wait(self) -> None:
-        """Blocks until pending saves are on disk."""
-        self._manager.wait_until_finished()
+        """Blocks until pending saves are on disk, with their checksum manifests."""
+        self._wait_for_orbax()
+        self._join_hasher()
+        steps, self._unhashed = self._unhashed, []
+        self._write_manifests(steps)
 
     def close(self) -> None:
-        self._manager.wait_until_finished()
-        self._manager.close()
+        """:meth:`wait`, then closes the manager (also when waiting failed); raises the
+        first failure."""
+        error: BaseException | None = None
+        try:
+            if self._read_only:
+                self._manager.wait_until_finished()
+            else:
+                self.wait()
+        except BaseException as e:
+            error = e
+        try:
+            self._manager.close()
+        except Exception as e:
+            if error is None:
+                error = write_failure(e, self.directory) or e
+        if error is not None:
+            raise error
+
+    def verify(self, step: int) -> str | None:
+        """None when checkpoint ``step`` matches its checksum manifest (or has none), else why not."""
+        return verify_manifest(self.path(step))
 
     def _others(self, step: int) -> str:
         others = [s for s in self.steps() if s != step]
@@ -249,6 +477,7 @@ class CheckpointStore:
           ``(state, host)``.
 
         Raises:
+          CorruptCheckpointError: its files differ from its checksum manifest.
           UsageError: the checkpoint is missing, unreadable, or does not match ``target``
             (or whatever ``check_host`` raises).
         """
@@ -256,6 +485,9 @@ class CheckpointStore:
         where = self.path(step)
         if not where.is_dir():
             raise UsageError(f"checkpoint {where} does not exist; available steps: {self.steps() or 'none'}")
+        problem = self.verify(step)
+        if problem is not None:
+            raise CorruptCheckpointError(where, problem)
         # A failed read leaves orbax's pending reads to die, during and for a while
         # after the exception, with "Event loop is closed" through sys.unraisablehook.
         # That is noise once the error below has said what happened: a filter drops

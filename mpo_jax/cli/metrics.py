@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import numpy as np
+
+from mpo_jax.cli.errors import RunWriteError
 
 STEP_KEY = "env_steps"
 
@@ -112,24 +115,71 @@ def truncate_metrics(path: Path, max_env_steps: int) -> int:
     return dropped
 
 
+class _EventFile:
+    """A TensorBoard event file (tensorboardX's format) written in the calling thread.
+
+    tensorboardX's ``SummaryWriter`` writes from a background thread: a write that fails
+    there (a full disk) kills the thread with a traceback the run cannot report, and the
+    writer then blocks forever once its queue is full. Written here, a failure is an
+    ``OSError`` of the log point that caused it.
+    """
+
+    def __init__(self, logdir: Path, purge_step: int | None):
+        from tensorboardX.event_file_writer import EventsWriter
+        from tensorboardX.proto.event_pb2 import Event, SessionLog
+
+        self._event = Event
+        logdir.mkdir(parents=True, exist_ok=True)
+        self._writer = EventsWriter(str(logdir / "events"))
+        self.path = Path(self._writer._file_name) if hasattr(self._writer, "_file_name") else logdir
+        if purge_step is not None:  # TensorBoard hides older events at steps >= purge_step (as SummaryWriter does)
+            now = time.time()
+            self._writer.write_event(Event(step=purge_step, wall_time=now, file_version="brain.Event:2"))
+            self._writer.write_event(Event(step=purge_step, wall_time=now,
+                                           session_log=SessionLog(status=SessionLog.START)))
+        self._writer.flush()
+
+    def write(self, step: int, values: Mapping[str, float]) -> None:
+        from tensorboardX.summary import scalar
+
+        now = time.time()
+        for key, value in values.items():
+            self._writer.write_event(self._event(wall_time=now, step=step, summary=scalar(key, value)))
+        self._writer.flush()
+
+    def close(self) -> None:
+        self._writer.close()
+
+
 class MetricsWriter:
     """Appends log points to ``metrics.jsonl`` and mirrors numeric values to TensorBoard.
 
+    Every log point is on disk when :meth:`write` returns; a failed write raises
+    :class:`~mpo_jax.cli.errors.RunWriteError` naming the file (after which the writer
+    only closes).
+
     Args:
       jsonl_path: the ``metrics.jsonl`` file (appended to; created if absent).
-      tensorboard_dir: directory for tensorboardX event files, or None for none.
+      tensorboard_dir: directory for TensorBoard event files, or None for none.
       purge_after_step: on resume, the env step of the restored checkpoint; TensorBoard
         hides older events logged after it, as ``truncate_metrics`` does for the jsonl.
     """
 
     def __init__(self, jsonl_path: Path, tensorboard_dir: Path | None = None, purge_after_step: int | None = None):
-        self._jsonl = open(jsonl_path, "a", buffering=1)
-        self._tb = None
+        self._path = Path(jsonl_path)
+        self._jsonl = None
+        self._tb: _EventFile | None = None
+        try:
+            self._jsonl = open(jsonl_path, "a", buffering=1)
+        except OSError as e:
+            raise RunWriteError(jsonl_path, e) from None
         if tensorboard_dir is not None:
-            from tensorboardX import SummaryWriter
-
             purge = None if purge_after_step is None else int(purge_after_step) + 1
-            self._tb = SummaryWriter(logdir=str(tensorboard_dir), purge_step=purge, flush_secs=30)
+            try:
+                self._tb = _EventFile(Path(tensorboard_dir), purge)
+            except OSError as e:
+                self.close()
+                raise RunWriteError(tensorboard_dir, e) from None
 
     def write(self, record: Mapping[str, Any]) -> dict[str, Any]:
         """Writes one log point; ``record`` must hold ``env_steps``. Returns the JSON-ready
@@ -137,26 +187,43 @@ class MetricsWriter:
         if STEP_KEY not in record:
             raise KeyError(f"a metrics record needs {STEP_KEY!r}")
         clean = {k: _jsonable(v) for k, v in record.items()}
-        self._jsonl.write(json.dumps(clean) + "\n")
-        self._jsonl.flush()
+        try:
+            self._jsonl.write(json.dumps(clean) + "\n")
+            self._jsonl.flush()
+        except OSError as e:
+            raise RunWriteError(self._path, e) from None
         if self._tb is not None:
-            step = int(clean[STEP_KEY])
-            for key, value in clean.items():
-                if key != STEP_KEY and isinstance(value, (int, float)) and not isinstance(value, bool):
-                    self._tb.add_scalar(key, value, global_step=step)
+            values = {k: v for k, v in clean.items()
+                      if k != STEP_KEY and isinstance(v, (int, float)) and not isinstance(v, bool)}
+            try:
+                self._tb.write(int(clean[STEP_KEY]), values)
+            except OSError as e:
+                raise RunWriteError(self._tb.path, e) from None
         return clean
 
     def flush(self) -> None:
-        self._jsonl.flush()
-        if self._tb is not None:
-            self._tb.flush()
+        try:
+            self._jsonl.flush()
+        except OSError as e:
+            raise RunWriteError(self._path, e) from None
 
     def close(self) -> None:
-        if not self._jsonl.closed:
-            self._jsonl.close()
+        """Closes both files; raises the first failure (as :class:`RunWriteError`) after
+        closing both."""
+        error = None
+        if self._jsonl is not None and not self._jsonl.closed:
+            try:
+                self._jsonl.close()  # closes the file even when its last flush fails
+            except OSError as e:
+                error = RunWriteError(self._path, e)
         if self._tb is not None:
-            self._tb.close()
-            self._tb = None
+            tb, self._tb = self._tb, None
+            try:
+                tb.close()
+            except OSError as e:
+                error = error or RunWriteError(tb.path, e)
+        if error is not None:
+            raise error
 
     def __enter__(self) -> "MetricsWriter":
         return self

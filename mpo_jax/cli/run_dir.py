@@ -9,6 +9,8 @@
       checkpoints/<env_steps>/   orbax checkpoints (TrainState + host state)
       learning_curve.png  eval return vs env steps (written at the end)
       summary.json        status, final numbers, last checkpoint (written at the end)
+      corrupt_checkpoints/<env_steps>/   checkpoints a resume found damaged (moved, not deleted)
+      .mpo-jax.lock       held (flock) by the process writing the run (mpo_jax.cli.run_lock)
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import re
 from pathlib import Path
 from typing import Any
 
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.cli import run_lock
+from mpo_jax.cli.errors import RunWriteError, UsageError
 from mpo_jax.configs import ConfigError, RunConfig, config_from_saved_dict, config_to_dict
 
 CONFIG_FORMAT_VERSION = 1
@@ -58,9 +61,24 @@ class RunPaths:
     def summary(self) -> Path:
         return self.root / "summary.json"
 
+    @property
+    def corrupt_checkpoints(self) -> Path:
+        """Where a resume moves checkpoints that failed their checksums (nothing is deleted)."""
+        return self.root / "corrupt_checkpoints"
+
+    @property
+    def lock(self) -> Path:
+        return self.root / run_lock.LOCK_NAME
+
     def has_checkpoint(self) -> bool:
         """Whether ``checkpoints/`` holds at least one step directory."""
         return self.checkpoints.is_dir() and any(c.name.isdigit() for c in self.checkpoints.iterdir())
+
+
+def entries(path: Path) -> list[Path]:
+    """What a directory holds besides its lock file (left behind by every run: only a live
+    process's lock means the directory is in use, see :func:`run_lock.check_unlocked`)."""
+    return [p for p in path.iterdir() if p.name != run_lock.LOCK_NAME]
 
 
 def _slug(text: str) -> str:
@@ -113,7 +131,9 @@ def check_new_run_dir(path: Path, *, resumable: bool = True) -> None:
     """
     if path.exists() and not path.is_dir():
         raise UsageError(f"--out {path} exists and is not a directory; choose another --out")
-    if path.is_dir() and any(path.iterdir()):
+    if path.is_dir():
+        run_lock.check_unlocked(path)
+    if path.is_dir() and entries(path):
         paths = RunPaths(path)
         if paths.config.exists():
             try:
@@ -156,14 +176,23 @@ def versions() -> dict[str, str]:
 
 def atomic_write_text(path: Path, text: str) -> None:
     """Replaces ``path`` by ``text`` atomically (a temporary file beside it, then a
-    rename): a kill mid-write leaves the old file, and no temporary file, behind."""
+    rename): a kill mid-write leaves the old file, and no temporary file, behind.
+
+    Raises:
+      RunWriteError: the file cannot be written (naming ``path``; the old file is intact).
+    """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         tmp.write_text(text)
         os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+    except BaseException as e:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:  # a read-only directory: there is no temporary file either
+            pass
+        if isinstance(e, OSError):
+            raise RunWriteError(path, e) from None
         raise
 
 
@@ -197,6 +226,9 @@ def read_config(paths: RunPaths) -> tuple[RunConfig, dict[str, Any], dict[str, A
     Raises:
       UsageError: the directory is not a run, or ``config.json`` is unreadable.
     """
+    if paths.root.exists() and not paths.root.is_dir():
+        raise UsageError(f"{paths.root} is a file, not a run directory; give the directory of a run "
+                         "(runs/<algo>-<env>-s<seed>-<time>, or a train --out)")
     if not paths.root.is_dir():
         raise UsageError(f"run directory {paths.root} does not exist")
     if not paths.config.is_file():
