@@ -22,6 +22,7 @@ import datetime
 import inspect
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -32,8 +33,9 @@ import numpy as np
 
 from mpo_jax.agents import registry
 from mpo_jax.cli import errors
-from mpo_jax.cli.checkpoint import CheckpointStore, abstract_state
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.cli import run_lock, stop_signals
+from mpo_jax.cli.checkpoint import CheckpointStore, CorruptCheckpointError, abstract_state
+from mpo_jax.cli.errors import RunWriteError, UsageError
 from mpo_jax.cli.metrics import (
     MetricsFileError,
     MetricsWriter,
@@ -81,14 +83,20 @@ __all__ = [
     "train",
     # building blocks of ``train`` that the sweep runner (mpo_jax.sweep.batched) reuses
     "aot_compile",
+    "close_sinks",
     "crossed",
     "env_kwargs",
     "finish_run",
     "float_dict",
+    "move_corrupt",
     "nan_report",
+    "newest_checkpoint",
     "one_line",
     "read_counter",
+    "skipped_note",
     "write_config_doc",
+    "write_error_message",
+    "write_outputs",
 ]
 
 # fold_in constant separating the evaluation RNG stream from the trainer's keys.
@@ -140,6 +148,7 @@ class PreparedRun:
     config_doc: dict[str, Any] | None = None
     default_dir: bool = False  # paths.root is a generated name: train() claims a unique one
     notes: tuple[str, ...] = ()  # what preparing changed in the config, shown when training starts
+    corrupt_checkpoints: tuple[Path, ...] = ()  # skipped on resume; train() moves them out of checkpoints/
 
 
 @dataclasses.dataclass
@@ -302,7 +311,7 @@ def prepare_new_run(
       env, steps, seed, num_envs, devices: shorthands for the run config fields ``env``,
         ``total_env_steps``, ``seed``, ``num_envs``, ``devices``; None keeps the default (the
         algorithm's ``default_run_overrides()`` over ``RunConfig``'s).
-      out: run directory; default ``runs/<algo>-<env>-<timestamp>``. Must be new or empty.
+      out: run directory; default ``runs/<algo>-<env>-s<seed>-<timestamp>``. Must be new or empty.
       overrides: ``key=value`` strings for the run or the algorithm config.
       preset: name of one of the algorithm's ``PRESETS`` applied under ``overrides``;
         ``"auto"`` picks ``"cpu"`` when JAX has no accelerator and ``"gpu"`` otherwise;
@@ -427,25 +436,52 @@ def _algorithms_of(algo_dict: dict[str, Any], besides: str) -> str:
 
 def _restore_latest(paths: RunPaths, trainer: Any, run: RunConfig, read_only: bool, step: int | None = None,
                     check_host: Any = None):
+    """``(step, state, host, path, skipped)``: the newest checkpoint (or ``step``) restored.
+
+    Without ``step``, a checkpoint whose files fail its checksum manifest is skipped for
+    the next older one; ``skipped`` lists ``(path, reason)`` of those. An explicit
+    ``step`` that fails is an error, and so is a run none of whose checkpoints passes.
+    """
     if not paths.checkpoints.is_dir():
         raise UsageError(f"{paths.root} has no checkpoints/ directory; nothing to restore")
     store = CheckpointStore(paths.checkpoints, keep=run.keep_checkpoints, read_only=read_only)
+    skipped: list[tuple[Path, str]] = []
     try:
         steps = store.steps()
         if not steps:
             raise UsageError(f"no checkpoint found in {paths.checkpoints}: the run stopped (or is still compiling) "
                              f"before its first checkpoint, so there is nothing to continue; start it afresh with "
                              f"another --out, or delete {paths.root} and reuse the name")
-        if step is None:
-            step = steps[-1]
-        elif step not in steps:
+        if step is not None and step not in steps:
             raise UsageError(f"no checkpoint at step {step} in {paths.checkpoints}; available: {', '.join(map(str, steps))}")
         target = abstract_state(trainer.init, jax.random.PRNGKey(run.seed),
                                 shardings=getattr(trainer, "state_sharding", None))
-        state, host = store.restore(step, target, check_host=check_host)
+        for candidate in ([step] if step is not None else steps[::-1]):
+            try:
+                state, host = store.restore(candidate, target, check_host=check_host)
+            except CorruptCheckpointError as e:
+                if step is not None:
+                    others = [s for s in steps if s != step]
+                    raise UsageError(f"{e}; other checkpoints: {', '.join(map(str, others)) or 'none'} "
+                                     "(--step picks one; without --step the newest that passes is used)") from None
+                skipped.append((e.where, e.reason))
+                continue
+            step = candidate
+            break
+        else:
+            listed = "; ".join(f"{where.name}: {reason}" for where, reason in skipped)
+            raise UsageError(f"no checkpoint of {paths.root} passes its checksums ({listed}): their files changed "
+                             "after they were written (disk or copy damage); restore them from a copy, or start "
+                             "the run afresh")
     finally:
         store.close()
-    return step, state, host, store.path(step)
+    return step, state, host, store.path(step), skipped
+
+
+def skipped_note(skipped: Sequence[tuple[Path, str]], used: Path, moved: str = "") -> str:
+    """One line naming the corrupt checkpoints passed over for ``used``."""
+    names = ", ".join(f"{where} ({reason})" for where, reason in skipped)
+    return f"skipped corrupt checkpoint{'s' * (len(skipped) > 1)} {names}{moved}; using {used}"
 
 
 def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int | None = None) -> PreparedRun:
@@ -462,6 +498,8 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
         or ``steps`` not beyond the checkpoint.
     """
     paths, run, algorithm, algo_config, doc = _load_run(run_dir)
+    if jax.process_index() == 0:  # before anything is read for writing (train() takes the lock)
+        run_lock.check_unlocked(paths.root)
     try:
         check_metrics(paths.metrics)  # before anything is rewritten or compiled
     except MetricsFileError as e:
@@ -473,7 +511,7 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
             except ValueError as e:
                 raise UsageError(one_line(e)) from None
     trainer = _build_trainer(algorithm, algo_config, run)
-    step, state, host, where = _restore_latest(
+    step, state, host, where, skipped = _restore_latest(
         paths, trainer, run, read_only=False,
         check_host=lambda h, where: check_trained_config(h, run, algo_config, paths, where),
     )
@@ -482,9 +520,13 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
             f"--steps {steps} is not beyond the {step} env steps of the latest checkpoint ({where}); "
             "give a larger total"
         )
+    notes = ()
+    if skipped:  # train() moves them out of checkpoints/: the resumed run saves those steps again
+        notes = (skipped_note(skipped, where, f", to be moved to {paths.corrupt_checkpoints}/"),)
     return PreparedRun(
         paths=paths, run_config=run, algorithm=algorithm, algo_config=algo_config, trainer=trainer,
-        resumed=True, state=state, host=host, resume_checkpoint=where, config_doc=doc,
+        resumed=True, state=state, host=host, resume_checkpoint=where, config_doc=doc, notes=notes,
+        corrupt_checkpoints=tuple(where for where, _ in skipped),
     )
 
 
@@ -608,14 +650,20 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
     """Trains a prepared run to ``run_config.total_env_steps``.
 
     Writes ``config.json``, ``metrics.jsonl``, ``tb/``, ``checkpoints/``,
-    ``learning_curve.png`` and ``summary.json`` under ``prepared.paths.root``.
+    ``learning_curve.png`` and ``summary.json`` under ``prepared.paths.root``, holding
+    the directory's lock (:mod:`mpo_jax.cli.run_lock`) all the while.
 
     Returns:
       A :class:`TrainResult`: status "completed" (exit 0), "nan" (exit 3: a metric was
-      non-finite; that state is not checkpointed) or "interrupted" (exit 130).
+      non-finite; that state is not checkpointed), "interrupted" (a stop signal, see
+      :mod:`mpo_jax.cli.stop_signals`: a checkpoint at the step it stopped, exit 128 +
+      the signal's number; or a bare ``KeyboardInterrupt``, exit 130, no checkpoint) or
+      "error" with exit 74 when a file of the run could not be written.
+
+    Raises:
+      RunLockedError: another process is writing the run directory (nothing was written).
     """
-    paths, run, trainer = prepared.paths, prepared.run_config, prepared.trainer
-    per_chunk = int(trainer.env_steps_per_chunk)
+    paths, run = prepared.paths, prepared.run_config
     progress = progress or PlainProgress()
     if prepared.resumed:
         done_steps = int((prepared.host or {}).get("env_steps", read_counter(prepared.state, "env_steps") or 0))
@@ -630,18 +678,90 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
                 summary = {}
             return TrainResult("completed", errors.EXIT_OK, paths.root, done_steps,
                                (prepared.host or {}).get("iteration"), summary, message)
+    sig = stop_signals.requested()
+    if sig is not None:  # asked to stop while the run was being prepared: write nothing
+        start = int((prepared.host or {}).get("env_steps", 0)) if prepared.resumed else 0
+        message = (f"stopped by {stop_signals.signal_name(sig)} before training began; "
+                   f"{'the run is as it was' if prepared.resumed else 'nothing was written'}")
+        return TrainResult("interrupted", stop_signals.exit_code(sig), paths.root, start, None, {}, message)
     root = claim_run_dir(paths.root, unique=prepared.default_dir and not prepared.resumed)
     if root != paths.root:
         prepared.paths = paths = RunPaths(root)
-    write_config_doc(prepared)
+    try:
+        # Multi-host runs share one directory: process 0 holds its lock for all of them.
+        lock = run_lock.acquire(root, "train") if jax.process_index() == 0 else None
+    except RunWriteError as e:
+        return _not_started(prepared, e)
+    try:
+        return _train_locked(prepared, progress)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _not_started(prepared: PreparedRun, e: RunWriteError) -> TrainResult:
+    """The result of a run refused by a failed write before its first chunk (nothing of
+    an earlier run changed: config.json and metrics.jsonl are replaced atomically)."""
+    again = (f"run the same command again" if prepared.resumed or not prepared.default_dir
+             else "start it again")
+    message = f"{e}; the run did not start: {e.hint()}, then {again}"
+    start = int((prepared.host or {}).get("env_steps", 0)) if prepared.resumed else 0
+    return TrainResult("error", errors.EXIT_IO, prepared.paths.root, start, None, {}, message)
+
+
+def write_error_message(e: RunWriteError, env_steps: int, last_checkpoint: Path | None, root: Path) -> str:
+    """One line for a run stopped by a failed write: what failed, where the run stopped,
+    the last checkpoint on disk and how to continue."""
+    if last_checkpoint is not None:
+        nxt = f"last good checkpoint: {last_checkpoint}; {e.hint()}, then continue with: mpo-jax train --resume {root}"
+    else:
+        nxt = f"no checkpoint was saved; {e.hint()}, then start the run again"
+    return f"{e} at env step {env_steps}: the run stopped; {nxt}"
+
+
+def newest_checkpoint(paths: RunPaths) -> Path | None:
+    """The newest checkpoint orbax committed (``checkpoints/<step>/``), or None."""
+    if not paths.checkpoints.is_dir():
+        return None
+    steps = sorted(int(p.name) for p in paths.checkpoints.iterdir() if p.name.isdigit() and p.is_dir())
+    return paths.checkpoints / str(steps[-1]) if steps else None
+
+
+def move_corrupt(paths: RunPaths, checkpoints: Sequence[Path]) -> None:
+    """Moves checkpoints that failed their checksums to ``corrupt_checkpoints/`` (the
+    resumed run saves those steps again; orbax would refuse an existing step)."""
+    for where in checkpoints:
+        if not where.is_dir():
+            continue
+        dest = paths.corrupt_checkpoints / where.name
+        n = 2
+        while dest.exists():
+            dest, n = paths.corrupt_checkpoints / f"{where.name}-{n}", n + 1
+        try:
+            dest.parent.mkdir(exist_ok=True)
+            os.rename(where, dest)
+        except OSError as e:
+            raise RunWriteError(dest, e) from None
+
+
+def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
+    paths, run, trainer = prepared.paths, prepared.run_config, prepared.trainer
+    per_chunk = int(trainer.env_steps_per_chunk)
+    try:
+        write_config_doc(prepared)
+        move_corrupt(paths, prepared.corrupt_checkpoints)
+        if prepared.resumed:
+            truncate_metrics(paths.metrics, int((prepared.host or {}).get("env_steps", 0)))
+    except RunWriteError as e:
+        return _not_started(prepared, e)
 
     t_process = time.perf_counter()
     if prepared.resumed:
         state, host = prepared.state, dict(prepared.host or {})
         prepared.state = None  # do not keep a second reference to (possibly donated) buffers
         env_steps = int(host.get("env_steps", read_counter(state, "env_steps") or 0))
-        truncate_metrics(paths.metrics, env_steps)
         last_checkpoint: Path | None = prepared.resume_checkpoint
+        saved_at: int | None = env_steps
     else:
         try:
             state = trainer.init(jax.random.PRNGKey(run.seed))
@@ -655,6 +775,7 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
         host = {}
         env_steps = read_counter(state, "env_steps") or 0
         last_checkpoint = None
+        saved_at = None
     host["config"] = trained_config(run, prepared.algo_config)
     host.setdefault("eval_counter", 0)
     host.setdefault("wall_s", 0.0)
@@ -669,11 +790,37 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
 
     summary: dict[str, Any] = {"run_dir": str(paths.root), "algo": run.algo, "env": run.env,
                                "total_env_steps": run.total_env_steps, "env_steps_per_chunk": per_chunk}
-    writer = MetricsWriter(paths.metrics, paths.tensorboard, purge_after_step=env_steps if prepared.resumed else None)
-    store = CheckpointStore(paths.checkpoints, keep=run.keep_checkpoints)
+    try:
+        writer = MetricsWriter(paths.metrics, paths.tensorboard,
+                               purge_after_step=env_steps if prepared.resumed else None)
+    except RunWriteError as e:
+        return _not_started(prepared, e)
+    try:
+        store = CheckpointStore(paths.checkpoints, keep=run.keep_checkpoints)
+    except RunWriteError as e:
+        writer.close()
+        return _not_started(prepared, e)
     progress.start(run.total_env_steps, env_steps)
     status, exit_code, message = "completed", errors.EXIT_OK, ""
+    write_error: RunWriteError | None = None
     compile_s: float | None = None
+
+    def stop(sig: int) -> tuple[str, int, str]:
+        """Status, exit code and message of a run stopped by ``sig``, with a checkpoint of
+        the current state (unless this step has one, or the state is not finite)."""
+        nonlocal last_checkpoint, saved_at, state
+        if saved_at != env_steps:
+            bad = first_non_finite_leaf(state)
+            if bad is not None:
+                state = None
+                return nan_report(bad, (iteration, iteration), env_steps, last_checkpoint, summary,
+                                  where="training state")
+            host.update(env_steps=env_steps, iteration=iteration, wall_s=wall_now())
+            last_checkpoint, saved_at = store.save(env_steps, state, host), env_steps
+        return ("interrupted", stop_signals.exit_code(sig),
+                f"stopped by {stop_signals.signal_name(sig)} at env step {env_steps}; checkpoint {last_checkpoint}; "
+                f"continue with: mpo-jax train --resume {paths.root}")
+
     try:
         if env_steps >= run.total_env_steps:
             message = f"run already at {env_steps} env steps >= total_env_steps {run.total_env_steps}; nothing to do"
@@ -698,7 +845,10 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
             eval_compiled = False
             sps_steps, sps_time = 0, 0.0
             warmup: tuple[int, float] | None = None
-            while env_steps < run.total_env_steps:
+            sig = stop_signals.requested()
+            if sig is not None:  # came during init or compilation
+                status, exit_code, message = stop(sig)
+            while sig is None and env_steps < run.total_env_steps:
                 before = env_steps
                 t0 = time.perf_counter()
                 new_state, metrics = trainer.train_chunk(state)
@@ -788,14 +938,26 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
                                                                 last_checkpoint, summary, where="training state")
                         break
                     host.update(env_steps=env_steps, iteration=iteration, wall_s=wall_now())
-                    last_checkpoint = store.save(env_steps, state, host)
-    except KeyboardInterrupt:
+                    last_checkpoint, saved_at = store.save(env_steps, state, host), env_steps
+                sig = stop_signals.requested() if not final else None
+                if sig is not None:
+                    status, exit_code, message = stop(sig)
+    except KeyboardInterrupt:  # no stop-signal handler installed (a library caller): no checkpoint here
         status, exit_code = "interrupted", errors.EXIT_INTERRUPTED
         message = f"interrupted at env step {env_steps}; last checkpoint: {last_checkpoint or 'none'}"
+    except RunWriteError as e:
+        write_error = e
     except BaseException as e:
         summary.update(status="error", message=f"{type(e).__name__}: {one_line(e)}", env_steps=env_steps)
         finish_run(paths, run, writer, store, progress, summary, host)
         raise
+    closing_error = close_sinks(writer, store, progress)  # always: pending saves land (or fail) first
+    write_error = write_error or closing_error
+    if write_error is not None:
+        last_checkpoint = newest_checkpoint(paths)
+        status, exit_code = "error", errors.EXIT_IO
+        message = write_error_message(write_error, env_steps, last_checkpoint, paths.root)
+        summary["write_error"] = {"path": write_error.path, "reason": write_error.reason}
     summary.update(
         status=status,
         message=message,
@@ -806,7 +968,14 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
         best_eval_return=host.get("best_eval_return"),
         last_checkpoint=str(last_checkpoint) if last_checkpoint else None,
     )
-    finish_run(paths, run, writer, store, progress, summary, host)
+    summary_error = write_outputs(paths, run, summary)
+    if summary_error is not None:
+        if write_error is None:
+            status, exit_code = "error", errors.EXIT_IO
+            message = (f"{summary_error} after training to env step {env_steps}; the checkpoints are saved "
+                       f"(last: {last_checkpoint or 'none'}); {summary_error.hint()}")
+        else:
+            message += f" ({paths.summary.name} could not be written either)"
     if status == "completed" and not message:
         ret = (host.get("last_eval") or {}).get("eval/return_mean")
         message = f"done: {env_steps} env steps" + (f", eval return {ret:.2f}" if ret is not None else "") + f"; run dir {paths.root}"
@@ -840,20 +1009,53 @@ def nan_report(bad: tuple[str, float], iterations: tuple[int | None, int | None]
     return "nan", errors.EXIT_NAN, message
 
 
-def finish_run(paths: RunPaths, run: RunConfig, writer: MetricsWriter, store: CheckpointStore, progress: Progress,
-            summary: dict[str, Any], host: dict[str, Any]) -> None:
+def close_sinks(writer: MetricsWriter, store: CheckpointStore, progress: Progress) -> RunWriteError | None:
+    """Closes the checkpoint store (pending saves land, or fail, before the summary names
+    them), the metrics writer and the progress display; returns the first failed write."""
+    error: RunWriteError | None = None
     try:
-        store.close()  # pending async saves land before the summary names them
+        store.close()
+    except RunWriteError as e:
+        error = e
     finally:
-        writer.close()
-        progress.close()
+        try:
+            writer.close()
+        except RunWriteError as e:
+            error = error or e
+        finally:
+            progress.close()
+    return error
+
+
+def write_outputs(paths: RunPaths, run: RunConfig, summary: dict[str, Any]) -> RunWriteError | None:
+    """Draws ``learning_curve.png`` and writes ``summary.json``; returns the failed write of
+    ``summary.json`` (a failed plot is only noted in the summary)."""
     try:
         plotted = plot_learning_curve(read_metrics(paths.metrics), paths.plot, title=f"{run.algo} on {run.env}")
     except Exception as e:  # a plot must never lose a run's summary
         plotted = False
         summary["plot_error"] = f"{type(e).__name__}: {one_line(e)}"
     summary["learning_curve"] = str(paths.plot) if plotted else None
-    write_json(paths.summary, summary)
+    try:
+        write_json(paths.summary, summary)
+    except RunWriteError as e:
+        return e
+    return None
+
+
+def finish_run(paths: RunPaths, run: RunConfig, writer: MetricsWriter, store: CheckpointStore, progress: Progress,
+               summary: dict[str, Any], host: dict[str, Any]) -> RunWriteError | None:
+    """:func:`close_sinks` then :func:`write_outputs`; returns the first failed write
+    (the summary then names it: status ``error``, ``write_error``, the newest checkpoint
+    on disk)."""
+    error = close_sinks(writer, store, progress)
+    if error is not None:
+        last = newest_checkpoint(paths)
+        summary.update(status="error", write_error={"path": error.path, "reason": error.reason},
+                       message=write_error_message(error, int(summary.get("env_steps") or 0), last, paths.root),
+                       last_checkpoint=str(last) if last else None)
+    summary_error = write_outputs(paths, run, summary)
+    return error or summary_error
 
 
 def evaluate_run(run_dir: str | Path, num_envs: int | None = None, step: int | None = None) -> dict[str, Any]:
@@ -865,10 +1067,13 @@ def evaluate_run(run_dir: str | Path, num_envs: int | None = None, step: int | N
       step: checkpoint env step; default the latest.
 
     Returns:
-      ``{"checkpoint": path, "env_steps": step, "eval/return_mean": ..., ...}``.
+      ``{"checkpoint": path, "env_steps": step, "eval/return_mean": ..., ...}``; with
+      ``skipped_checkpoints`` and a one-line ``note`` when newer checkpoints failed their
+      checksums and were passed over.
 
     Raises:
-      UsageError: not a run, missing or corrupt checkpoint, bad ``num_envs``.
+      UsageError: not a run, missing or corrupt checkpoint (``step``, or all of them),
+        bad ``num_envs``.
     """
     paths, run, algorithm, algo_config, _ = _load_run(run_dir)
     # A config.json edited since training would evaluate another policy or task.
@@ -884,7 +1089,8 @@ def evaluate_run(run_dir: str | Path, num_envs: int | None = None, step: int | N
             raise UsageError(f"--episodes-envs: {one_line(e)}") from None
     run = dataclasses.replace(run, devices=1)  # evaluation is one program on one device
     trainer = _build_trainer(algorithm, algo_config, run)
-    step, state, _, where = _restore_latest(paths, trainer, run, read_only=True, step=step, check_host=check)
+    step, state, _, where, skipped = _restore_latest(paths, trainer, run, read_only=True, step=step,
+                                                     check_host=check)
     key = eval_key(run.seed, _CLI_EVAL_COUNTER)
     compile_s = aot_compile(trainer.evaluate, state, key)
     t0 = time.perf_counter()
@@ -892,7 +1098,11 @@ def evaluate_run(run_dir: str | Path, num_envs: int | None = None, step: int | N
     metrics["eval/wall_s"] = time.perf_counter() - t0
     if compile_s is not None:
         metrics["eval/compile_s"] = compile_s
-    return {"checkpoint": str(where), "env_steps": step, "num_envs": run.eval_num_envs, **metrics}
+    result = {"checkpoint": str(where), "env_steps": step, "num_envs": run.eval_num_envs, **metrics}
+    if skipped:
+        result["skipped_checkpoints"] = [{"checkpoint": str(w), "reason": reason} for w, reason in skipped]
+        result["note"] = skipped_note(skipped, where)
+    return result
 
 
 def format_eval(result: Mapping[str, Any]) -> str:

@@ -4,13 +4,14 @@ Examples::
 
     mpo-jax train                                   # MPO on brax:inverted_pendulum (MJX), default settings
     mpo-jax train --env builtin:pendulum --steps 200000 --set critic_learning_rate=1e-4
-    mpo-jax train --resume runs/mpo-brax_inverted_pendulum-20261214-101500 --steps 2e6
-    mpo-jax eval runs/mpo-brax_inverted_pendulum-20261214-101500 --episodes-envs 64
+    mpo-jax train --resume runs/mpo-brax_inverted_pendulum-s0-20261214-101500 --steps 2e6
+    mpo-jax eval runs/mpo-brax_inverted_pendulum-s0-20261214-101500 --episodes-envs 64
     mpo-jax list-envs
     mpo-jax sweep experiments/mpo_dmc.toml --out runs/sweeps/mpo_dmc
 
 Exit codes: 0 done, 2 bad input (reported before anything compiles), 3 a training
-metric became NaN/inf, 4 a sweep finished with failed runs, 130 interrupted.
+metric became NaN/inf, 4 a sweep finished with failed runs, 74 a file could not be
+written, 130 stopped by SIGINT (Ctrl-C), 143 stopped by SIGTERM (both with a checkpoint).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import sys
 from typing import Sequence
 
 from mpo_jax.cli import errors
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.cli.errors import RunWriteError, UsageError
+from mpo_jax.cli.stop_signals import catch_stop_signals
 
 PROG = "mpo-jax"
 
@@ -52,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,
         description="KL-regularised policy optimisation (MPO, V-MPO, ...) trained on the accelerator.",
-        epilog="Exit codes: 0 done, 2 bad input, 3 NaN in training, 4 sweep with failed runs, 130 interrupted.",
+        epilog="Exit codes: 0 done, 2 bad input, 3 NaN in training, 4 sweep with failed runs, 74 a file could not "
+        "be written, 130 stopped by SIGINT, 143 stopped by SIGTERM (a checkpoint is saved where it stopped).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -60,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
         "train",
         help="train a new run, or continue one with --resume",
         description="Train an agent. With no arguments: MPO on brax:inverted_pendulum (the "
-        "algorithm's default run settings; each algorithm names its own default task), into runs/<algo>-<env>-<timestamp>.",
+        "algorithm's default run settings; each algorithm names its own default task), into runs/<algo>-<env>-s<seed>-<timestamp>.",
     )
     t.add_argument("--algo", help="algorithm name (default: mpo)")
     t.add_argument("--env", help="task, e.g. dmc:CartpoleBalance, brax:ant, builtin:pendulum (see list-envs)")
@@ -181,6 +184,8 @@ def _eval(args: argparse.Namespace) -> int:
     from mpo_jax.cli.metrics import first_non_finite
 
     result = driver.evaluate_run(args.run_dir, num_envs=args.episodes_envs, step=args.step)
+    if "note" in result:
+        print(f"{PROG}: {result['note']}", file=sys.stderr)
     print(driver.format_eval_json(result) if args.json else driver.format_eval(result))
     bad = first_non_finite({k: v for k, v in result.items() if k.startswith("eval/")})
     if bad is not None:
@@ -219,6 +224,14 @@ def _sweep(args: argparse.Namespace) -> int:
         return errors.EXIT_OK
     result = run_sweep(sweep, out, vmap=False if args.no_vmap else None, launcher=args.launcher,
                        address=args.address, retry_failed=args.retry_failed, gpus_per_trial=args.gpus_per_trial)
+    if result.stopped_by is not None:
+        from mpo_jax.cli.stop_signals import exit_code, signal_name
+
+        left = [r["run"] for r in result.rows if r["status"] not in ("completed", "nan", "error", "invalid")]
+        print(f"{PROG}: sweep stopped by {signal_name(result.stopped_by)}: {len(left)} run(s) not finished (each "
+              f"continues from its latest checkpoint); continue with: {PROG} sweep {args.file} --out {out}",
+              file=sys.stderr)
+        return exit_code(result.stopped_by)
     failed = [r for r in result.rows if r["status"] != "completed"]
     for r in failed:
         print(f"{PROG}: {r['run']}: {r['status']}: {r['message']}", file=sys.stderr)
@@ -255,13 +268,30 @@ def _quiet_third_party_logs() -> None:
         absl_logging.set_verbosity(absl_logging.ERROR)
     except ImportError:  # pragma: no cover
         pass
-    logging.getLogger("absl").setLevel(logging.ERROR)
+    # orbax logs each failed background write as an ERROR with a traceback; the failure
+    # itself reaches the driver, which reports it in one line.
+    logging.getLogger("absl").setLevel(logging.CRITICAL)
+
+
+def _ignore_sigxfsz() -> None:
+    """A write past the file-size limit (``ulimit -f``) then fails with ``OSError(EFBIG)``,
+    which is reported, instead of killing the process (SIGXFSZ's default action). CPython
+    ignores it already; this keeps it so whatever the embedding process did."""
+    import signal
+
+    if hasattr(signal, "SIGXFSZ"):
+        try:
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        except ValueError:  # not the main thread
+            pass
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs the CLI on ``argv`` (default ``sys.argv[1:]``) and returns the exit code.
 
     Bad input is reported on stderr as one line, ``mpo-jax: error: ...``, with exit code 2.
+    ``train`` and ``sweep`` turn SIGTERM and SIGINT into a stop at the end of the current
+    chunk, with a checkpoint (:mod:`mpo_jax.cli.stop_signals`).
     """
     parser = build_parser()
     try:
@@ -272,9 +302,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return errors.EXIT_OK
     _quiet_third_party_logs()
+    _ignore_sigxfsz()
     try:
         if args.command == "train":
-            return _train(args)
+            with catch_stop_signals():
+                return _train(args)
         if args.command == "eval":
             return _eval(args)
         if args.command == "control":
@@ -298,7 +330,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                       **{field: value for _, field, value, _ in given})
             return run_control(config, out=args.out)
         if args.command == "sweep":
-            return _sweep(args)
+            with catch_stop_signals(what="the current chunk of each run"):
+                return _sweep(args)
         if args.command == "list-envs":
             return _list_envs()
         if args.command == "list-algos":
@@ -306,6 +339,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return errors.EXIT_USAGE
+    except RunWriteError as e:  # a write outside a training loop (a sweep's tables), which reports its own
+        print(f"{PROG}: error: {e}: {e.hint()}", file=sys.stderr)
+        return errors.EXIT_IO
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return errors.EXIT_INTERRUPTED

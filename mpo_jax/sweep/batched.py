@@ -11,8 +11,11 @@ functions with those fields as traced scalars::
 so one compile serves every agent. The host loop mirrors
 :func:`mpo_jax.cli.driver.train` (same intervals, metrics records, eval keys,
 checkpoints and ``summary.json``), once per member: each member writes its own
-run directory, and a member whose metrics turn NaN/inf is marked ``nan`` and
-ignored from then on while the others keep training.
+run directory (holding its lock), and a member whose metrics turn NaN/inf is marked
+``nan`` and ignored from then on while the others keep training. A stop signal
+(:mod:`mpo_jax.cli.stop_signals`) ends the batch after the current chunk with a
+checkpoint of every running member; a failed write ends it with each member's
+newest checkpoint named.
 """
 
 from __future__ import annotations
@@ -23,9 +26,10 @@ from typing import Any, Callable, Sequence
 import jax
 import jax.numpy as jnp
 
-from mpo_jax.cli import driver, errors
+from mpo_jax.cli import driver, errors, run_lock, stop_signals
 from mpo_jax.cli.checkpoint import CheckpointStore
 from mpo_jax.cli.driver import PreparedRun, TrainResult
+from mpo_jax.cli.errors import RunWriteError
 from mpo_jax.cli.metrics import MetricsWriter, first_non_finite, truncate_metrics
 from mpo_jax.cli.progress import PlainProgress
 from mpo_jax.sweep.vmappable import replace_unchecked, vmappable_fields
@@ -93,16 +97,37 @@ def train_batch(members: Sequence[PreparedRun], log: Callable[[str], None] | Non
     Each member's run directory gets what :func:`mpo_jax.cli.driver.train` writes
     (config.json, metrics.jsonl, tb/, checkpoints/, learning_curve.png,
     summary.json). Returns one :class:`TrainResult` per member, in order.
+
+    Raises:
+      RunLockedError: another process writes a member's directory (nothing was written).
     """
     log = log or PlainProgress().message
     members = list(members)
+    locks: list[run_lock.RunLock] = []
+    try:
+        for m in members:
+            m.paths.root.mkdir(parents=True, exist_ok=True)
+            locks.append(run_lock.acquire(m.paths.root, "sweep"))
+    except BaseException:
+        for lock in locks:
+            lock.release()
+        raise
+    try:
+        return _train_batch_locked(members, log)
+    finally:
+        for lock in locks:
+            lock.release()
+
+
+def _train_batch_locked(members: list[PreparedRun], log: Callable[[str], None]) -> list[TrainResult]:
+
     k = len(members)
     run = members[0].run_config
     per_chunk = int(members[0].trainer.env_steps_per_chunk)
     trainer = make_batched_trainer(members)
     for m in members:
-        m.paths.root.mkdir(parents=True, exist_ok=True)
         driver.write_config_doc(m)
+        driver.move_corrupt(m.paths, m.corrupt_checkpoints)
 
     t_process = time.perf_counter()
     resumed = members[0].resumed
@@ -147,8 +172,33 @@ def train_batch(members: Sequence[PreparedRun], log: Callable[[str], None] | Non
     def wall_now(i: int) -> float:
         return wall_base[i] + (time.perf_counter() - t_process)
 
-    def finish(i: int) -> None:
-        driver.finish_run(members[i].paths, run, writers[i], stores[i], PlainProgress(), summaries[i], hosts[i])
+    def finish(i: int) -> RunWriteError | None:
+        return driver.finish_run(members[i].paths, run, writers[i], stores[i], PlainProgress(), summaries[i],
+                                 hosts[i])
+
+    saved_at: list[int | None] = [env_steps if resumed else None] * k
+    codes = [errors.EXIT_OK] * k
+
+    def stop_members(sig: int) -> None:
+        """Every running member checkpoints its state at ``env_steps`` (unless it has one
+        there) and stops: status ``interrupted``."""
+        for i in range(k):
+            if status[i] != "running":
+                continue
+            if saved_at[i] != env_steps:
+                member_state = _member(state, i)
+                bad = driver.first_non_finite_leaf(member_state)
+                if bad is not None:
+                    status[i], codes[i], messages[i] = driver.nan_report(bad, (iteration, iteration), env_steps,
+                                                                          last_ckpt[i], summaries[i],
+                                                                          where="training state")
+                    stopped_at[i] = (env_steps, iteration)
+                    continue
+                hosts[i].update(env_steps=env_steps, iteration=iteration, wall_s=wall_now(i))
+                last_ckpt[i], saved_at[i] = stores[i].save(env_steps, member_state, hosts[i]), env_steps
+            status[i], codes[i] = "interrupted", stop_signals.exit_code(sig)
+            messages[i] = (f"stopped by {stop_signals.signal_name(sig)} at env step {env_steps}; checkpoint "
+                           f"{last_ckpt[i]}; it continues from there when the sweep starts again")
 
     try:
         log(f"{'resuming' if resumed else 'training'} {k} {run.algo} agents on {run.env} as one program "
@@ -161,6 +211,9 @@ def train_batch(members: Sequence[PreparedRun], log: Callable[[str], None] | Non
         pending_first = {"train/compile_s": compile_s}
         eval_compile_s = None
         warm = False
+        sig = stop_signals.requested()
+        if sig is not None:  # came during init or compilation
+            stop_members(sig)
         while env_steps < run.total_env_steps and "running" in status:
             before = env_steps
             t0 = time.perf_counter()
@@ -243,7 +296,7 @@ def train_batch(members: Sequence[PreparedRun], log: Callable[[str], None] | Non
                         log(f"{members[i].paths.root.name}: {messages[i]}")
                         continue
                     hosts[i].update(env_steps=env_steps, iteration=iteration, wall_s=wall_now(i))
-                    last_ckpt[i] = stores[i].save(env_steps, member_state, hosts[i])
+                    last_ckpt[i], saved_at[i] = stores[i].save(env_steps, member_state, hosts[i]), env_steps
             if do_log or do_eval:
                 pending_first = {}
                 returns = [h["last_eval"]["eval/return_mean"] if (h["last_eval"] and status[i] == "running") else None
@@ -251,6 +304,18 @@ def train_batch(members: Sequence[PreparedRun], log: Callable[[str], None] | Non
                 shown = ", ".join("-" if r is None else f"{r:.1f}" for r in returns)
                 log(f"{run.env} x{k}: {env_steps}/{run.total_env_steps} env steps"
                     + (f", {sps:.0f} sps per agent" if sps else "") + (f"; eval returns [{shown}]" if do_eval else ""))
+            sig = stop_signals.requested() if not final else None
+            if sig is not None:
+                stop_members(sig)
+                break
+    except RunWriteError as e:  # a full disk or a limit: every member stops; each names its newest checkpoint
+        for i in range(k):
+            if status[i] == "running":
+                last = driver.newest_checkpoint(members[i].paths)
+                status[i], codes[i] = "error", errors.EXIT_IO
+                messages[i] = driver.write_error_message(e, env_steps, last, members[i].paths.root)
+                summaries[i]["write_error"] = {"path": e.path, "reason": e.reason}
+                last_ckpt[i] = last
     except KeyboardInterrupt:
         for i in range(k):
             if status[i] == "running":
@@ -272,7 +337,11 @@ def train_batch(members: Sequence[PreparedRun], log: Callable[[str], None] | Non
             final_eval=hosts[i].get("last_eval"), best_eval_return=hosts[i].get("best_eval_return"),
             last_checkpoint=str(last_ckpt[i]) if last_ckpt[i] else None,
         )
-        finish(i)
-        code = {"completed": errors.EXIT_OK, "nan": errors.EXIT_NAN}.get(status[i], errors.EXIT_INTERRUPTED)
+        failed = finish(i)
+        if failed is not None and status[i] != "error":  # finish_run has rewritten the summary to say so
+            status[i], codes[i], messages[i] = "error", errors.EXIT_IO, summaries[i]["message"]
+        code = codes[i] if codes[i] != errors.EXIT_OK else {
+            "completed": errors.EXIT_OK, "nan": errors.EXIT_NAN, "error": errors.EXIT_IO}.get(status[i],
+                                                                                             errors.EXIT_INTERRUPTED)
         results.append(TrainResult(status[i], code, m.paths.root, steps_i, iteration_i, summaries[i], messages[i]))
     return results

@@ -7,6 +7,11 @@ under the sweep's ``out``, which must be on a filesystem every node sees for the
 summary to include their metrics. A task that dies is reported through ``on_crash``
 (the sweep runner marks its unfinished runs ``interrupted``, to continue from their
 checkpoints at the next start); the others go on.
+
+A stop signal to this process (SIGTERM, SIGINT: :mod:`mpo_jax.cli.stop_signals`) cancels
+the tasks: one not started is dropped (its runs are ``interrupted``), a running one gets
+Ray's interrupt, which the worker's own stop handler turns into a stop after the current
+chunk with a checkpoint. A worker that receives SIGTERM itself does the same.
 """
 
 from __future__ import annotations
@@ -14,18 +19,35 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Sequence
 
+from mpo_jax.cli import stop_signals
 from mpo_jax.cli.errors import UsageError
 from mpo_jax.sweep.spec import RunSpec
 
 __all__ = ["run_units_on_ray"]
 
 
+def _wait_or_cancel(ray, refs: list, log: Callable[[str], None], poll_s: float = 0.5) -> None:
+    """Waits for every task; after a stop request, cancels those not done (once) and
+    waits for the running ones to save their checkpoints and return."""
+    pending, cancelled = list(refs), False
+    while pending:
+        _, pending = ray.wait(pending, num_returns=len(pending), timeout=poll_s)
+        if pending and not cancelled and stop_signals.requested() is not None:
+            log(f"ray: stopping {len(pending)} trial(s): each running one saves a checkpoint first")
+            for ref in pending:
+                ray.cancel(ref)  # not force: a running task is interrupted, not killed
+            cancelled = True
+
+
 def _trial(specs: Sequence[RunSpec], out: str, vmap: bool) -> dict[str, str]:
     from mpo_jax.cli.main import _quiet_third_party_logs
+    from mpo_jax.cli.stop_signals import catch_stop_signals
     from mpo_jax.sweep.runner import execute_unit
 
     _quiet_third_party_logs()
-    return execute_unit(specs, out, vmap)
+    # ray.cancel() interrupts a running task through SIGINT's handler: a stop after the chunk.
+    with catch_stop_signals(what="the current chunk of its runs"):
+        return execute_unit(specs, out, vmap)
 
 
 def run_units_on_ray(units: Sequence[Sequence[RunSpec]], out: str | Path, vmap: bool, address: str | None = None,
@@ -61,12 +83,15 @@ def run_units_on_ray(units: Sequence[Sequence[RunSpec]], out: str | Path, vmap: 
         log(f"ray: {len(units)} trials on a cluster with {ray.cluster_resources().get('CPU', 0):g} CPUs and "
             f"{gpus:g} GPUs ({per:g} GPU per trial)")
         refs = [remote.remote(list(unit), out, vmap) for unit in units]
+        _wait_or_cancel(ray, refs, log)
         statuses: dict[str, str] = {}
         for unit, ref in zip(units, refs):
             try:
                 statuses.update(ray.get(ref))
-            except Exception as e:  # a RayTaskError / worker crash: this unit only
-                message = " ".join(str(e).split())[:500]
+            except Exception as e:  # a RayTaskError / worker crash / a cancelled trial: this unit only
+                sig = stop_signals.requested()
+                message = (f"stopped by {stop_signals.signal_name(sig)} before it finished" if sig is not None
+                           else " ".join(str(e).split())[:500])
                 log(f"ray trial of {', '.join(s.name for s in unit)} failed: {message}")
                 statuses.update(on_crash(unit, message) if on_crash else {s.name: "error" for s in unit})
         return statuses

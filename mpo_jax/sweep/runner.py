@@ -23,6 +23,10 @@ starts a ``nan`` run afresh, after moving its old directory to ``OUT/retried/``.
 A run directory holding checkpoints is never deleted: when its config differs from the
 sweep's (other than in ``steps``), or its newest checkpoint cannot be read, the run is
 reported ``invalid`` with the reason and its files stay as they are.
+The sweep holds the lock of ``OUT`` (:mod:`mpo_jax.cli.run_lock`) while it runs, and each
+run the lock of its own directory while it trains. SIGTERM or SIGINT ends the runs in
+progress after their current chunk, each with a checkpoint, and trains nothing more;
+starting the sweep again continues them.
 Every run is validated (``prepare_new_run``) before anything compiles; an invalid
 run is reported as ``invalid`` and the others go on. Runs whose configs differ only
 in seed and vmappable fields, and that train on one device, form a *batch* trained as
@@ -38,10 +42,10 @@ import shutil
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from mpo_jax.cli import driver
+from mpo_jax.cli import driver, run_lock, stop_signals
 from mpo_jax.cli.errors import UsageError
 from mpo_jax.cli.progress import PlainProgress, Progress
-from mpo_jax.cli.run_dir import RunPaths, read_config, write_json
+from mpo_jax.cli.run_dir import RunPaths, entries, read_config, write_json
 from mpo_jax.configs import config_diff, config_to_dict, saved_defaults
 from mpo_jax.sweep.spec import RunSpec, Sweep, expand
 from mpo_jax.sweep.vmappable import batch_key
@@ -69,6 +73,7 @@ class SweepResult:
     skipped: list[str]
     trained: list[str]
     files: dict[str, str]
+    stopped_by: int | None = None  # the stop signal that ended the sweep early (its runs continue at the next start)
 
     @property
     def counts(self) -> dict[str, int]:
@@ -126,6 +131,8 @@ def check_sweep_out(sweep: Sweep, out: Path) -> bool:
     """
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a directory; choose another --out")
+    if out.is_dir():
+        run_lock.check_unlocked(out)
     if (out / "config.json").exists():
         raise UsageError(f"--out {out} is a training run's directory (it holds config.json), not a sweep's; "
                          "choose another --out")
@@ -141,7 +148,7 @@ def check_sweep_out(sweep: Sweep, out: Path) -> bool:
             raise UsageError(f"--out {out} holds the sweep {name!r}, not {sweep.name!r}; choose another --out "
                              "(a sweep continues only in its own directory)")
         return False
-    if out.is_dir() and any(out.iterdir()):
+    if out.is_dir() and entries(out):
         raise UsageError(f"--out {out} is a non-empty directory that holds no sweep (no sweep.json); choose an "
                          "empty or new directory")
     return True
@@ -245,11 +252,15 @@ def _prepare_or_resume(spec: RunSpec, run_dir: Path) -> driver.PreparedRun:
       UsageError: the config is invalid (nothing of value in ``run_dir``).
     """
     paths = RunPaths(run_dir)
+    try:
+        run_lock.check_unlocked(run_dir)  # another process trains it: neither move nor delete it
+    except run_lock.RunLockedError as e:
+        raise KeptRunError(str(e)) from None
     status = read_status(run_dir)
     try:
         wanted = _prepare(spec, _check_dir(run_dir))  # validates; creates nothing
     except UsageError as e:
-        holds_files = run_dir.is_dir() and any(run_dir.iterdir()) and status != "invalid"
+        holds_files = run_dir.is_dir() and bool(entries(run_dir)) and status != "invalid"
         if holds_files:
             raise KeptRunError(f"{e} ({run_dir} holds files of an earlier start; {_KEEP})") from None
         raise
@@ -291,7 +302,7 @@ def _unmark_failed(run_dir: Path) -> None:
     status in place of the batch's ``error``, so that it continues from its latest
     checkpoint rather than starting afresh."""
     paths = RunPaths(run_dir)
-    if read_status(run_dir) == "error" and paths.has_checkpoint():
+    if read_status(run_dir) == "error" and paths.has_checkpoint() and run_lock.holder(run_dir) is None:
         doc = json.loads(paths.summary.read_text())
         doc.update(status="interrupted", message=f"its batch failed: {doc.get('message', '')}")
         write_json(paths.summary, doc)
@@ -348,6 +359,9 @@ def _train_sequential(spec: RunSpec, prepared: driver.PreparedRun, log: Callable
         result = driver.train(prepared, progress=_run_progress())
     except KeyboardInterrupt:
         raise
+    except run_lock.RunLockedError as e:  # its directory is another process's: write nothing into it
+        log(f"{spec.name}: invalid: {e}")
+        return "invalid"
     except Exception as e:  # train() has written summary.json with status "error"
         message = f"{type(e).__name__}: {driver.one_line(e)}"
         log(f"{spec.name}: failed: {message}")
@@ -387,6 +401,8 @@ def execute_unit(specs: Sequence[RunSpec], out: str | Path, vmap: bool = True,
     if vmap and len(ready) > 1 and not all(_single_device(p) for _, p in ready):
         log(f"runs {', '.join(spec.name for spec, _ in ready)} train on several devices: one by one, not vmapped")
         vmap = False
+    if stop_signals.requested() is not None:  # asked to stop before this unit began: train none of it
+        return statuses
     if vmap and len(ready) > 1:
         try:
             results = train_batch([p for _, p in ready], log=log)
@@ -405,6 +421,8 @@ def execute_unit(specs: Sequence[RunSpec], out: str | Path, vmap: bool = True,
                     _report_invalid(run_dir, spec, e2, log)
                     statuses[spec.name] = "invalid"
             for spec, p in retry:
+                if stop_signals.requested() is not None:
+                    break
                 statuses[spec.name] = _train_sequential(spec, p, log)
                 if statuses[spec.name] == "interrupted":
                     break
@@ -415,6 +433,8 @@ def execute_unit(specs: Sequence[RunSpec], out: str | Path, vmap: bool = True,
                     log(f"{spec.name}: {result.status}: {result.message}")
         return statuses
     for spec, p in ready:
+        if stop_signals.requested() is not None:
+            break
         statuses[spec.name] = _train_sequential(spec, p, log)
         if statuses[spec.name] == "interrupted":
             break
@@ -455,8 +475,13 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
     Raises:
       UsageError: a bad sweep (no task, unknown launcher), an ``out`` that cannot take it
         (:func:`check_sweep_out`), or, into a new ``out``, no valid run at all; nothing is
-        written then. Other
-        per-run problems never raise: they are reported in the summary.
+        written then; ``RunLockedError`` (a ``UsageError``) when another process is
+        running a sweep into ``out``. Other per-run problems never raise: they are
+        reported in the summary.
+      RunWriteError: a file of the sweep itself (``sweep.json``, the tables) cannot be written.
+
+    A stop signal (:mod:`mpo_jax.cli.stop_signals`) ends the runs in progress with a
+    checkpoint, trains nothing more and returns with ``stopped_by`` set.
       KeyboardInterrupt: after the interrupted run has written its summary.
     """
     from mpo_jax.sweep import report
@@ -469,6 +494,17 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
     if check_sweep_out(sweep, out):
         _refuse_if_no_run_is_valid(sweep, out, runs)
     out.mkdir(parents=True, exist_ok=True)
+    lock = run_lock.acquire(out, "sweep")  # held while this process writes OUT (refused: nothing written)
+    try:
+        return _run_sweep_locked(sweep, out, runs, vmap, launcher, address, retry_failed, gpus_per_trial, log)
+    finally:
+        lock.release()
+
+
+def _run_sweep_locked(sweep: Sweep, out: Path, runs: list[RunSpec], vmap: bool, launcher: str, address: str | None,
+                      retry_failed: bool, gpus_per_trial: float | None, log: Callable[[str], None]) -> SweepResult:
+    from mpo_jax.sweep import report
+
     write_json(out / "sweep.json", {"sweep": sweep.to_dict(), "runs": [r.to_dict() for r in runs]})
     finished = FINISHED_OK + (() if retry_failed else FINISHED_FAILED)
     skipped, pending = [], []
@@ -497,10 +533,12 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
     try:
         if launcher == "local":
             for unit in units:
+                if stop_signals.requested() is not None:
+                    break
                 statuses = execute_unit([s for s, _ in unit], out, vmap, prepared=[p for _, p in unit], log=log)
                 trained.extend(statuses)
-                if "interrupted" in statuses.values():
-                    interrupted = True
+                if "interrupted" in statuses.values() and stop_signals.requested() is None:
+                    interrupted = True  # a KeyboardInterrupt inside a run, without the stop handlers
                     break
         else:
             from mpo_jax.sweep.ray_launcher import run_units_on_ray
@@ -524,10 +562,9 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
         if row["run"] in kept:
             row.update(status="invalid", message=kept[row["run"]])
     files = report.write_report(out, rows, title=sweep.name)
-    result = SweepResult(out, runs, rows, skipped, trained, files)
+    result = SweepResult(out, runs, rows, skipped, trained, files, stopped_by=stop_signals.requested())
     counts = ", ".join(f"{n} {s}" for s, n in sorted(result.counts.items()))
     log(f"sweep {sweep.name!r}: {counts}; summary {files.get('markdown')}")
     if interrupted:
         raise KeyboardInterrupt
     return result
-

@@ -35,6 +35,7 @@ class FakeConfig:
     nan_params_at_iteration: int = -1  # -1: never
     max_envs: int = 64  # make_trainer refuses more envs ("impossible config")
     seed: int = 0  # also a RunConfig field: lets tests exercise ambiguous --set keys
+    ballast: int = 0  # > 0: an incompressible random parameter of this many floats (large checkpoints)
 
     def __post_init__(self):
         if not self.learning_rate > 0:
@@ -74,6 +75,8 @@ def make_fake_trainer(config: FakeConfig, env: Any, eval_env: Any) -> Trainer:
         pkey, ekey, key = jax.random.split(key, 3)
         params = {"w": 0.1 * jax.random.normal(pkey, (obs_size, act_size)),
                   "h": jnp.zeros((config.hidden_sizes[0],))}
+        if config.ballast > 0:  # its own stream: the other draws stay those of a run without it
+            params["ballast"] = jax.random.normal(jax.random.fold_in(key, 7), (config.ballast,))
         return FakeState(params, tx.init(params), env.reset(ekey), key,
                          jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
@@ -109,6 +112,7 @@ def make_fake_trainer(config: FakeConfig, env: Any, eval_env: Any) -> Trainer:
 
         out = evaluate_episodes(eval_env, lambda obs, _k: policy(state.params, obs), key)
         return {"eval/return_mean": out["return_mean"], "eval/return_std": out["return_std"],
+                "eval/return_min": out["returns"].min(), "eval/return_max": out["returns"].max(),
                 "eval/length_mean": out["length_mean"]}
 
     return Trainer(init=init, train_chunk=train_chunk, evaluate=evaluate,

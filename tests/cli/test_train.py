@@ -294,9 +294,18 @@ def _copy_run(src: Path, dst: Path) -> Path:
     return dst
 
 
+def _as_written_before_manifests(run: Path) -> None:
+    """Removes the checksum manifests, as in a run saved before they existed (tests that
+    edit a checkpoint's files to look like an older version's do this too)."""
+    for manifest in (run / "checkpoints").glob("*/mpo_jax_checksums.json"):
+        manifest.unlink()
+
+
 @pytest.mark.parametrize("what", ["everything", "array data"])
-def test_corrupt_checkpoint_is_reported(finished_run, tmp_path, capsys, trace_count, what):
+def test_corrupt_checkpoint_without_a_manifest_is_reported(finished_run, tmp_path, capsys, trace_count, what):
+    # A checkpoint written before checksum manifests existed: orbax's own read fails.
     run = _copy_run(finished_run, tmp_path / "corrupt")
+    _as_written_before_manifests(run)
     state_dir = run / "checkpoints" / "240" / "state"
     for path in (state_dir.rglob("*") if what == "everything" else (state_dir / "d").rglob("*")):
         if path.is_file():
@@ -309,6 +318,64 @@ def test_corrupt_checkpoint_is_reported(finished_run, tmp_path, capsys, trace_co
     assert main(["eval", str(run)]) == 2
     assert "corrupt" in capsys.readouterr().err
     assert trace_count["n"] == n
+
+
+def _zero_bytes_in_largest_file(checkpoint: Path, count: int = 64) -> Path:
+    largest = max((p for p in checkpoint.rglob("*") if p.is_file() and p.name != "mpo_jax_checksums.json"),
+                  key=lambda p: p.stat().st_size)
+    data = bytearray(largest.read_bytes())
+    start = max(0, len(data) // 2 - count // 2)
+    data[start:start + count] = bytes(min(count, len(data)))
+    largest.write_bytes(bytes(data))
+    return largest
+
+
+def test_a_corrupt_newest_checkpoint_is_skipped_for_the_newest_that_verifies(finished_run, tmp_path, capsys):
+    """64 zeroed bytes in the largest file of the newest checkpoint (orbax would read it
+    without complaint): eval and resume use the one before and say so in one line; the
+    resume moves the damaged one to corrupt_checkpoints/ and trains to the end."""
+    run = _copy_run(finished_run, tmp_path / "zeroed")
+    assert all((run / "checkpoints" / str(s) / "mpo_jax_checksums.json").is_file() for s in (96, 192, 240))
+    damaged = _zero_bytes_in_largest_file(run / "checkpoints" / "240")
+    capsys.readouterr()
+    assert main(["eval", str(run), "--json"]) == 0
+    captured = capsys.readouterr()
+    result = json.loads(captured.out)
+    assert result["env_steps"] == 192 and result["skipped_checkpoints"][0]["checkpoint"].endswith("/240")
+    (line,) = captured.err.splitlines()
+    assert "skipped corrupt checkpoint" in line and str(damaged.relative_to(run / "checkpoints" / "240")) in line
+    assert line.endswith("using " + str(run / "checkpoints" / "192"))
+    assert main(["eval", str(run), "--step", "240"]) == 2  # an explicit step is not replaced
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "checkpoint" in err and "corrupt" in err and "other checkpoints: 96, 192" in err
+
+    assert main(["train", "--resume", str(run), "--steps", "480", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "skipped corrupt checkpoint" in out and "using " + str(run / "checkpoints" / "192") in out
+    assert (run / "corrupt_checkpoints" / "240" / damaged.relative_to(run / "checkpoints" / "240")).is_file()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["last_checkpoint"].endswith("/480")
+    doc = json.loads((run / "config.json").read_text())
+    assert doc["resumes"][-1]["from_checkpoint"].endswith("/192")
+    # The curve from 192 on is the one an uninterrupted run trains.
+    reference = tmp_path / "reference"
+    assert train(reference, 480) == 0
+    assert without_timing(records(run)) == without_timing(records(reference))
+
+
+def test_no_checkpoint_that_verifies_is_a_one_line_error(finished_run, tmp_path, capsys, trace_count):
+    run = _copy_run(finished_run, tmp_path / "all_zeroed")
+    for step in (96, 192, 240):
+        _zero_bytes_in_largest_file(run / "checkpoints" / str(step))
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file() and p.name != ".mpo-jax.lock"}
+    n = trace_count["n"]
+    for argv in (["eval", str(run)], ["train", "--resume", str(run), "--steps", "480", "--no-progress"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("mpo-jax: error: no checkpoint of ")
+        assert "passes its checksums" in err and all(f"{s}: " in err for s in (96, 192, 240))
+    assert trace_count["n"] == n
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file() and p.name != ".mpo-jax.lock"} == before
 
 
 def test_config_edit_that_changes_shapes_is_reported_by_its_key(finished_run, tmp_path, capsys):
@@ -327,6 +394,7 @@ def test_config_edit_that_changes_shapes_is_reported_by_its_key(finished_run, tm
 def test_checkpoint_without_a_config_record_falls_back_to_the_shape_check(finished_run, tmp_path, capsys):
     # Checkpoints that predate the config record: the state's shapes are still checked.
     run = _copy_run(finished_run, tmp_path / "old_host")
+    _as_written_before_manifests(run)
     host_dir = run / "checkpoints" / "240" / "host"
     host_file = host_dir / "metadata"  # orbax JsonCheckpointHandler's file
     host = json.loads(host_file.read_text())
@@ -465,6 +533,14 @@ def test_out_under_a_file_is_a_usage_error(tmp_path, capsys):
     assert (tmp_path / "afile").read_text() == "keep"
 
 
+def test_eval_or_resume_of_a_file_says_it_is_a_file(finished_run, tmp_path, capsys):
+    for argv in (["eval", str(finished_run / "summary.json")],
+                 ["train", "--resume", str(finished_run / "config.json"), "--no-progress"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "is a file, not a run directory" in err and "does not exist" not in err
+
+
 def test_missing_checkpoint_is_reported(finished_run, tmp_path, capsys):
     run = _copy_run(finished_run, tmp_path / "nock")
     shutil.rmtree(run / "checkpoints")
@@ -590,6 +666,7 @@ def test_python_dash_m_help():
 def test_a_field_added_after_the_checkpoint_is_accepted_at_its_default(finished_run, tmp_path, capsys):
     # A newer mpo_jax with one more config field: the older checkpoint's record lacks it.
     run = _copy_run(finished_run, tmp_path / "new_field")
+    _as_written_before_manifests(run)
     host_file = run / "checkpoints" / "240" / "host" / "metadata"
     host = json.loads(host_file.read_text())
     del host["config"]["algo_config"]["nan_at_iteration"]  # as if the field did not exist then
@@ -618,6 +695,7 @@ def test_a_vmpo_run_saved_before_dual_parametrization_existed_resumes_with_softp
     config = json.loads((run / "config.json").read_text())
     del config["algo_config"]["dual_parametrization"]
     (run / "config.json").write_text(json.dumps(config))
+    _as_written_before_manifests(run)
     for host_file in run.glob("checkpoints/*/host/metadata"):
         host = json.loads(host_file.read_text())
         del host["config"]["algo_config"]["dual_parametrization"]

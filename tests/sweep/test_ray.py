@@ -46,3 +46,36 @@ def test_ray_launcher_runs_one_trial_per_batch_and_collects_results(tmp_path, mo
         records = read_metrics(run_dir / "metrics.jsonl")
         assert [r["env_steps"] for r in records] == [32, 64] and "eval/return_mean" in records[-1]
     assert (tmp_path / "summary.csv").read_text().count("completed") == 2
+
+
+def test_a_stop_request_cancels_the_trials_not_done_and_waits_for_the_running_ones():
+    """The head's wait loop (with a stand-in for ray): after SIGTERM's stop request, every
+    trial not done is cancelled once (Ray interrupts a running one, whose own handler turns
+    that into a stop with a checkpoint), and the loop waits until all have returned."""
+    import signal
+
+    from mpo_jax.cli import stop_signals
+    from mpo_jax.sweep.ray_launcher import _wait_or_cancel
+
+    class FakeRay:
+        def __init__(self):
+            self.polls, self.cancelled, self.done = 0, [], set()
+
+        def wait(self, pending, num_returns, timeout):
+            self.polls += 1
+            if self.polls == 2:
+                stop_signals.request(signal.SIGTERM)
+            if self.cancelled and self.polls >= 5:  # the interrupted trials return a little later
+                self.done |= set(self.cancelled)
+            return [r for r in pending if r in self.done], [r for r in pending if r not in self.done]
+
+        def cancel(self, ref):
+            self.cancelled.append(ref)
+
+    fake = FakeRay()
+    fake.done.add("a")
+    lines = []
+    with stop_signals.catch_stop_signals(announce=False):
+        _wait_or_cancel(fake, ["a", "b", "c"], lines.append, poll_s=0)
+    assert fake.cancelled == ["b", "c"] and fake.done == {"a", "b", "c"}
+    assert lines == ["ray: stopping 2 trial(s): each running one saves a checkpoint first"]

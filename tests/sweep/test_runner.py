@@ -3,10 +3,12 @@
 import csv
 import dataclasses
 import json
+import re
+import signal
 
 import pytest
 
-from mpo_jax.cli import driver, errors
+from mpo_jax.cli import driver, errors, stop_signals
 from mpo_jax.cli.errors import UsageError
 from mpo_jax.cli.main import main
 from mpo_jax.cli.metrics import read_metrics
@@ -202,8 +204,10 @@ def test_existing_checkpoints_are_continued_or_kept_never_deleted(tmp_path):
     assert run_sweep(changed, out, vmap=False, retry_failed=True, log=quiet).counts == {"invalid": 1}
     assert _tree_bytes(run_dir) == before
 
-    # An unreadable newest checkpoint: kept and reported, not restarted from scratch.
+    # An unreadable newest checkpoint without a checksum manifest (one that verifies would be
+    # passed over for the one before): kept and reported, not restarted from scratch.
     newest = max((run_dir / "checkpoints").iterdir(), key=lambda p: int(p.name) if p.name.isdigit() else -1)
+    (newest / "mpo_jax_checksums.json").unlink()
     for f in newest.rglob("*"):
         if f.is_file():
             f.write_bytes(b"garbage")
@@ -448,3 +452,66 @@ def test_a_finished_run_saved_before_a_field_existed_compares_at_its_legacy_valu
     other = run_sweep(_sweep(seeds=1, steps=32), out, log=quiet)  # the field's new default, 64
     assert other.counts == {"invalid": 1} and "max_envs: 32 -> 64" in _rows(out)[name]["message"]
     assert _tree_bytes(run_dir) == before
+
+
+class _StopAtLogPoint(PlainProgress):
+    """Progress (and log) that asks for a stop, as SIGTERM does, at the ``N``-th log point
+    overall: a run's own log points, or a batch's "env steps" lines."""
+
+    N = 2
+    seen = 0
+
+    def _count(self):
+        type(self).seen += 1
+        if type(self).seen == self.N:
+            stop_signals.request(signal.SIGTERM)
+
+    def log_point(self, record):
+        super().log_point(record)
+        self._count()
+
+    def message(self, text):
+        super().message(text)
+        if re.search(r" x\d+: \d+/\d+ env steps", text):
+            self._count()
+
+
+@pytest.mark.parametrize("vmap", [False, True])
+def test_a_stop_signal_ends_the_sweep_with_checkpoints_and_the_next_start_finishes_it(tmp_path, monkeypatch, capsys,
+                                                                                     vmap):
+    doc = _sweep_doc(grid={"learning_rate": [0.05, 0.1]}, steps=48)
+    reference = run_sweep(parse_sweep(doc, name="t"), tmp_path / "ref", vmap=vmap, log=lambda _: None)
+    assert reference.counts == {"completed": 4}
+    spec_file = tmp_path / "t.toml"
+    spec_file.write_text('name = "t"\nalgo = "sweepfake"\npreset = "none"\ntasks = ["builtin:point_mass"]\n'
+                         'steps = 48\nseeds = 2\n[grid]\nlearning_rate = [0.05, 0.1]\n')
+    out = tmp_path / "sweep"
+    monkeypatch.setattr(_StopAtLogPoint, "seen", 0)
+    monkeypatch.setattr(runner, "PlainProgress", _StopAtLogPoint)
+    monkeypatch.setattr(runner, "_run_progress", _StopAtLogPoint)
+    capsys.readouterr()
+    argv = ["sweep", str(spec_file), "--out", str(out)] + ([] if vmap else ["--no-vmap"])
+    assert main(argv) == 143
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (f"mpo-jax: sweep stopped by SIGTERM: 4 run(s) not finished (each continues from its latest "
+                       f"checkpoint); continue with: mpo-jax sweep {spec_file} --out {out}")
+    rows = _rows(out)
+    stopped = {name for name, row in rows.items() if row["status"] == "interrupted"}
+    assert len(stopped) == (4 if vmap else 1)  # one by one, the others never started
+    assert {row["status"] for name, row in rows.items() if name not in stopped} <= {"missing"}
+    for name in stopped:
+        summary = json.loads((out / "runs" / name / "summary.json").read_text())
+        assert summary["env_steps"] == 32 and summary["last_checkpoint"].endswith("/checkpoints/32")
+        assert "stopped by SIGTERM at env step 32" in summary["message"]
+    monkeypatch.setattr(runner, "PlainProgress", PlainProgress)
+    monkeypatch.setattr(runner, "_run_progress", PlainProgress)
+    assert main(argv) == 0
+    for name in rows:
+        got = [{k: v for k, v in r.items() if not any(w in k for w in ("wall", "sps", "compile", "batch"))}
+               for r in read_metrics(out / "runs" / name / "metrics.jsonl")]
+        want = [{k: v for k, v in r.items() if not any(w in k for w in ("wall", "sps", "compile", "batch"))}
+                for r in read_metrics(tmp_path / "ref" / "runs" / name / "metrics.jsonl")]
+        assert got == want, name
+    for name in stopped:
+        doc = json.loads((out / "runs" / name / "config.json").read_text())
+        assert [r["from_checkpoint"].rsplit("/", 1)[-1] for r in doc["resumes"]] == ["32"]
