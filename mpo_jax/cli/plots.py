@@ -3,16 +3,39 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
-from mpo_jax.cli.metrics import eval_points
+from mpo_jax.cli.metrics import STEP_KEY, eval_points
+
+
+def return_band(records: Sequence[Mapping[str, Any]]) -> tuple[list[int], list[float], list[float]] | None:
+    """``(steps, lows, highs)``: the lowest and highest episode return of every evaluation
+    (``eval/return_min``, ``eval/return_max``), or None unless every evaluation recorded both.
+
+    Mean +- std is not drawn as a band: with skewed returns it reaches beyond every
+    return seen (above a task's maximum, when most episodes reach it), values no
+    episode had.
+    """
+    steps, lows, highs = [], [], []
+    for r in records:
+        if not isinstance(r.get("eval/return_mean"), (int, float)):
+            continue
+        lo, hi = r.get("eval/return_min"), r.get("eval/return_max")
+        if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float))):
+            return None
+        steps.append(int(r[STEP_KEY]))
+        lows.append(float(lo))
+        highs.append(float(hi))
+    return (steps, lows, highs) if steps else None
 
 
 def plot_learning_curve(records: Iterable[Mapping[str, Any]], path: Path, title: str = "") -> bool:
-    """Writes eval return (mean, shaded +-1 std) against env steps to ``path`` (PNG).
+    """Writes eval return (mean over episodes, shaded between the lowest and the highest
+    episode return when the records hold them) against env steps to ``path`` (PNG).
 
     Returns False, writing nothing, when no record holds ``eval/return_mean``.
     """
+    records = list(records)
     points = eval_points(records)
     if not points:
         return False
@@ -25,10 +48,9 @@ def plot_learning_curve(records: Iterable[Mapping[str, Any]], path: Path, title:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     ax.plot(steps, means, marker="o", markersize=3, linewidth=1.5, label="eval return (deterministic policy)")
-    if all(p[2] is not None for p in points):
-        lo = [m - p[2] for m, p in zip(means, points)]
-        hi = [m + p[2] for m, p in zip(means, points)]
-        ax.fill_between(steps, lo, hi, alpha=0.25, linewidth=0, label="+-1 std over episodes")
+    band = return_band(records)
+    if band is not None:
+        ax.fill_between(band[0], band[1], band[2], alpha=0.25, linewidth=0, label="min-max over episodes")
     ax.set_xlabel("environment steps")
     ax.set_ylabel("episode return")
     if title:
@@ -37,6 +59,13 @@ def plot_learning_curve(records: Iterable[Mapping[str, Any]], path: Path, title:
     ax.legend(loc="best", fontsize="small")
     fig.tight_layout()
     tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, format="png")
-    tmp.replace(path)
+    try:
+        fig.savefig(tmp, format="png")
+        tmp.replace(path)
+    except BaseException:
+        try:
+            tmp.unlink(missing_ok=True)  # a full disk: no half-written figure left beside the run
+        except OSError:
+            pass
+        raise
     return True

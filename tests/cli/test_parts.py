@@ -15,7 +15,7 @@ from mpo_jax.agents import registry
 from mpo_jax.cli.checkpoint import CheckpointStore, abstract_state, describe_mismatch
 from mpo_jax.cli.errors import UsageError
 from mpo_jax.cli.metrics import MetricsFileError, MetricsWriter, first_non_finite, read_metrics, truncate_metrics
-from mpo_jax.cli.plots import plot_learning_curve
+from mpo_jax.cli.plots import plot_learning_curve, return_band
 from mpo_jax.cli.progress import PlainProgress, RichProgress, format_log_line, make_progress
 
 
@@ -111,6 +111,19 @@ def test_plot(tmp_path):
     recs = [{"env_steps": s, "eval/return_mean": float(s), "eval/return_std": 1.0} for s in (10, 20, 30)]
     assert plot_learning_curve(recs, tmp_path / "b.png", title="t")
     assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_plot_band_spans_the_returns_seen_not_mean_plus_std():
+    # 7 episodes at the task's maximum 1000 and one at 0: mean 875, std 331; mean + std
+    # (1206) is a return no episode had. The band is the episodes' min-max.
+    returns = np.array([1000.0] * 7 + [0.0])
+    rec = {"env_steps": 10, "eval/return_mean": float(returns.mean()), "eval/return_std": float(returns.std()),
+           "eval/return_min": float(returns.min()), "eval/return_max": float(returns.max())}
+    assert rec["eval/return_mean"] + rec["eval/return_std"] > 1000
+    assert return_band([rec, {"env_steps": 15, "loss/x": 1.0}, dict(rec, env_steps=20)]) == ([10, 20], [0.0, 0.0],
+                                                                                             [1000.0, 1000.0])
+    without = {k: v for k, v in rec.items() if k not in ("eval/return_min", "eval/return_max")}
+    assert return_band([rec, dict(without, env_steps=20)]) is None  # no band rather than an invented one
 
 
 def _init(key):
