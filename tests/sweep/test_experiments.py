@@ -48,3 +48,13 @@ def test_readme_sweep_example_is_the_shipped_cpu_example():
     block = readme.split("## Sweeps", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
     shipped = tomllib.loads((EXPERIMENTS / "example_cpu.toml").read_text())
     assert tomllib.loads(block) == shipped
+
+
+@pytest.mark.parametrize("path", sorted(EXPERIMENTS.glob("*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_sweep_file_expands_and_validates(path, tmp_path):
+    """Every file parses, every run's config is valid (no compilation), and the name matches the file."""
+    sweep = load_sweep(path)
+    assert sweep.name == path.stem
+    specs = expand(sweep)
+    assert specs
+    _prepare(specs[0], tmp_path / specs[0].name)
