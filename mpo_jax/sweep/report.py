@@ -57,7 +57,7 @@ def _fmt(value: Any) -> str:
 
 def variant_table(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Per variant: mean and std (over seeds, population std) of the final return of its
-    completed runs, and how many of its runs completed / failed."""
+    completed runs, and how many of its runs completed / failed (``nan``, ``error``, ``invalid``)."""
     groups: dict[str, list[Mapping[str, Any]]] = {}
     for row in rows:
         groups.setdefault(row["variant"], []).append(row)
@@ -66,7 +66,8 @@ def variant_table(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         finals = [r["final_return"] for r in members if r["status"] == "completed" and r["final_return"] is not None]
         mean = sum(finals) / len(finals) if finals else None
         std = math.sqrt(sum((f - mean) ** 2 for f in finals) / len(finals)) if finals else None
-        failed = sum(1 for r in members if r["status"] not in ("completed", "missing"))
+        # interrupted (stopped, or its Ray trial died) continues at the next start: not failed
+        failed = sum(1 for r in members if r["status"] not in ("completed", "missing", "interrupted"))
         out.append({"variant": variant, "task": members[0]["task"], "runs": len(members),
                     "completed": len(finals), "failed": failed, "final_return_mean": mean, "final_return_std": std})
     return out

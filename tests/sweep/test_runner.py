@@ -503,6 +503,8 @@ def test_a_stop_signal_ends_the_sweep_with_checkpoints_and_the_next_start_finish
         summary = json.loads((out / "runs" / name / "summary.json").read_text())
         assert summary["env_steps"] == 32 and summary["last_checkpoint"].endswith("/checkpoints/32")
         assert "stopped by SIGTERM at env step 32" in summary["message"]
+    md = (out / "summary.md").read_text()
+    assert md.count("| 0 / 2 | 0 |") == 2  # per variant: nothing completed, nothing failed (interrupted)
     monkeypatch.setattr(runner, "PlainProgress", PlainProgress)
     monkeypatch.setattr(runner, "_run_progress", PlainProgress)
     assert main(argv) == 0
