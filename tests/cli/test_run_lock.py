@@ -51,8 +51,9 @@ def test_two_processes_started_together_into_one_out_one_is_refused_with_the_oth
     locks X first trains; the other exits 2 at once with one line naming the winner's pid,
     having written nothing, and X holds only the winner's run."""
     out = tmp_path / "X"
-    procs = {seed: _cli("train", "--algo", "fake", "--steps", "1200", "--seed", str(seed), "--out", str(out),
-                        "--no-progress", *SETS, FAKE_CHUNK_SLEEP="0.01") for seed in (3, 4)}
+    # 100 chunks of at least 0.05 s: the winner still trains when the other has started up.
+    procs = {seed: _cli("train", "--algo", "fake", "--steps", "2400", "--seed", str(seed), "--out", str(out),
+                        "--no-progress", *SETS, FAKE_CHUNK_SLEEP="0.05") for seed in (3, 4)}
     results = {seed: (p.wait(timeout=300), p.stdout.read(), p.stderr.read()) for seed, p in procs.items()}
     assert sorted(rc for rc, _, _ in results.values()) == [0, 2], results
     (winner,) = [seed for seed, (rc, _, _) in results.items() if rc == 0]
@@ -63,7 +64,7 @@ def test_two_processes_started_together_into_one_out_one_is_refused_with_the_oth
     config = json.loads((out / "config.json").read_text())
     assert config["run"]["seed"] == winner
     steps = [r["env_steps"] for r in _records(out)]
-    assert steps == sorted(set(steps)) and steps[-1] == 1200  # one run's records, none twice
+    assert steps == sorted(set(steps)) and steps[-1] == 2400  # one run's records, none twice
     assert json.loads((out / "summary.json").read_text())["status"] == "completed"
 
 
