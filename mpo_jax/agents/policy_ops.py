@@ -64,7 +64,8 @@ def evaluate_policy(eval_env, ops: PolicyOps, policy_fn: Callable[[jax.Array], A
       key: PRNG key for the evaluation resets.
 
     Returns:
-      ``{"eval/return_mean", "eval/return_std", "eval/length_mean"}``.
+      ``{"eval/return_mean", "eval/return_std", "eval/return_min", "eval/return_max",
+      "eval/length_mean"}`` (min and max over the episodes: the learning curve's band).
     """
 
     def act_fn(obs, _key):
@@ -72,4 +73,5 @@ def evaluate_policy(eval_env, ops: PolicyOps, policy_fn: Callable[[jax.Array], A
 
     out = evaluate_episodes(eval_env, act_fn, key)
     return {"eval/return_mean": out["return_mean"], "eval/return_std": out["return_std"],
+            "eval/return_min": jnp.min(out["returns"]), "eval/return_max": jnp.max(out["returns"]),
             "eval/length_mean": out["length_mean"]}
