@@ -115,18 +115,29 @@ class QCritic(nn.Module):
 
 class CategoricalQCritic(nn.Module):
     """Logits ``[..., num_atoms]`` of a return distribution ``Z(s, a)`` on a fixed support
-    (:mod:`mpo_jax.losses.categorical`), from a layer-norm MLP on ``[obs, action]``."""
+    (:mod:`mpo_jax.losses.categorical`), from a layer-norm MLP on ``[obs, action]``.
+
+    With ``init_atom`` set, the head starts with small weights and a bias that puts ~98% of
+    the mass on that atom (the one nearest a return of 0): a distributional Bellman backup
+    only narrows a distribution by ``gamma`` per step, so a critic that starts spread over
+    the whole support stays wide for hundreds of backups and its means barely tell actions apart.
+    """
 
     num_atoms: int = 51
     hidden_sizes: Sequence[int] = (256, 256, 256)
     activation: str = "elu"
     layer_norm: str = "first"
+    init_atom: int | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
         h = LayerNormMLP(self.hidden_sizes, self.activation, layer_norm=self.layer_norm)(x)
-        return nn.Dense(self.num_atoms)(h)
+        if self.init_atom is None:
+            return nn.Dense(self.num_atoms)(h)
+        peak = jnp.full((self.num_atoms,), -8.0).at[self.init_atom].set(0.0)
+        return nn.Dense(self.num_atoms, kernel_init=nn.initializers.variance_scaling(1e-2, "fan_in", "uniform"),
+                        bias_init=lambda key, shape, dtype=jnp.float32: peak.astype(dtype))(h)
 
 
 class QEnsemble(nn.Module):

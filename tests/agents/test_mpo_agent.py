@@ -224,25 +224,25 @@ def _learning_config(**overrides):
 
 
 @pytest.mark.slow
-def test_mpo_learns_point_mass(train_until):
+def test_mpo_learns_point_mass(learn_seeds):
     # Known answers (tests/envs/test_builtin_tasks.py): uniform random 20 +- 16,
-    # the hand-tuned linear controller 87 over 100 steps.
+    # the hand-tuned linear controller 87 over 100 steps. Measured, seeds 0-5 vmapped in
+    # threes: above 80 at chunk 4-5, a peak of 90-91 at chunk 7-12 (jax 0.10.2 and 0.10.1 alike).
     trainer = _trainer(_learning_config(), task="builtin:point_mass", num_envs=16)
-    before, returns, steps = train_until(trainer, 80.0, max_chunks=20)
-    print("point_mass eval returns", before, returns, "env steps", steps)
-    assert returns[-1] > 80.0, (before, returns)
+    curves = learn_seeds(trainer, 80.0, max_chunks=15)
+    assert np.median(curves.before) < 80.0 < curves.median_best, curves
 
 
 @pytest.mark.slow
-def test_mpo_learns_pendulum_swingup(train_until):
+def test_mpo_learns_pendulum_swingup(learn_seeds):
     # Known answers: uniform random 2.8, the energy-pumping + PD hand controller 147.
-    # Spinning the pendulum round is a local optimum worth ~85-95; passing 140 means
-    # MPO learned to swing up and balance (~152 at ~50k env steps here, measured with the dual
-    # defaults before session 13; with today's, the cpu preset passed 140 at 53-59k: RESULTS.md).
+    # Spinning the pendulum round is a local optimum worth ~80-95; passing 140 means MPO
+    # learned to swing up and balance. Measured, seeds 0-5 vmapped in threes: 80-95 from
+    # chunk 4, then above 140 at chunk 17, 14, 18, 13, 16, 19 (jax 0.10.2 and 0.10.1 alike)
+    # and 148-153 after; the median of seeds 0-2 passes at chunk 17.
     trainer = _trainer(_learning_config(), task="builtin:pendulum", num_envs=16)
-    before, returns, steps = train_until(trainer, 140.0, max_chunks=30)
-    print("pendulum eval returns", before, returns, "env steps", steps)
-    assert returns[-1] > 140.0, (before, returns)
+    curves = learn_seeds(trainer, 140.0, max_chunks=30)
+    assert np.median(curves.before) < 140.0 < curves.median_best, curves
 
 
 def test_vmap_over_seeds_matches_separate_runs():
@@ -379,5 +379,28 @@ def test_categorical_critic_trains_and_its_value_is_the_distribution_mean():
     act = jnp.zeros((5, trainer.spec.action_size))
     q = trainer.internals["critic_apply"](state.params.critic, obs, act)
     assert q.shape == (5,) and np.all(np.abs(np.asarray(q)) <= 5.0)  # a mean on the support
+    # It starts concentrated on the atom nearest 0 (atom 5 of -5..5), not spread over the support.
+    from mpo_jax.losses.categorical import atoms
+
+    fresh = trainer.init(jax.random.PRNGKey(0))
+    logits = trainer.internals["critic_logits"](fresh.params.critic, obs, act)
+    probs = np.asarray(jax.nn.softmax(logits))
+    assert np.all(probs[:, 5] > 0.95)
+    np.testing.assert_allclose(np.asarray(trainer.internals["critic_apply"](fresh.params.critic, obs, act)),
+                               probs @ np.asarray(atoms(-5.0, 5.0, 11)), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="num_critics"):
         MPOConfig(critic_type="categorical", num_critics=2)
+
+
+def test_categorical_critic_builds_inside_a_vmapped_sweep_program():
+    """A sweep batch calls make_trainer under a trace: the support and its zero atom must not
+    need concrete arrays there."""
+    from mpo_jax.agents import registry
+    from mpo_jax.sweep.batched import BatchedTrainer
+
+    config = MPOConfig(**{**TINY, "critic_type": "categorical", "num_atoms": 11, "v_min": -5.0, "v_max": 5.0})
+    batched = BatchedTrainer(registry.get_algorithm("mpo"), [config, config], make_env("builtin:point_mass", 4),
+                             make_env("builtin:point_mass", 2))
+    states = batched.init(jax.random.split(jax.random.PRNGKey(0), 2))
+    states, metrics = batched.train_chunk(states)
+    assert np.all(np.isfinite(np.asarray(metrics["loss/critic"])))

@@ -42,6 +42,8 @@ class MPOConfig:
     num_atoms: int = 51  # Acme DMPO
     v_min: float = -150.0  # Acme DMPO (control suite)
     v_max: float = 150.0
+    # Start the categorical critic's distribution on the atom nearest 0 instead of spread over the support.
+    categorical_init_at_zero: bool = True
 
     # Sampling / batching (static).
     num_samples: int = 20  # N actions sampled per state for the E-step (Acme: 20; paper: 20-128)

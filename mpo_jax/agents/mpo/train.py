@@ -45,6 +45,7 @@ from typing import Any, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax.sharding import PartitionSpec as P
 
@@ -147,8 +148,11 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
     distributional = config.critic_type == "categorical"
     support = categorical.atoms(config.v_min, config.v_max, config.num_atoms) if distributional else None
     if distributional:
+        # The atom nearest a return of 0, from the config's floats (numpy: make_trainer may run under a trace).
+        zero_atom = int(np.argmin(np.abs(np.linspace(config.v_min, config.v_max, config.num_atoms))))
         critic_net = CategoricalQCritic(config.num_atoms, config.critic_hidden_sizes, config.activation,
-                                        config.critic_layer_norm)
+                                        config.critic_layer_norm,
+                                        zero_atom if config.categorical_init_at_zero else None)
     elif config.num_critics == 1:  # the parameter tree of runs saved before num_critics existed
         critic_net = QCritic(config.critic_hidden_sizes, config.activation, config.critic_layer_norm)
     else:
@@ -489,6 +493,6 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         state_sharding=dp.state_sharding(state_specs),
         init_env_steps=prefill_steps * num_envs,
         internals={"losses": losses, "update_targets": update_targets, "policy_apply": policy_apply,
-                   "critic_apply": critic_apply, "critics_apply": critics_apply,
+                   "critic_apply": critic_apply, "critics_apply": critics_apply, "critic_logits": critic_logits,
                    "greedy_q_action": greedy_q_action},
     )
