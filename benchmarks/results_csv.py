@@ -61,9 +61,10 @@ def run_dir_rows(run_dir: Path) -> Iterator[dict]:
 
 def variant_of(run_name: str) -> str:
     """``<task>__<axis values>__s<seed>`` -> ``<axis values>`` (``base`` when there are none)."""
-    parts = run_name.split("__")
-    middle = parts[1:-1] if len(parts) >= 3 and parts[-1].startswith("s") else parts[1:]
-    return "__".join(middle) or "base"
+    parts = run_name.split("__")[1:]
+    if parts and re.fullmatch(r"s\d+", parts[-1]):
+        parts = parts[:-1]
+    return "__".join(parts) or "base"
 
 
 def run_dirs(path: Path) -> list[Path]:
