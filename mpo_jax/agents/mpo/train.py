@@ -5,9 +5,12 @@ The whole training step lives in :func:`make_trainer`; read it top to bottom:
 * ``act``          - sample actions from the online policy (behaviour policy mu)
 * ``rollout``      - ``unroll_length`` vmapped env steps, recorded for replay
 * ``losses``       - one SGD step's objective:
-    critic   : Retrace targets from the target networks (Munos et al. 2016)
+    critic   : Retrace targets from the target networks (Munos et al. 2016); with
+               ``num_critics=2`` from the minimum of the two target critics; with
+               ``critic_type="categorical"`` one-step projected distributional targets (C51)
     E-step   : non-parametric q from N target-policy samples, temperature dual
-               (MPO paper eq. 7-8, :func:`mpo_jax.losses.mpo.temperature_loss`)
+               (MPO paper eq. 7-8, :func:`mpo_jax.losses.mpo.temperature_loss`); with
+               ``action_penalization`` a second one on the out-of-box cost
     M-step   : weighted maximum likelihood with decoupled KL constraints on mean
                and std (:func:`mpo_jax.losses.mpo.decoupled_gaussian_m_step`)
 * ``sgd_step``     - gradients, three optax optimisers (policy, critic, duals),
