@@ -13,7 +13,7 @@
 #                                           # then the MPO step A/B if .ab_base holds the old code (carry it)
 #   bash benchmarks/gpu_calls.sh rates-short  # its first step alone (~3 min): V-MPO/TRPO rates + ceiling
 #   bash benchmarks/gpu_calls.sh vmpo-net   # (~4 min) V-MPO at 2 minibatches with PPO's network sizes
-#   bash benchmarks/gpu_calls.sh mpo-ab     # (~8 min) Brax SAC, then the MPO CheetahRun sweeps
+#   bash benchmarks/gpu_calls.sh mpo-ab     # (<= 9.5 min: SAC 200 s, each sweep 185 s) Brax SAC, then the MPO CheetahRun sweeps
 #                                           # experiments/mpo_cheetah_ab_{base,sac_critic}.toml (500k steps, 2 seeds
 #                                           # each); CSV rows of every evaluation + a one-line-per-run summary
 #   bash benchmarks/gpu_calls.sh mpo-ab2    # (~8 min) the sweeps mpo_cheetah_ab_{seq1,seq2,criticln}.toml, no SAC
@@ -106,7 +106,7 @@ case "${1:-}" in
     if [ "$1" = mpo-ab ]; then variants=${VARIANTS:-base sac_critic}; sac_seed=${SAC_SEED:-0}
     else variants=${VARIANTS:-seq1 seq2 criticln}; sac_seed=${SAC_SEED:-none}; fi
     if [ "$sac_seed" != none ]; then
-      timeout 180 python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds "$sac_seed" \
+      timeout 200 python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds "$sac_seed" \
         --steps 500000 --evals 5 --out /tmp/sac_cheetah.json >/tmp/log_sac.txt 2>&1
       quiet /tmp/log_sac.txt 4
       cp /tmp/sac_cheetah.json "$out/" 2>/dev/null
@@ -115,7 +115,7 @@ case "${1:-}" in
       echo "== sac done at $(($(date +%s) - t0)) s"
     fi
     for f in $variants; do
-      timeout 178 python3 -m mpo_jax sweep "experiments/mpo_cheetah_ab_$f.toml" --out "/tmp/sweep_$f" \
+      timeout 185 python3 -m mpo_jax sweep "experiments/mpo_cheetah_ab_$f.toml" --out "/tmp/sweep_$f" \
         >"/tmp/log_$f.txt" 2>&1
       quiet "/tmp/log_$f.txt" 3
       python3 -m benchmarks.results_csv "/tmp/sweep_$f" --card "$card" --commit "$commit" \
