@@ -37,6 +37,12 @@ class TRPOConfig:
     line_search: bool = True  # False: natural policy gradient (the (T5) step, always taken)
     line_search_tries: int = 10  # modular_rl: 10 backtracking steps
     value_epochs: int = 5  # baselines trpo_mpi: vf_iters=5 (passes over the batch)
+    # Adam steps per iteration: value_epochs x value_minibatches (20 here). baselines trpo_mpi takes
+    # minibatches of 64, 16 per pass over its 1024-sample batch (80 steps). On builtin:cartpole (16 envs)
+    # the value lags the returns with 4 (loss 37 -> 15 over 20 chunks; seeds 0-4 first evaluate at 500
+    # after 2-12 chunks) and fits with 16 (loss 18 -> 0.8 by chunk 5; 500 after 2-5 chunks); 16 also
+    # speeds up builtin:point_mass, but on builtin:pendulum 3 seeds did worse with it over 40 chunks
+    # (best eval 91-109 against 132-151), so the default stays.
     value_minibatches: int = 4
 
     # Trust region and CG (floats).
