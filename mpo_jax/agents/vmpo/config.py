@@ -24,6 +24,10 @@ class VMPOConfig:
     activation: str = "elu"
     init_std: float = 0.5  # Gaussian policies: std at initialisation (normalised action units)
     min_std: float = 1e-3
+    # Squash the Gaussian mean into the action box with tanh (False: a linear mean head; samples and the
+    # mean are clipped to the box when they reach the env, as before). A tanh mean pinned at +-1 has
+    # almost no gradient (policy/mean_saturated tells how often it is there).
+    tanh_mean: bool = True
 
     # Batch shape (static).
     unroll_length: int = 32  # steps per env per iteration (Brax PPO tuned: 30; paper: 40 for control)
@@ -68,6 +72,11 @@ class VMPOConfig:
     # PopArt value normalisation (van Hasselt et al. 2016; used by V-MPO for multi-task).
     popart: bool = False
     popart_step_size: float = 3e-4
+
+    # Evaluation also runs the *sampled* policy (eval/sampled_return_mean, same resets and key as the
+    # policy mean's eval/return_mean): a mean-action return far below it says the mean is a poor
+    # deterministic policy while the Gaussian around it is fine. One more episode batch per evaluation.
+    sampled_eval: bool = True
 
     # Values for fields added after runs were saved without them (mpo_jax.configs.saved_defaults):
     # a run directory or checkpoint record without ``dual_parametrization`` was trained with softplus.

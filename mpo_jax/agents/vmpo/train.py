@@ -19,6 +19,17 @@ The whole training step lives in :func:`make_trainer`:
 Advantages are computed once per iteration with the value network of that
 moment (as PPO-style trainers do), so minibatch epochs reuse them.
 
+Diagnostics (a few reductions per iteration, one policy forward pass per chunk):
+``policy/mean_saturated`` (mean components with ``|mean| >= 0.99``, learner
+minibatches), ``policy/action_clipped`` (sampled action components outside the
+box, rollouts), ``value/explained_variance`` (``1 - Var(G - V) / Var(G)`` on each
+iteration's batch, before its SGD steps), ``policy/kl_chunk`` (KL(pi at the
+chunk's start || pi at its end), mean over the chunk's last rollout's states,
+summed over action dimensions) and ``policy/mean_shift_chunk`` (the RMS change of
+the mean over the same states). ``evaluate`` also reports
+``eval/sampled_return_mean`` / ``_std`` (``sampled_eval``): the same resets with
+sampled actions, beside the policy mean's ``eval/return_mean``.
+
 ``devices=N > 1`` runs ``train_chunk`` as a ``shard_map`` program over ``N``
 devices (:mod:`mpo_jax.parallel`): each device steps ``E / N`` envs and computes
 their targets and advantages; the iteration's batch is then gathered (once) so
@@ -43,7 +54,8 @@ from mpo_jax import rollout as rollout_lib
 from mpo_jax.agents.base import Trainer
 from mpo_jax.agents.policy_ops import evaluate_policy, make_policy_ops
 from mpo_jax.agents.vmpo.config import VMPOConfig
-from mpo_jax.envs import VecEnv
+from mpo_jax.envs import VecEnv, evaluate_episodes
+from mpo_jax.losses import kl as kl_lib
 from mpo_jax.losses import retrace as retrace_lib
 from mpo_jax.losses import vmpo as vmpo_losses
 from mpo_jax.networks import LayerNormMLP
@@ -66,6 +78,7 @@ class VMPONet(nn.Module):
     activation: str
     init_std: float
     min_std: float
+    tanh_mean: bool = True  # False: a linear mean head (the env clips what leaves the box)
 
     def setup(self):
         if self.shared_torso:
@@ -85,7 +98,8 @@ class VMPONet(nn.Module):
         if self.discrete:
             return self.logits(h)
         std = nn.softplus(self.std(h)) * (self.init_std / nn.softplus(0.0)) + self.min_std
-        return jnp.tanh(self.mean(h)), std
+        mean = self.mean(h)
+        return (jnp.tanh(mean) if self.tanh_mean else mean), std
 
     def policy(self, obs):
         """The policy output alone: with separate torsos the value torso is not run
@@ -100,6 +114,12 @@ class VMPONet(nn.Module):
             h = self.torso(obs)
             return self._policy_head(h), self.head(h)[..., 0]
         return self.policy(obs), self.value(obs)
+
+
+def saturated_fraction(mean: jax.Array, edge: float = 0.99) -> jax.Array:
+    """Fraction of the components of a policy mean (normalised ``[-1, 1]`` units) with
+    ``|mean| >= edge``: at the box's edge, where a tanh mean has almost no gradient left."""
+    return jnp.mean((jnp.abs(mean) >= edge).astype(jnp.float32))
 
 
 class PopArtStats(NamedTuple):
@@ -204,7 +224,7 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
 
     net = VMPONet(
         discrete, num_outputs, config.policy_hidden_sizes, config.value_hidden_sizes,
-        config.shared_torso, config.activation, config.init_std, config.min_std,
+        config.shared_torso, config.activation, config.init_std, config.min_std, config.tanh_mean,
     )
     optimizer = optax.chain(optax.clip_by_global_norm(config.grad_norm_clip), optax.adam(config.learning_rate))
     dual_optimizer = duals_lib.make_dual_optimizer(config.dual_learning_rate, config.dual_parametrization)
@@ -213,6 +233,31 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
 
     def project(raw):
         return duals_lib.project(raw, config.dual_floor, config.dual_parametrization)
+
+    def explained_variance(values, targets):
+        """``1 - Var(G - V) / Var(G)`` over the (global) batch: 1 for a perfect value, 0 for one no
+        better than the targets' mean, negative for a worse one. Affine-invariant, so PopArt's
+        normalisation does not change it."""
+        moments = lambda x: dp.pmean(jnp.stack([jnp.mean(x), jnp.mean(jnp.square(x))]))
+        t1, t2 = moments(targets)
+        e1, e2 = moments(targets - values)
+        return 1.0 - (e2 - jnp.square(e1)) / jnp.maximum(t2 - jnp.square(t1), 1e-8)
+
+    def policy_drift(old_params, new_params, obs):
+        """How far the policy moved between two parameter sets, on normalised observations ``obs``
+        ``[..., O]`` (this device's): ``policy/kl_chunk`` = mean over states of KL(pi_old || pi_new)
+        (summed over action dims), and for Gaussians ``policy/mean_shift_chunk`` = the RMS change of
+        the mean (the deterministic action, normalised units)."""
+        flat = obs.reshape((-1, obs.shape[-1]))
+        old = net.apply(old_params, flat, method=VMPONet.policy)
+        new = net.apply(new_params, flat, method=VMPONet.policy)
+        if discrete:
+            return {"policy/kl_chunk": dp.pmean(jnp.mean(kl_lib.categorical_kl(old, new)))}
+        (old_mean, old_std), (new_mean, new_std) = old, new
+        return {
+            "policy/kl_chunk": dp.pmean(jnp.mean(kl_lib.gaussian_kl(old_mean, old_std, new_mean, new_std))),
+            "policy/mean_shift_chunk": jnp.sqrt(dp.pmean(jnp.mean(jnp.square(new_mean - old_mean)))),
+        }
 
     def denormalised_value(params, popart, obs):
         v = net.apply(params, obs, method=VMPONet.value)
@@ -257,6 +302,8 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
             metrics.update({
                 "kl/mean": k.kl_mean, "kl/std": k.kl_std, "dual/alpha_mean": k.alpha_mean,
                 "dual/alpha_std": k.alpha_std, "policy/std_mean": dp.pmean(jnp.mean(std)),
+                # Mean components at the box's edge (tanh-squashed: almost no gradient left there).
+                "policy/mean_saturated": dp.pmean(saturated_fraction(mean)),
             })
         total = config.value_loss_scale * value_loss + temp_loss + policy_loss + kl_loss
         metrics.update({
@@ -288,7 +335,9 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         return state._replace(params=params, duals=duals, opt_state=opt_state, dual_opt_state=dual_opt_state,
                               target_params=target_params, sgd_steps=sgd_steps), metrics
 
-    def iteration(state: TrainState, _):
+    def iteration(state: TrainState):
+        """One rollout and its SGD steps: ``state -> (state, (metrics, obs))``, ``obs`` the rollout's
+        normalised observations ``[T, E / N, O]`` (this device's envs)."""
         key, rollout_key, perm_key = jax.random.split(state.key, 3)
         env_state, data, episodes = rollout(state, rollout_key)
         obs_stats = env_state.obs_stats
@@ -323,11 +372,26 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         state, metrics = jax.lax.scan(epoch, state, jax.random.split(perm_key, config.num_epochs))
         metrics = jax.tree.map(jnp.mean, metrics)
         metrics.update(rollout_lib.iteration_episode_metrics(dp.psum(episodes)))
-        return state, metrics
+        # Diagnostics of this iteration's batch, before its SGD steps: how much of the value targets'
+        # variance the value explains, and (continuous) how often a sampled action left the box.
+        metrics["value/explained_variance"] = explained_variance(values, targets)
+        if not discrete:
+            metrics["policy/action_clipped"] = dp.pmean(jnp.mean((jnp.abs(data.action) > 1.0).astype(jnp.float32)))
+        return state, (metrics, obs)
 
     def train_chunk(state: TrainState):
-        state, metrics = jax.lax.scan(iteration, state, None, length=config.iterations_per_chunk)
+        start_params = state.params  # a local only: the state's layout (the checkpoint) is unchanged
+        obs_shape = (config.unroll_length, local_env.num_envs, spec.obs_size)
+
+        def scan_body(carry, _):
+            state, _ = carry
+            state, (metrics, obs) = iteration(state)
+            return (state, obs), metrics
+
+        (state, last_obs), metrics = jax.lax.scan(
+            scan_body, (state, jnp.zeros(obs_shape, jnp.float32)), None, length=config.iterations_per_chunk)
         metrics, latest_return = rollout_lib.chunk_metrics(metrics, state.last_episode_return)
+        metrics.update(policy_drift(start_params, state.params, last_obs))
         state = state._replace(last_episode_return=latest_return)
         return state, metrics
 
@@ -361,7 +425,16 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
 
     def evaluate(state: TrainState, key):
         policy_fn = lambda obs: net.apply(state.params, obs, method=VMPONet.policy)
-        return evaluate_policy(eval_env, ops, policy_fn, state.env_state.obs_stats, key)
+        out = evaluate_policy(eval_env, ops, policy_fn, state.env_state.obs_stats, key)
+        if config.sampled_eval:
+            # The same resets (same key) with actions sampled from the policy, as the rollouts act:
+            # eval/return_mean far below this says the mean is a poor deterministic policy.
+            stats = state.env_state.obs_stats
+            act_fn = lambda obs, k: to_env_action(sample(policy_fn(normalize(stats, obs)), k))
+            sampled = evaluate_episodes(eval_env, act_fn, key)
+            out["eval/sampled_return_mean"] = sampled["return_mean"]
+            out["eval/sampled_return_std"] = sampled["return_std"]
+        return out
 
     def state_specs(state: TrainState) -> TrainState:
         """The env state split over devices (per env), everything else replicated."""
@@ -374,4 +447,5 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         env_steps_per_chunk=config.iterations_per_chunk * batch_size,
         spec=spec,
         state_sharding=dp.state_sharding(state_specs),
+        internals={"net": net, "policy_drift": policy_drift, "explained_variance": explained_variance},
     )
