@@ -1,5 +1,8 @@
 """Shared fixtures for the agent tests."""
 
+from typing import NamedTuple
+
+import numpy as np
 import pytest
 
 
@@ -19,25 +22,62 @@ def compile_count():
     monitoring.unregister_event_duration_listener(listener)
 
 
-@pytest.fixture
-def train_until():
-    """``train_until(trainer, threshold, max_chunks) -> (initial_return, returns, env_steps)``.
+class LearningCurves(NamedTuple):
+    """Evaluation returns of runs of one trainer from different seeds.
 
-    Trains chunk by chunk from ``PRNGKey(0)``, evaluating the deterministic policy
-    (``PRNGKey(1)``) after each chunk, until the eval return exceeds ``threshold`` or
-    ``max_chunks`` chunks have run. ``returns`` holds one eval return per chunk.
+    ``before``: ``[S]`` each run's return before training (all ``S`` runs); ``returns``:
+    ``[S, C]`` its return after each chunk, NaN after the run stopped (or for a run not needed).
+    """
+
+    before: np.ndarray
+    returns: np.ndarray
+
+    @property
+    def median_best(self) -> float:
+        """The median over runs of each run's best return (a run not needed counts as -inf)."""
+        best = [np.nanmax(r) if np.isfinite(r).any() else -np.inf for r in self.returns]
+        return float(np.median(best))
+
+
+@pytest.fixture
+def learn_seeds():
+    """``learn_seeds(trainer, threshold, max_chunks, seeds=3) -> LearningCurves``.
+
+    Whether the median of ``seeds`` runs (an odd number), initialised from ``PRNGKey(0)``
+    ... ``PRNGKey(seeds - 1)``, exceeds ``threshold`` within ``max_chunks`` chunks:
+    every run's deterministic policy is evaluated (``PRNGKey(1)``) after each chunk, a run
+    stops once it exceeds the threshold, and no further run starts once the median is
+    decided, either way. One run's curve is luck as much as learning (a dependency
+    release that changes float rounding gives another curve); the median of several is
+    what the algorithm does.
+
+    The runs go one after another through the trainer's own compiled programs. In one
+    vmapped program they cost more on 2 CPU cores (measured: per chunk 3 vmapped seeds
+    cost 3.1x one seed for MPO and 2.5-3.8x for TRPO and V-MPO, and the vmapped program
+    compiles in 1.4x the time), so the early stops are what saves time.
     """
     import jax
 
-    def run(trainer, threshold, max_chunks):
-        state = trainer.init(jax.random.PRNGKey(0))
-        before = float(trainer.evaluate(state, jax.random.PRNGKey(1))["eval/return_mean"])
-        returns = []
-        for _ in range(max_chunks):
-            state, _ = trainer.train_chunk(state)
-            returns.append(float(trainer.evaluate(state, jax.random.PRNGKey(1))["eval/return_mean"]))
-            if returns[-1] > threshold:
-                break
-        return before, returns, int(state.env_steps)
+    def run(trainer, threshold, max_chunks, seeds=3):
+        assert seeds % 2 == 1, "an odd number of runs has a median run"
+        need = seeds // 2 + 1
+        eval_key = jax.random.PRNGKey(1)
+        returns_of = lambda state: float(trainer.evaluate(state, eval_key)["eval/return_mean"])  # noqa: E731
+        states = [trainer.init(jax.random.PRNGKey(s)) for s in range(seeds)]
+        before = np.array([returns_of(state) for state in states])
+        returns = np.full((seeds, max_chunks), np.nan)
+        passed = 0
+        for s, state in enumerate(states):
+            if passed >= need or (s - passed) > seeds - need:
+                break  # the median is decided
+            for c in range(max_chunks):
+                state, _ = trainer.train_chunk(state)
+                returns[s, c] = returns_of(state)
+                if returns[s, c] > threshold:
+                    passed += 1
+                    break
+            print(f"seed {s}: before {before[s]:.3g}, eval returns",
+                  [round(float(r), 2) for r in returns[s] if np.isfinite(r)])
+        return LearningCurves(before, returns)
 
     return run

@@ -226,8 +226,8 @@ def _learning_config(**overrides):
 @pytest.mark.slow
 def test_mpo_learns_point_mass(learn_seeds):
     # Known answers (tests/envs/test_builtin_tasks.py): uniform random 20 +- 16,
-    # the hand-tuned linear controller 87 over 100 steps. Measured, seeds 0-5 vmapped in
-    # threes: above 80 at chunk 4-5, a peak of 90-91 at chunk 7-12 (jax 0.10.2 and 0.10.1 alike).
+    # the hand-tuned linear controller 87 over 100 steps. Measured, seeds 0-5: above 80
+    # at chunk 4-5, a peak of 90-91 at chunk 7-12 (jax 0.10.2 and 0.10.1 alike).
     trainer = _trainer(_learning_config(), task="builtin:point_mass", num_envs=16)
     curves = learn_seeds(trainer, 80.0, max_chunks=15)
     assert np.median(curves.before) < 80.0 < curves.median_best, curves
@@ -237,9 +237,8 @@ def test_mpo_learns_point_mass(learn_seeds):
 def test_mpo_learns_pendulum_swingup(learn_seeds):
     # Known answers: uniform random 2.8, the energy-pumping + PD hand controller 147.
     # Spinning the pendulum round is a local optimum worth ~80-95; passing 140 means MPO
-    # learned to swing up and balance. Measured, seeds 0-5 vmapped in threes: 80-95 from
-    # chunk 4, then above 140 at chunk 17, 14, 18, 13, 16, 19 (jax 0.10.2 and 0.10.1 alike)
-    # and 148-153 after; the median of seeds 0-2 passes at chunk 17.
+    # learned to swing up and balance. Measured, seeds 0-5: 80-95 from chunk 4,
+    # then above 140 at chunk 17, 14, 18, 13, 16, 19 (jax 0.10.2 and 0.10.1 alike) and 148-153 after.
     trainer = _trainer(_learning_config(), task="builtin:pendulum", num_envs=16)
     curves = learn_seeds(trainer, 140.0, max_chunks=30)
     assert np.median(curves.before) < 140.0 < curves.median_best, curves

@@ -112,23 +112,26 @@ def test_cli_train_trpo_end_to_end(tmp_path):
     assert records[-1]["env_steps"] == 512
 
 
-def _learn(train_until, task, threshold, max_chunks, algo_overrides=None, num_envs=16):
+def _learn(learn_seeds, task, threshold, max_chunks, algo_overrides=None, num_envs=16):
     config = TRPOConfig(**{"unroll_length": 64, "iterations_per_chunk": 5, **(algo_overrides or {})})
-    trainer = _trainer(config, task, num_envs=num_envs)
-    _, returns, env_steps = train_until(trainer, threshold, max_chunks)
-    print(task, "eval returns", returns, "env steps", env_steps)
-    return returns
+    curves = learn_seeds(_trainer(config, task, num_envs=num_envs), threshold, max_chunks)
+    assert np.median(curves.before) < threshold, curves  # the untrained policies do not pass already
+    return curves
 
 
 @pytest.mark.slow
-def test_trpo_learns_cartpole_discrete(train_until):
-    # Discrete cart-pole with terminations: random ~22, time limit 500.
-    returns = _learn(train_until, "builtin:cartpole", 400.0, max_chunks=12)
-    assert returns[-1] > 400.0, returns
+def test_trpo_learns_cartpole_discrete(learn_seeds):
+    # Discrete cart-pole with terminations: random ~22, time limit 500. Measured with these
+    # defaults, seeds 0-5: first eval above 400 at chunk 16, 2, 12, 3, 12, 2 (jax 0.10.2) and
+    # 12, 2, 6, 3, 11, 2 (jax 0.10.1). Until then the cart drifts off the track at 150-200 steps
+    # while the value function catches up with the returns (TRPOConfig.value_minibatches).
+    curves = _learn(learn_seeds, "builtin:cartpole", 400.0, max_chunks=25)
+    assert curves.median_best > 400.0, curves
 
 
 @pytest.mark.slow
-def test_trpo_learns_point_mass_continuous(train_until):
-    # Known answers: random 20, hand-tuned linear controller 87.
-    returns = _learn(train_until, "builtin:point_mass", 70.0, max_chunks=16)
-    assert returns[-1] > 70.0, returns
+def test_trpo_learns_point_mass_continuous(learn_seeds):
+    # Known answers: random 20, hand-tuned linear controller 87. Measured, seeds 0-5: first eval
+    # above 80 at chunk 8-13 (jax 0.10.2) and 8-14 (0.10.1), 88-90 from chunk ~17 on.
+    curves = _learn(learn_seeds, "builtin:point_mass", 80.0, max_chunks=22)
+    assert curves.median_best > 80.0, curves

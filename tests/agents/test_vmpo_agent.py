@@ -180,31 +180,36 @@ def test_log_duals_hold_the_default_std_bound_that_softplus_duals_overshoot():
     assert alpha["log"] > 3 * alpha["softplus"], alpha
 
 
-def _learn(train_until, task, threshold, max_chunks, num_envs=32, **overrides):
+def _learn(learn_seeds, task, threshold, max_chunks, num_envs=32, **overrides):
     base = dict(policy_hidden_sizes=(64, 64), value_hidden_sizes=(64, 64), unroll_length=16,
                 num_epochs=4, num_minibatches=4, iterations_per_chunk=20, learning_rate=1e-3)
     trainer = _trainer(VMPOConfig(**{**base, **overrides}), task, num_envs=num_envs)
-    _, returns, env_steps = train_until(trainer, threshold, max_chunks)
-    print(task, "eval returns", returns, "env steps", env_steps)
-    return returns
+    curves = learn_seeds(trainer, threshold, max_chunks)
+    assert np.median(curves.before) < threshold, curves  # the untrained policies do not pass already
+    return curves
 
 
 @pytest.mark.slow
-def test_vmpo_learns_catch_discrete(train_until):
+def test_vmpo_learns_catch_discrete(learn_seeds):
     # Known answers (tests/envs/test_discrete_tasks.py): random about -0.6, optimal +1.
-    returns = _learn(train_until, "builtin:catch", 0.9, max_chunks=15)
-    assert returns[-1] > 0.9, returns
+    # Measured, seeds 0-5: every eval catches all 4 balls from the first chunk on (jax 0.10.2 and 0.10.1).
+    curves = _learn(learn_seeds, "builtin:catch", 0.9, max_chunks=15)
+    assert curves.median_best > 0.9, curves
 
 
 @pytest.mark.slow
-def test_vmpo_learns_point_mass_continuous(train_until):
-    # Known answers: random 20, hand-tuned linear controller 87.
-    returns = _learn(train_until, "builtin:point_mass", 75.0, max_chunks=20)
-    assert returns[-1] > 75.0, returns
+def test_vmpo_learns_point_mass_continuous(learn_seeds):
+    # Known answers: random 20, hand-tuned linear controller 87. Measured, seeds 0-5: above 80 at
+    # chunk 3-4 and 88-90 from chunk ~8 on (jax 0.10.2 and 0.10.1 alike, to +-1).
+    curves = _learn(learn_seeds, "builtin:point_mass", 80.0, max_chunks=15)
+    assert curves.median_best > 80.0, curves
 
 
 @pytest.mark.slow
-def test_vmpo_learns_cartpole_with_terminations(train_until):
-    # Discrete cart-pole: terminations end episodes early. Random ~22, time limit 500.
-    returns = _learn(train_until, "builtin:cartpole", 450.0, max_chunks=15)
-    assert returns[-1] > 450.0, returns
+def test_vmpo_learns_cartpole_with_terminations(learn_seeds):
+    # Discrete cart-pole: terminations end episodes early. Random ~22, time limit 500. Measured,
+    # seeds 0-5: first eval above 450 at chunk 1, 1, 1, 2, 2, 3 under jax 0.10.2 and 0.10.1 alike.
+    # An untrained argmax policy can balance (seed 1 scores 500 before training): the median
+    # of three runs, two of which start at 10-50, is what says it learnt.
+    curves = _learn(learn_seeds, "builtin:cartpole", 450.0, max_chunks=15)
+    assert curves.median_best > 450.0, curves
