@@ -75,17 +75,21 @@ def test_sigterm_is_deferred_to_a_safe_point_and_a_second_one_stops_at_once():
 def test_run_ours_returns_what_it_has_on_sigterm_and_reports_progress():
     import os
     import signal
-    import threading
 
     updates = []
+
+    def on_update(update):
+        # SIGTERM once the curve has a point, whatever the machine's speed (a fixed delay raced the
+        # compilation on a loaded machine), as `timeout` would send it in the middle of a run.
+        updates.append(update)
+        if update["curve"] and len(updates) == 1 + next(i for i, u in enumerate(updates) if u["curve"]):
+            os.kill(os.getpid(), signal.SIGTERM)
+
     common.stop_on_sigterm()
     try:
-        timer = threading.Timer(6.0, lambda: os.kill(os.getpid(), signal.SIGTERM))
-        timer.start()
         r = common.run_ours("trpo", "builtin:pendulum", 8, 10**9, overrides={
             "policy_hidden_sizes": (8,), "value_hidden_sizes": (8,), "unroll_length": 8,
-            "iterations_per_chunk": 1}, eval_every=64, eval_num_envs=2, on_update=updates.append)
-        timer.cancel()
+            "iterations_per_chunk": 1}, eval_every=64, eval_num_envs=2, on_update=on_update)
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
     assert r["terminated"] and r["stopped_early"] and r["curve"]
