@@ -51,10 +51,10 @@ def learn_seeds():
     release that changes float rounding gives another curve); the median of several is
     what the algorithm does.
 
-    The runs go one after another through the trainer's own compiled programs. In one
-    vmapped program they cost more on 2 CPU cores (measured: per chunk 3 vmapped seeds
-    cost 3.1x one seed for MPO and 2.5-3.8x for TRPO and V-MPO, and the vmapped program
-    compiles in 1.4x the time), so the early stops are what saves time.
+    The runs go one after another through the trainer's own compiled programs. One
+    vmapped program of 3 seeds costs more on 2 CPU cores (measured: a chunk takes 2.1-3.3x
+    one seed's for TRPO, 3.1x for MPO, 3.8x for V-MPO, and the program compiles in
+    1.3-1.5x the time), so what saves time here is the early stops.
     """
     import jax
 
