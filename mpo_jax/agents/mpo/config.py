@@ -190,7 +190,7 @@ def default_run_overrides() -> dict[str, Any]:
 # Named bundles of overrides, applied under the user's ``--set`` values. ``cpu``
 # shrinks networks and batches so one SGD step costs milliseconds on a laptop CPU
 # and raises the update-to-data ratio so learning is visible within minutes
-# (measured 2026-12-21: brax:inverted_pendulum reaches the maximum return 1000 after ~53k
+# (measured 2026-12-22, jax 0.10.2: brax:inverted_pendulum reaches the maximum return 1000 after ~66k
 # env steps, ~2 minutes on 2 cores with compilation); ``gpu`` keeps the paper-sized defaults at
 # Brax SAC's batch shape (128 envs, 8 SGD steps of 512 samples per env step).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
