@@ -5,7 +5,9 @@ code, so that tests can run two real processes, send signals, or set resource li
 ``FAKE_CHUNK_SLEEP=S`` makes every ``train_chunk`` call take at least S more seconds of wall
 time (on the host, after the jitted chunk), so that a test can act while a run trains.
 ``FAKE_CHUNK_BUSY=S`` instead spends about S seconds in one C call that neither checks for
-signals nor lets Python handlers run (``hashlib.pbkdf2_hmac``), as a long XLA computation does.
+signals nor lets Python handlers run (``hashlib.pbkdf2_hmac``), as a long XLA computation does;
+with ``FAKE_BUSY_MARK=PATH`` each chunk first writes its number to PATH, so that a test can
+signal the process while it is inside that call.
 ``FAKE_FSIZE_LIMIT=B`` sets ``RLIMIT_FSIZE`` to B bytes first (in this process: a test's
 ``preexec_fn`` would fork the multithreaded pytest process), so that writes past B bytes
 fail with ``EFBIG``.
@@ -42,10 +44,16 @@ def main() -> int:
     sleep = float(os.environ.get("FAKE_CHUNK_SLEEP", "0"))
     busy = float(os.environ.get("FAKE_CHUNK_BUSY", "0"))
     iterations = 0
-    if busy > 0:  # calibrate: pbkdf2 iterations per second on this machine
-        t0 = time.perf_counter()
-        hashlib.pbkdf2_hmac("sha256", b"x", b"salt", 20_000)
-        iterations = max(1, int(busy * 20_000 / max(time.perf_counter() - t0, 1e-6)))
+    mark = os.environ.get("FAKE_BUSY_MARK")
+    if busy > 0:  # calibrate: pbkdf2 iterations per second, the fastest of 5 tries (a loaded
+        # machine slows some of them; the fastest gives the longest call, never a shorter one)
+        fastest = float("inf")
+        for _ in range(5):
+            t0 = time.perf_counter()
+            hashlib.pbkdf2_hmac("sha256", b"x", b"salt", 20_000)
+            fastest = min(fastest, time.perf_counter() - t0)
+        iterations = max(1, int(busy * 20_000 / max(fastest, 1e-6)))
+    chunks = [0]
 
     def make_trainer(config, env, eval_env):
         trainer = conftest.make_fake_trainer(config, env, eval_env)
@@ -57,6 +65,9 @@ def main() -> int:
             out = jitted(state)
             if sleep > 0:
                 time.sleep(sleep)
+            chunks[0] += 1
+            if mark:
+                Path(mark).write_text(str(chunks[0]))
             if iterations:
                 hashlib.pbkdf2_hmac("sha256", b"x", b"salt", iterations)
             return out

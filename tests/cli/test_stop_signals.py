@@ -83,8 +83,16 @@ def test_a_second_signal_exits_at_once_even_inside_a_long_c_call(tmp_path):
     """Each chunk spends 3 s in one C call that runs no Python signal handler: the second
     SIGTERM still ends the process within a fraction of that (the watcher thread)."""
     out = tmp_path / "run"
-    proc = _start(out, FAKE_CHUNK_BUSY="3")
+    mark = tmp_path / "busy_chunk"
+    proc = _start(out, FAKE_CHUNK_BUSY="3", FAKE_BUSY_MARK=str(mark))
     _wait_for_first_log_point(proc, out)
+    # Between two chunks the Python handler would take the first signal and the run would
+    # stop before the second one came: wait until the next chunk has entered its C call.
+    logged = int(mark.read_text() or 0)
+    end = time.monotonic() + 120
+    while int(mark.read_text() or 0) <= logged:
+        assert proc.poll() is None and time.monotonic() < end, proc.stderr.read() if proc.poll() is not None else "no chunk"
+        time.sleep(0.02)
     proc.send_signal(signal.SIGTERM)
     time.sleep(0.3)
     t0 = time.monotonic()
