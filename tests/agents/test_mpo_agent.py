@@ -403,3 +403,39 @@ def test_categorical_critic_builds_inside_a_vmapped_sweep_program():
     states = batched.init(jax.random.split(jax.random.PRNGKey(0), 2))
     states, metrics = batched.train_chunk(states)
     assert np.all(np.isfinite(np.asarray(metrics["loss/critic"])))
+
+
+def test_tanh_squashed_actions_reach_the_critic_and_the_prefill_density_is_that_of_atanh_of_a_uniform():
+    import jax.numpy as jnp
+
+    with pytest.raises(ValueError, match="tanh_mean"):
+        MPOConfig(action_squash="tanh")  # tanh_mean defaults to True
+    with pytest.raises(ValueError, match="action_squash"):
+        MPOConfig(action_squash="sigmoid", tanh_mean=False)
+    with pytest.raises(ValueError, match="action_penalization"):
+        MPOConfig(action_squash="tanh", tanh_mean=False, action_penalization=True)
+
+    config = MPOConfig(**{**TINY, "action_squash": "tanh", "tanh_mean": False})
+    trainer = _trainer(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    rows = int(state.replay.filled)
+    u = np.asarray(state.replay.data.action[:rows]).reshape(-1, trainer.spec.action_size)
+    logp = np.asarray(state.replay.data.behaviour_log_prob[:rows]).reshape(-1)
+    assert np.abs(u).max() > 1.5, "the stored prefill actions are atanh of uniform box actions, not the box actions"
+    # The density of u = atanh(a), a ~ U(-1, 1)^D, as the derivative of its CDF (tanh(u) + 1) / 2.
+    pdf = jax.vmap(jax.vmap(jax.grad(lambda x: (jnp.tanh(x) + 1.0) / 2.0)))(jnp.asarray(u))
+    np.testing.assert_allclose(logp, np.sum(np.log(np.asarray(pdf)), axis=-1), rtol=1e-4, atol=1e-4)
+
+    # The critic sees tanh(u): the same parameters under "clip" given tanh(u) give the same values.
+    clip_trainer = _trainer(MPOConfig(**{**TINY, "tanh_mean": False}))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (7, trainer.spec.obs_size))
+    raw = 3.0 * jax.random.normal(jax.random.PRNGKey(2), (7, trainer.spec.action_size))
+    np.testing.assert_allclose(trainer.internals["critic_apply"](state.params.critic, obs, raw),
+                               clip_trainer.internals["critic_apply"](state.params.critic, obs, jnp.tanh(raw)),
+                               rtol=1e-6)
+    assert not np.allclose(trainer.internals["critic_apply"](state.params.critic, obs, raw),
+                           clip_trainer.internals["critic_apply"](state.params.critic, obs, raw))
+    state, metrics = trainer.train_chunk(state)
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    out = trainer.evaluate(state, jax.random.PRNGKey(3))
+    assert float(out["eval/length_mean"]) == trainer.spec.episode_length

@@ -17,6 +17,8 @@ from mpo_jax import duals
 from mpo_jax.configs import require
 from mpo_jax.networks import LAYER_NORMS
 
+ACTION_SQUASHES = ("clip", "tanh")
+
 
 @dataclasses.dataclass(frozen=True)
 class MPOConfig:
@@ -27,6 +29,12 @@ class MPOConfig:
     init_std: float = 0.5  # policy std at initialisation, in normalised action units (Acme: 0.3-0.7)
     min_std: float = 1e-4  # floor on the policy std
     tanh_mean: bool = True  # squash the mean into the action box (False: linear mean, Acme's choice)
+    # How a Gaussian sample u becomes an action in the box: "clip" (the env and the critic see
+    # clip(u, -1, 1)) or "tanh" (a = tanh(u), SAC's squashed Gaussian; needs tanh_mean=False). With
+    # "tanh" the E- and M-steps, the KL bounds and the Retrace ratios all live in u's space, where
+    # they are exact: tanh is a bijection, so KLs are unchanged by it and its Jacobian cancels in
+    # the density ratios and does not depend on the policy's parameters.
+    action_squash: str = "clip"
     # "first": layer norm + tanh after the first layer only (Acme's LayerNormMLP); "all": layer norm
     # after every hidden layer (Brax/Playground SAC's critic), which tolerates higher critic learning rates.
     critic_layer_norm: str = "first"
@@ -118,6 +126,12 @@ class MPOConfig:
         for f in ("critic_layer_norm", "policy_layer_norm"):
             need(getattr(self, f) in LAYER_NORMS, f, ", ".join(LAYER_NORMS))
         need(int(self.num_critics) in (1, 2), "num_critics", "1 or 2")
+        need(self.action_squash in ACTION_SQUASHES, "action_squash", ", ".join(ACTION_SQUASHES))
+        need(self.action_squash != "tanh" or not self.tanh_mean, "tanh_mean",
+             "false with action_squash='tanh' (the samples are squashed; a tanh mean would keep "
+             "the deterministic action inside [-0.76, 0.76])")
+        need(self.action_squash != "tanh" or not self.action_penalization, "action_penalization",
+             "false with action_squash='tanh' (tanh keeps every action inside the box: nothing to penalise)")
         need(self.critic_type in ("scalar", "categorical"), "critic_type", "scalar, categorical")
         need(self.critic_type == "scalar" or self.num_critics == 1, "num_critics",
              "1 with critic_type='categorical'")

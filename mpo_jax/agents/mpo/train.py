@@ -27,9 +27,11 @@ Design choices worth knowing:
   targets: one batched critic call instead of two. Terminal ``x'_t`` (discount 0)
   are masked out of the E- and M-step means: no Retrace target ever lands on a
   terminal state, so the critic's values there are untrained extrapolation.
-* Actions are normalised to ``[-1, 1]``. Replay stores the raw Gaussian sample so
-  that ``pi(a)/mu(a)`` is a ratio of densities; the env and the critic see the
-  sample clipped to the box.
+* Actions are normalised to ``[-1, 1]``. Replay stores the raw Gaussian sample u so
+  that ``pi(u)/mu(u)`` is a ratio of densities; the env and the critic see
+  ``to_box(u)``: u clipped to the box, or ``tanh(u)`` with ``action_squash="tanh"``
+  (a squashed Gaussian, as in SAC: the Jacobian cancels in the ratio and in the
+  weighted likelihood's gradient, and the KLs are those of the Gaussians in u).
 * Observations are stored raw and normalised with the env's current running
   statistics at use time.
 * ``devices=N > 1`` runs ``train_chunk`` as a ``shard_map`` program over ``N``
@@ -66,6 +68,11 @@ from mpo_jax.losses import retrace as retrace_lib
 from mpo_jax.losses import categorical
 from mpo_jax.networks import CategoricalQCritic, GaussianPolicy, QCritic, QEnsemble
 from mpo_jax.running_stats import normalize
+
+
+# With action_squash="tanh" the uniform prefill keeps its actions inside (-1, 1) by this much, so
+# that atanh stays finite: |u| <= atanh(0.999) = 3.8.
+UNIFORM_EDGE = 0.999
 
 
 class Params(NamedTuple):
@@ -142,7 +149,13 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
     num_samples = config.num_samples
 
     ops = make_policy_ops(spec)
-    to_env_action = ops.to_env_action
+    squash = config.action_squash == "tanh"
+
+    def to_box(u):
+        """A Gaussian sample (normalised units) -> the action in [-1, 1] the env and the critic see."""
+        return jnp.tanh(u) if squash else jnp.clip(u, -1.0, 1.0)
+
+    to_env_action = lambda u: ops.to_env_action(to_box(u))
 
     policy_net = GaussianPolicy(
         action_size, config.policy_hidden_sizes, config.activation, config.init_std, config.min_std,
@@ -176,15 +189,15 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         return policy_net.apply(params, obs)
 
     def critic_logits(params, obs, action):
-        """``[..., num_atoms]`` logits of the categorical critic; actions are clipped to the box."""
-        return critic_net.apply(params, obs, jnp.clip(action, -1.0, 1.0))
+        """``[..., num_atoms]`` logits of the categorical critic at the actions ``to_box(action)``."""
+        return critic_net.apply(params, obs, to_box(action))
 
     def critics_apply(params, obs, action):
-        """``[K, ...]`` values of the ``num_critics`` critics (a categorical one's mean); actions are
-        clipped to the box."""
+        """``[K, ...]`` values of the ``num_critics`` critics (a categorical one's mean) at the
+        actions ``to_box(action)``."""
         if distributional:
             return categorical.categorical_mean(critic_logits(params, obs, action), support)[None]
-        q = critic_net.apply(params, obs, jnp.clip(action, -1.0, 1.0))
+        q = critic_net.apply(params, obs, to_box(action))
         return q[None] if config.num_critics == 1 else q
 
     def critic_apply(params, obs, action):
@@ -205,6 +218,10 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
                 # of U[-1, 1]^D is 2^-D.
                 action = jax.random.uniform(step_key, (venv.num_envs, action_size), minval=-1.0, maxval=1.0)
                 logp = jnp.full((venv.num_envs,), -action_size * jnp.log(2.0))
+                if squash:  # store u = atanh(a): p_u(u) = p_a(a) |da/du| = 2^-D prod(1 - a^2)
+                    action = jnp.clip(action, -UNIFORM_EDGE, UNIFORM_EDGE)
+                    logp = logp + jnp.sum(jnp.log1p(-jnp.square(action)), axis=-1)
+                    action = jnp.arctanh(action)
             else:
                 action, logp = act(policy_params, env_state.obs_stats, env_state.obs, step_key)
             return action, to_env_action(action), logp
@@ -325,7 +342,7 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             "policy/log_rho_mean": jnp.mean(log_rhos),
             # Mean components at (or, with a linear mean, beyond) the box edge: a tanh mean's
             # gradient there is < 2% of its peak, a linear one acts as the edge.
-            "policy/mean_saturated": jnp.mean((jnp.abs(online_mean) >= 0.99).astype(jnp.float32)),
+            "policy/mean_saturated": jnp.mean((jnp.abs(to_box(online_mean)) >= 0.99).astype(jnp.float32)),
             **penalty_metrics,
         }
         if with_targets:
@@ -470,7 +487,10 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         return jnp.take_along_axis(candidates, best[None, :, None], axis=0)[0]
 
     def evaluate(state: TrainState, key: jax.Array) -> dict:
-        policy_fn = lambda obs: policy_apply(state.params.policy, obs)
+        def policy_fn(obs):  # the deterministic action is to_box(mean)
+            mean, std = policy_apply(state.params.policy, obs)
+            return to_box(mean), std
+
         out = evaluate_policy(eval_env, ops, policy_fn, state.env_state.obs_stats, key)
         if config.greedy_eval_samples > 0:
             # Acting greedily on the critic, same resets: a return well above the policy mean's says
