@@ -17,6 +17,9 @@
 #                                           # experiments/mpo_cheetah_ab_{base,sac_critic}.toml (500k steps, 2 seeds
 #                                           # each); CSV rows of every evaluation + a one-line-per-run summary
 #   bash benchmarks/gpu_calls.sh mpo-ab2    # (~8 min) the sweeps mpo_cheetah_ab_{seq1,seq2,criticln}.toml, no SAC
+#   VARIANTS="base tanh" SAC_SEEDS="1" WALL=500 bash benchmarks/gpu_calls.sh mpo-par
+#                                           # the sweeps experiments/mpo_cheetah_1m_<variant>.toml and Brax SAC
+#                                           # seeds, all at once on the one GPU (1M steps, WALL s each)
 #
 # Results go to $OUT (the device tool's output folder) or ./results. Each step has its
 # own `timeout` and wall limit, and each script rewrites its JSON after every evaluation
@@ -124,6 +127,39 @@ case "${1:-}" in
     done
     python3 -m benchmarks.summarize_runs $(for f in $variants; do echo /tmp/sweep_$f; done) | tee "$out/summary.txt"
     ;;
-  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2" >&2; exit 2 ;;
+  mpo-par)  # the sweeps experiments/mpo_cheetah_1m_$VARIANTS.toml and Brax SAC ($SAC_SEEDS, 1M steps) as
+    # parallel processes on the one GPU, each with its own wall limit ($WALL s, default 500): compilation
+    # (about 90 s a program, CPU-bound) overlaps, and the programs' kernels interleave. Wall-clock
+    # figures of such a call are shared-GPU times, not a single run's speed.
+    card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
+    commit=${COMMIT:-unknown}; wall=${WALL:-500}
+    export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the card's memory
+    pids=()
+    for s in ${SAC_SEEDS:-}; do
+      timeout "$wall" python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds "$s" \
+        --steps 1000000 --evals 10 --out "/tmp/sac_s$s.json" >"/tmp/log_sac_s$s.txt" 2>&1 &
+      pids+=($!)
+    done
+    for f in ${VARIANTS:-base tanh}; do
+      timeout "$wall" python3 -m mpo_jax sweep "experiments/mpo_cheetah_1m_$f.toml" --out "/tmp/sweep_$f" \
+        >"/tmp/log_$f.txt" 2>&1 &
+      pids+=($!)
+    done
+    wait "${pids[@]}"
+    echo "== all done at $(($(date +%s) - t0)) s"
+    for s in ${SAC_SEEDS:-}; do
+      quiet "/tmp/log_sac_s$s.txt" 3
+      python3 -m benchmarks.results_csv "/tmp/sac_s$s.json" --card "$card" --commit "$commit" \
+        --out "$out/sac_cheetahrun_1m_s$s.csv"
+    done
+    for f in ${VARIANTS:-base tanh}; do
+      quiet "/tmp/log_$f.txt" 3
+      python3 -m benchmarks.results_csv "/tmp/sweep_$f" --card "$card" --commit "$commit" \
+        --out "$out/mpo_cheetahrun_1m_$f.csv"
+    done
+    python3 -m benchmarks.summarize_runs $(for f in ${VARIANTS:-base tanh}; do echo /tmp/sweep_$f; done) \
+      | tee "$out/summary.txt"
+    ;;
+  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"

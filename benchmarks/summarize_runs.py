@@ -2,8 +2,9 @@
 
     python -m benchmarks.summarize_runs runs/sweeps/NAME [more dirs ...]
 
-Columns: run name, env steps, eval return (policy mean), greedy-critic return, the policy's mean std,
-the fraction of saturated mean components, kl/mean, training steps/s.
+Columns: run name (sweep directory : run), env steps, eval return (policy mean), greedy-critic return,
+the policy's mean std, the fraction of saturated mean components, kl/mean, training steps/s; then one
+line with every evaluation's return (env steps in thousands : return).
 """
 
 from __future__ import annotations
@@ -19,14 +20,26 @@ KEYS = (("eval/return_mean", "return", "{:8.1f}"), ("eval/greedy_q_return_mean",
         ("kl/mean", "kl_mean", "{:8.2e}"), ("train/sps", "sps", "{:8.0f}"))
 
 
-def last_values(metrics_path: Path) -> dict:
-    last: dict = {}
+def records(metrics_path: Path) -> list[dict]:
+    out = []
     for line in metrics_path.read_text().splitlines():
         try:
-            last.update(json.loads(line))
+            out.append(json.loads(line))
         except json.JSONDecodeError:
             continue
+    return out
+
+
+def last_values(metrics_path: Path) -> dict:
+    last: dict = {}
+    for record in records(metrics_path):
+        last.update(record)
     return last
+
+
+def eval_curve(metrics_path: Path) -> str:
+    return " ".join(f"{r['env_steps'] // 1000}k:{r['eval/return_mean']:.0f}" for r in records(metrics_path)
+                    if isinstance(r.get("eval/return_mean"), (int, float)) and "env_steps" in r)
 
 
 def main(argv=None) -> int:
@@ -36,7 +49,9 @@ def main(argv=None) -> int:
         for d in run_dirs(Path(path)):
             v = last_values(d / "metrics.jsonl")
             cells = [fmt.format(v[k]) if isinstance(v.get(k), (int, float)) else f"{'-':>8s}" for k, _, fmt in KEYS]
-            print(f"{d.name[:58]:58s} {v.get('env_steps', 0):8d} " + " ".join(cells))
+            label = d.name if d == Path(path) else f"{Path(path).name}:{d.name}"
+            print(f"{label[:58]:58s} {v.get('env_steps', 0):8d} " + " ".join(cells))
+            print(f"    evals {eval_curve(d / 'metrics.jsonl')}")
     return 0
 
 
