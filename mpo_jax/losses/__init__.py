@@ -1,7 +1,7 @@
 """Pure loss functions: arrays in, ``(loss, extras)`` (or target arrays) out.
 
 Submodules:
-  :mod:`~mpo_jax.losses.mpo`      MPO E-step (temperature) and M-step losses.
+  :mod:`~mpo_jax.losses.mpo`      MPO E-steps (non-parametric: temperature; parametric) and M-step losses.
   :mod:`~mpo_jax.losses.kl`       closed-form KL divergences.
   :mod:`~mpo_jax.losses.retrace`  Retrace(lambda) and n-step critic targets.
   :mod:`~mpo_jax.losses.vmpo`     V-MPO: top-k E-step, temperature, KL constraints, value loss.
@@ -22,8 +22,10 @@ from mpo_jax.losses.mpo import (
     MStepExtras,
     TemperatureExtras,
     decoupled_gaussian_m_step,
+    decoupled_reparameterized_actions,
     action_penalty,
     gaussian_m_step,
+    parametric_e_step,
     temperature_loss,
 )
 from mpo_jax.losses.retrace import n_step_targets, retrace_targets
@@ -41,7 +43,9 @@ __all__ = [
     "TemperatureExtras",
     "action_penalty",
     "decoupled_gaussian_m_step",
+    "decoupled_reparameterized_actions",
     "gaussian_m_step",
+    "parametric_e_step",
     "temperature_loss",
     "n_step_targets",
     "retrace_targets",

@@ -33,6 +33,10 @@ One policy-improvement step, per state ``s`` of a batch and ``N`` actions
      covariance and the covariance with the target's mean, so neither can use the
      other's KL budget (prevents premature collapse of the std).
 
+(P1-P2) The parametric E-step (the seed's Algorithm 3, :func:`parametric_e_step`):
+     q is the policy itself, ``max_theta E_s E_{pi_theta}[Q]`` by reparameterised
+     samples under the decoupled trust regions of (M3); no temperature, no M-step.
+
 Shape legend (sample axis FIRST):
   ``N``  actions sampled per state from the target policy
   ``B``  batch of states
@@ -560,3 +564,100 @@ def gaussian_m_step(
         alpha=sg(jnp.mean(alpha)),
     )
     return loss, extras
+
+
+def decoupled_reparameterized_actions(
+    noise: Array, online_mean: Array, online_std: Array, target_mean: Array, target_std: Array,
+) -> tuple[Array, Array]:
+    """The two reparameterised samples of the parametric E-step (P2), from one ``noise``.
+
+    Args:
+      noise: ``[N, B, D]`` standard normal draws.
+      online_mean, online_std: ``[B, D]`` of the policy being trained.
+      target_mean, target_std: ``[B, D]`` of the target policy. Stop-gradiented.
+
+    Returns:
+      ``(actions_mean, actions_std)``, each ``[N, B, D]``:
+      ``online_mean + target_std * noise`` (differentiable in the mean only) and
+      ``target_mean + online_std * noise`` (in the std only).
+    """
+    chex.assert_rank(noise, 3)
+    chex.assert_equal_shape([online_mean, online_std, target_mean, target_std])
+    chex.assert_equal_shape_suffix([noise, online_mean], 2)
+    return (online_mean[None] + sg(target_std)[None] * noise,
+            sg(target_mean)[None] + online_std[None] * noise)
+
+
+@functools.partial(jax.jit, static_argnames=("per_dimension", "axis_name"))
+def parametric_e_step(
+    q_mean: Array,
+    q_std: Array,
+    online_mean: Array,
+    online_std: Array,
+    target_mean: Array,
+    target_std: Array,
+    alpha_mean: Array,
+    alpha_std: Array,
+    epsilon_mean: Numeric,
+    epsilon_std: Numeric,
+    per_dimension: bool,
+    mask: Array | None = None,
+    axis_name: AxisName = None,
+) -> tuple[Array, MStepExtras]:
+    """MPO's E-step with a parametric variational distribution (the seed's Algorithm 3).
+
+    (P1) ``max_theta E_s E_{pi_theta}[Q(s, a)]  s.t.  E_s KL(pi_target || pi_theta) < eps``:
+         q is the policy itself, improved by gradient under the trust region, so there is
+         no separate M-step and no temperature.
+    (P2) The expectation by reparameterisation, decoupled as in (M3): the mean half
+         ``a = mu_theta + sigma_target * noise`` moves only the mean, the std half
+         ``a = mu_target + sigma_theta * noise`` only the std, each under its own bound.
+
+    The loss, minimised jointly over the policy and the multipliers, is
+
+        - mean_B mean_N q_mean - mean_B mean_N q_std
+            + sg(alpha_mean) KL_mu + alpha_mean (eps_mean - sg(KL_mu))
+            + sg(alpha_std) KL_Sigma + alpha_std (eps_std - sg(KL_Sigma))
+
+    with the KLs of :func:`decoupled_gaussian_m_step` (``KL(pi_target || .)``, the same
+    direction as the M-step's; for the mean half, whose stds are equal, it is symmetric).
+
+    Args:
+      q_mean: ``[N, B]`` ``Q(s, a)`` at the mean half's actions of
+        :func:`decoupled_reparameterized_actions`, carrying the gradient through the
+        actions to the policy (the critic's parameters held fixed by the caller).
+      q_std: ``[N, B]`` the same at the std half's actions.
+      online_mean, online_std: ``[B, D]`` of the policy being trained.
+      target_mean, target_std: ``[B, D]`` of the target policy. Stop-gradiented.
+      alpha_mean, alpha_std: positive multipliers, scalars or ``[D]`` when ``per_dimension``.
+      epsilon_mean, epsilon_std: the bounds (per dimension when ``per_dimension``).
+      per_dimension: Python bool (static under ``jit``).
+      mask: optional ``[B]`` state weights of every mean over states.
+      axis_name: optional mapped device axis: means over the global batch.
+
+    Returns:
+      ``(loss, extras)``: scalar loss and :class:`MStepExtras`, whose
+      ``loss_policy_mean`` / ``loss_policy_std`` are ``-E[Q]`` of each half.
+    """
+    chex.assert_rank([q_mean, q_std, online_mean], [2, 2, 2])
+    chex.assert_equal_shape([q_mean, q_std])
+    chex.assert_equal_shape([online_mean, online_std, target_mean, target_std])
+    chex.assert_equal_shape_suffix([q_mean, online_mean[..., 0]], 1)
+    chex.assert_rank([epsilon_mean, epsilon_std], 0)
+    if mask is not None:
+        chex.assert_shape(mask, online_mean.shape[:1])
+    num_dims = online_mean.shape[-1]
+    _check_alpha(alpha_mean, per_dimension, num_dims, "alpha_mean")
+    _check_alpha(alpha_std, per_dimension, num_dims, "alpha_std")
+    target_mean = sg(target_mean)
+    target_std = sg(target_std)
+
+    loss_policy_mean = -_mean_b(jnp.mean(q_mean, axis=0), mask, axis_name)
+    loss_policy_std = -_mean_b(jnp.mean(q_std, axis=0), mask, axis_name)
+    kl_mean_bd = gaussian_kl(target_mean, target_std, online_mean, target_std, per_dimension=True)
+    kl_std_bd = gaussian_kl(target_mean, target_std, target_mean, online_std, per_dimension=True)
+    kl_loss, kl_fields = _decoupled_kl_constraints(
+        kl_mean_bd, kl_std_bd, alpha_mean, alpha_std, epsilon_mean, epsilon_std, per_dimension, mask, axis_name)
+    loss = loss_policy_mean + loss_policy_std + kl_loss
+    return loss, MStepExtras(loss_policy_mean=sg(loss_policy_mean), loss_policy_std=sg(loss_policy_std),
+                             **kl_fields)

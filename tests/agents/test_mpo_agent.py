@@ -439,3 +439,48 @@ def test_tanh_squashed_actions_reach_the_critic_and_the_prefill_density_is_that_
     assert all(np.isfinite(float(v)) for v in metrics.values())
     out = trainer.evaluate(state, jax.random.PRNGKey(3))
     assert float(out["eval/length_mean"]) == trainer.spec.episode_length
+
+
+def test_parametric_e_step_moves_the_policy_up_the_target_critic():
+    """e_step='parametric': a small gradient step on the agent's loss raises E_pi[Q'(x', a)] (the
+    target critic's value of the online policy's actions) and a step the other way lowers it; no
+    temperature is learnt and a chunk trains with finite metrics."""
+    import jax.numpy as jnp
+
+    from mpo_jax import replay as replay_lib
+    from mpo_jax.agents.mpo.train import Params
+    from mpo_jax.running_stats import normalize
+
+    with pytest.raises(ValueError, match="e_step"):
+        MPOConfig(e_step="gradient")
+    config = MPOConfig(**{**TINY, "e_step": "parametric"})
+    trainer = _trainer(config)
+    losses, policy_apply = trainer.internals["losses"], trainer.internals["policy_apply"]
+    critic_apply = trainer.internals["critic_apply"]
+    state, metrics = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    assert "dual/temperature" not in metrics and float(metrics["loss/temperature"]) == 0.0
+    target = Params(_perturbed(state.params.policy, jax.random.PRNGKey(3), 0.05), state.target_params.critic)
+    online = Params(target.policy, state.params.critic)  # at the anchor: the KL terms have no gradient
+    batch = replay_lib.sample_sequences(state.replay, jax.random.PRNGKey(1), 16, config.sequence_length)
+    stats = state.env_state.obs_stats
+    next_obs = normalize(stats, batch.next_obs)
+    noise = jax.random.normal(jax.random.PRNGKey(9), (256,) + next_obs.shape[:-1] + (trainer.spec.action_size,))
+
+    def value(policy):  # E_pi[Q'(x', a)] over the batch's bootstrap states, by fixed noise
+        mean, std = policy_apply(policy, next_obs)
+        return float(jnp.mean(critic_apply(target.critic, jnp.broadcast_to(next_obs, noise.shape[:1] + next_obs.shape),
+                                           mean + std * noise)))
+
+    grads = jax.grad(lambda p: losses(p, state.duals, target, batch, stats, jax.random.PRNGKey(2))[0])(online)
+    assert optax_norm(grads.policy) > 0
+    stepped = jax.tree.map(lambda p, g: p - 1e-3 * g / optax_norm(grads.policy), online.policy, grads.policy)
+    assert value(stepped) > value(online.policy)
+    ascent = jax.tree.map(lambda p, g: p + 1e-3 * g / optax_norm(grads.policy), online.policy, grads.policy)
+    assert value(ascent) < value(online.policy)
+
+
+def optax_norm(tree):
+    import optax
+
+    return float(optax.tree.norm(tree))

@@ -18,6 +18,7 @@ from mpo_jax.configs import require
 from mpo_jax.networks import LAYER_NORMS
 
 ACTION_SQUASHES = ("clip", "tanh")
+E_STEPS = ("nonparametric", "parametric")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +78,11 @@ class MPOConfig:
     policy_target_update_period: int | None = None
 
     # E-step (non-parametric q, temperature dual).
+    # "nonparametric": q ∝ pi_old exp(Q/eta) on the N samples, then the weighted-likelihood M-step;
+    # "parametric": q is the policy, improved by reparameterised gradients of E_pi[Q'] under the
+    # decoupled mean / std bounds (the seed's Algorithm 3; mpo_jax.losses.mpo.parametric_e_step),
+    # no temperature and no separate M-step.
+    e_step: str = "nonparametric"
     epsilon: float = 0.1  # KL(q||pi) bound (paper, Acme: 0.1)
     # Acme: 10. Settles at 0.15-0.55 on the builtin tasks; from 10 the E-step is slack
     # (KL(q||pi) ~ 0 against its 0.1 bound) for the first ~8k env steps (RESULTS.md, MPO dual defaults).
@@ -127,6 +133,9 @@ class MPOConfig:
             need(getattr(self, f) in LAYER_NORMS, f, ", ".join(LAYER_NORMS))
         need(int(self.num_critics) in (1, 2), "num_critics", "1 or 2")
         need(self.action_squash in ACTION_SQUASHES, "action_squash", ", ".join(ACTION_SQUASHES))
+        need(self.e_step in E_STEPS, "e_step", ", ".join(E_STEPS))
+        need(self.e_step == "nonparametric" or not self.action_penalization, "action_penalization",
+             "false with e_step='parametric' (the penalty is an E-step objective of the non-parametric E-step)")
         need(self.action_squash != "tanh" or not self.tanh_mean, "tanh_mean",
              "false with action_squash='tanh' (the samples are squashed; a tanh mean would keep "
              "the deterministic action inside [-0.76, 0.76])")

@@ -13,6 +13,8 @@ The whole training step lives in :func:`make_trainer`; read it top to bottom:
                ``action_penalization`` a second one on the out-of-box cost
     M-step   : weighted maximum likelihood with decoupled KL constraints on mean
                and std (:func:`mpo_jax.losses.mpo.decoupled_gaussian_m_step`)
+    (``e_step="parametric"``: instead of both, reparameterised gradients of E_pi[Q'] under
+               the same decoupled bounds, :func:`mpo_jax.losses.mpo.parametric_e_step`)
 * ``sgd_step``     - gradients, three optax optimisers (policy, critic, duals),
                      target update
 * ``iteration``    - rollout -> replay insert -> ``sgd_steps_per_iteration`` SGD steps
@@ -150,6 +152,7 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
 
     ops = make_policy_ops(spec)
     squash = config.action_squash == "tanh"
+    parametric = config.e_step == "parametric"
 
     def to_box(u):
         """A Gaussian sample (normalised units) -> the action in [-1, 1] the env and the critic see."""
@@ -233,6 +236,43 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         )
         return env_state, rows, stats
 
+    def nonparametric_e_and_m_step(params, raw_duals, q_sampled, sampled, online_mean, online_std,
+                                   target_mean, target_std, live, flat):
+        """The non-parametric E-step (temperature dual, weights) and the weighted-likelihood M-step."""
+        # E-step: q(a|x) proportional to pi_old(a|x) exp(Q(x,a)/eta) on the N samples,
+        # at the states x'_t (their Q'(x', a~pi_old) samples also gave the bootstrap
+        # above). A terminal x' is left out of the E- and M-step: the critic never
+        # trains on a terminal state (episodes reset there), so its Q' is arbitrary.
+        q_nb = q_sampled.reshape(num_samples, -1)  # [N, L*B]
+        temperature = project(raw_duals.temperature)
+        temperature_loss, e_extras = mpo_losses.temperature_loss(
+            q_nb, temperature, config.epsilon, live, axis_name=dp.axis_name)
+        m_weights = e_extras.normalized_weights
+        sampled_nbd = sampled.reshape((num_samples, -1, action_size))
+        e_metrics = {"dual/temperature": temperature, "kl/q_pi": e_extras.kl_q_pi}
+        if config.action_penalization:
+            # A second objective, the out-of-box cost, with its own E-step; the M-step fits the sum
+            # of both objectives' weights (MO-MPO: the sum of the two weighted likelihoods).
+            temperature_penalty = project(raw_duals.temperature_penalty)
+            penalty_loss, p_extras = mpo_losses.temperature_loss(
+                mpo_losses.action_penalty(sampled_nbd), temperature_penalty, config.epsilon_penalty, live,
+                axis_name=dp.axis_name)
+            temperature_loss = temperature_loss + penalty_loss
+            m_weights = m_weights + p_extras.normalized_weights
+            e_metrics.update({"dual/temperature_penalty": temperature_penalty, "kl/q_pi_penalty": p_extras.kl_q_pi})
+
+        # M-step: fit the online policy to the weighted samples under KL(pi_old || pi) bounds.
+        m_loss, m_extras = mpo_losses.decoupled_gaussian_m_step(
+            m_weights,
+            sampled_nbd,
+            flat(online_mean), flat(online_std),
+            jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_std)),
+            project(raw_duals.alpha_mean), project(raw_duals.alpha_std),
+            config.epsilon_mean, config.epsilon_std, config.per_dim_constraining, live,
+            axis_name=dp.axis_name,
+        )
+        return m_loss, m_extras, temperature_loss, e_metrics
+
     def losses(params: Params, raw_duals: DualParams, target_params: Params, batch: ReplayRow,
                obs_stats, key, with_targets: bool = False):
         """One SGD step's objective on a batch of sequences ``[L, B, ...]``.
@@ -253,6 +293,8 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         target_mean_t, target_std_t = both_mean[:seq_len], both_std[:seq_len]  # pi_old(.|x_t)
         target_mean, target_std = both_mean[seq_len:], both_std[seq_len:]  # pi_old(.|x'_t), [L, B, D]
         log_rhos = gaussian_log_prob(batch.action, target_mean_t, target_std_t) - batch.behaviour_log_prob
+        if parametric:  # its own noise; the non-parametric E-step keeps the key stream it always had
+            key, e_key = jax.random.split(key)
         sample = lambda k, m, s: gaussian_sample(k, m, s, (num_samples,))
         sampled = dp.sample_global(sample, key, target_mean, target_std, in_axis=1, out_axis=2)  # [N, L, B, D]
         # Q'(x_t, a_t) and Q'(x'_t, a~pi_old) for the N samples: rows [1 + N, L, B].
@@ -284,56 +326,47 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             q_online = q_online_k[0]
             critic_loss = 0.5 * jnp.sum(jnp.mean(jnp.square(q_online_k - targets), axis=(1, 2)))
 
-        # E-step: q(a|x) proportional to pi_old(a|x) exp(Q(x,a)/eta) on the N samples,
-        # at the states x'_t (their Q'(x', a~pi_old) samples also gave the bootstrap
-        # above). A terminal x' is left out of the E- and M-step: the critic never
-        # trains on a terminal state (episodes reset there), so its Q' is arbitrary.
         flat = lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # [L, B, ...] -> [L*B, ...]
-        q_nb = q_sampled.reshape(num_samples, -1)  # [N, L*B]
         # With devices > 1 each device holds a different number of live states, so the
         # masked means sum values and counts over devices (axis_name) before dividing.
         live = flat(batch.discount > 0)  # [L*B]
-        temperature = project(raw_duals.temperature)
-        temperature_loss, e_extras = mpo_losses.temperature_loss(
-            q_nb, temperature, config.epsilon, live, axis_name=dp.axis_name)
-        m_weights = e_extras.normalized_weights
-        sampled_nbd = sampled.reshape((num_samples, -1, action_size))
-        penalty_metrics = {}
-        if config.action_penalization:
-            # A second objective, the out-of-box cost, with its own E-step; the M-step fits the sum
-            # of both objectives' weights (MO-MPO: the sum of the two weighted likelihoods).
-            temperature_penalty = project(raw_duals.temperature_penalty)
-            penalty_loss, p_extras = mpo_losses.temperature_loss(
-                mpo_losses.action_penalty(sampled_nbd), temperature_penalty, config.epsilon_penalty, live,
-                axis_name=dp.axis_name)
-            temperature_loss = temperature_loss + penalty_loss
-            m_weights = m_weights + p_extras.normalized_weights
-            penalty_metrics = {"dual/temperature_penalty": temperature_penalty, "kl/q_pi_penalty": p_extras.kl_q_pi}
-
-        # M-step: fit the online policy to the weighted samples under KL(pi_old || pi) bounds.
         online_mean, online_std = policy_apply(params.policy, next_obs)
-        m_loss, m_extras = mpo_losses.decoupled_gaussian_m_step(
-            m_weights,
-            sampled_nbd,
-            flat(online_mean), flat(online_std),
-            jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_std)),
-            project(raw_duals.alpha_mean), project(raw_duals.alpha_std),
-            config.epsilon_mean, config.epsilon_std, config.per_dim_constraining, live,
-            axis_name=dp.axis_name,
-        )
-
+        if parametric:
+            # Parametric E-step: E_pi[Q'(x', a)] by reparameterised samples of the online policy
+            # (decoupled: the mean half moves the mean, the std half the std), under the same
+            # KL(pi_old || pi) bounds as the M-step; the critic's parameters are held fixed.
+            noise = dp.sample_global(lambda k, m, s: gaussian_sample(k, jnp.zeros_like(m), jnp.ones_like(s),
+                                                                     (num_samples,)),
+                                     e_key, target_mean, target_std, in_axis=1, out_axis=2)  # [N, L, B, D]
+            a_mean, a_std = mpo_losses.decoupled_reparameterized_actions(
+                noise.reshape((num_samples, -1, action_size)), flat(online_mean), flat(online_std),
+                flat(target_mean), flat(target_std))
+            frozen_critic = jax.lax.stop_gradient(target_params.critic)
+            obs_2n = jnp.broadcast_to(flat(next_obs), (2 * num_samples,) + flat(next_obs).shape)
+            q_reparam = critic_apply(frozen_critic, obs_2n, jnp.concatenate([a_mean, a_std], 0))  # [2N, L*B]
+            temperature_loss, e_metrics = 0.0, {}
+            m_loss, m_extras = mpo_losses.parametric_e_step(
+                q_reparam[:num_samples], q_reparam[num_samples:],
+                flat(online_mean), flat(online_std),
+                jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_std)),
+                project(raw_duals.alpha_mean), project(raw_duals.alpha_std),
+                config.epsilon_mean, config.epsilon_std, config.per_dim_constraining, live,
+                axis_name=dp.axis_name,
+            )
+        else:
+            m_loss, m_extras, temperature_loss, e_metrics = nonparametric_e_and_m_step(
+                params, raw_duals, q_sampled, sampled, online_mean, online_std, target_mean, target_std,
+                live, flat)
         total = critic_loss + temperature_loss + m_loss
         metrics = {
             "loss/critic": critic_loss,
-            "loss/temperature": temperature_loss,
+            "loss/temperature": jnp.asarray(temperature_loss, jnp.float32),
             "loss/policy_mean": m_extras.loss_policy_mean,
             "loss/policy_std": m_extras.loss_policy_std,
             "loss/alpha_mean": m_extras.loss_alpha_mean,
             "loss/alpha_std": m_extras.loss_alpha_std,
-            "dual/temperature": temperature,
             "dual/alpha_mean": jnp.mean(project(raw_duals.alpha_mean)),
             "dual/alpha_std": jnp.mean(project(raw_duals.alpha_std)),
-            "kl/q_pi": e_extras.kl_q_pi,
             "kl/mean": m_extras.kl_mean,
             "kl/std": m_extras.kl_std,
             "critic/q_mean": jnp.mean(q_online),
@@ -343,7 +376,7 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             # Mean components at (or, with a linear mean, beyond) the box edge: a tanh mean's
             # gradient there is < 2% of its peak, a linear one acts as the edge.
             "policy/mean_saturated": jnp.mean((jnp.abs(to_box(online_mean)) >= 0.99).astype(jnp.float32)),
-            **penalty_metrics,
+            **e_metrics,
         }
         if with_targets:
             return total, metrics, {"targets": targets, "log_rhos": log_rhos}
