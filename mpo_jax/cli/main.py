@@ -8,6 +8,7 @@ Examples::
     mpo-jax eval runs/mpo-brax_inverted_pendulum-s0-20261214-101500 --episodes-envs 64
     mpo-jax list-envs
     mpo-jax sweep experiments/mpo_dmc.toml --out runs/sweeps/mpo_dmc
+    mpo-jax report runs/sweeps/mpo_dmc runs/mpo-dmc_CheetahRun-s0-20261214-101500 --out reports/mpo_dmc
 
 Exit codes: 0 done, 2 bad input (reported before anything compiles), 3 a training
 metric became NaN/inf, 4 a sweep finished with failed runs, 74 a file could not be
@@ -134,6 +135,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Ray cluster address (auto, ray://head:10001); default: start a local Ray instance")
     w.add_argument("--gpus-per-trial", type=float, metavar="G",
                    help="GPUs each Ray trial reserves (default: 1 when the cluster has GPUs)")
+    r = sub.add_parser("report", help="an HTML page comparing runs and sweeps (curves, IQM with CIs, returns, configs)",
+                       description="Write a self-contained HTML page (and PNGs) comparing runs: learning curves "
+                       "against env steps and wall clock, the IQM of normalised scores across seeds and tasks "
+                       "with stratified bootstrap CIs, final and best returns, and the config differences.")
+    r.add_argument("inputs", nargs="+", metavar="RUN_OR_SWEEP", help="run directories and sweep directories")
+    r.add_argument("--out", required=True, metavar="DIR",
+                   help="report directory (new, empty, or an earlier report's: its report files are replaced)")
+    r.add_argument("--score-range", action="append", default=[], metavar="TASK=MIN:MAX",
+                   help="return range a task (or a prefix: dmc=0:1000) is normalised with (repeatable); "
+                   "default: dmc 0:1000, other tasks the lowest and highest return in the report")
+    r.add_argument("--title", help="page title (default: the groups compared)")
+    r.add_argument("--reps", type=_count, default=2000, metavar="N", help="bootstrap replicates (default 2000)")
+    r.add_argument("--points", type=_count, default=20, metavar="N",
+                   help="env-step grid points of the IQM curve (default 20)")
     sub.add_parser("list-envs", help="list the available environments")
     sub.add_parser("list-algos", help="list the available algorithms")
     return parser
@@ -238,6 +253,22 @@ def _sweep(args: argparse.Namespace) -> int:
     return errors.EXIT_OK if not failed else errors.EXIT_SWEEP_FAILED
 
 
+def _report(args: argparse.Namespace) -> int:
+    from mpo_jax.report import write_report
+    from mpo_jax.report.stats import parse_score_ranges
+
+    try:
+        ranges = parse_score_ranges(args.score_range)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    result = write_report(args.inputs, args.out, ranges, title=args.title, reps=args.reps, num_points=args.points)
+    for warning in result["warnings"]:
+        print(f"{PROG}: note: {warning}", file=sys.stderr)
+    print(f"report of {result['runs']} run{'s' * (result['runs'] != 1)} in {result['groups']} "
+          f"group{'s' * (result['groups'] != 1)}: {result['files']['html']}")
+    return errors.EXIT_OK
+
+
 def _list_envs() -> int:
     try:
         from mpo_jax.envs.registry import print_env_list
@@ -332,6 +363,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "sweep":
             with catch_stop_signals(what="the current chunk of each run"):
                 return _sweep(args)
+        if args.command == "report":
+            return _report(args)
         if args.command == "list-envs":
             return _list_envs()
         if args.command == "list-algos":
