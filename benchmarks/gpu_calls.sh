@@ -20,6 +20,7 @@
 #   VARIANTS="base tanh" SAC_SEEDS="1" WALL=500 bash benchmarks/gpu_calls.sh mpo-par
 #                                           # the sweeps experiments/mpo_cheetah_1m_<variant>.toml and Brax SAC
 #                                           # seeds, all at once on the one GPU (1M steps, WALL s each)
+#   bash benchmarks/gpu_calls.sh vmpo-par   # V-MPO std-bound A/B (experiments/vmpo_cheetah_std_ab.toml) + Brax PPO
 #
 # Results go to $OUT (the device tool's output folder) or ./results. Each step has its
 # own `timeout` and wall limit, and each script rewrites its JSON after every evaluation
@@ -160,6 +161,23 @@ case "${1:-}" in
     python3 -m benchmarks.summarize_runs $(for f in ${VARIANTS:-base tanh}; do echo /tmp/sweep_$f; done) \
       | tee "$out/summary.txt"
     ;;
-  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par" >&2; exit 2 ;;
+  vmpo-par)  # experiments/vmpo_cheetah_std_ab.toml (4 V-MPO agents, 15M steps) and Brax PPO (30M steps) as two
+    # parallel processes on the one GPU, each with its own wall limit ($WALL s, default 500).
+    card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
+    commit=${COMMIT:-unknown}; wall=${WALL:-500}
+    export XLA_PYTHON_CLIENT_PREALLOCATE=false
+    timeout "$wall" python3 -m benchmarks.learn run --algos none --peers ppo --envs dmc:CheetahRun --seeds 0 \
+      --steps 30000000 --evals 10 --out /tmp/ppo_s0.json >/tmp/log_ppo.txt 2>&1 &
+    p1=$!
+    timeout "$wall" python3 -m mpo_jax sweep experiments/vmpo_cheetah_std_ab.toml --out /tmp/sweep_vmpo \
+      >/tmp/log_vmpo.txt 2>&1 &
+    wait $p1 $!
+    echo "== all done at $(($(date +%s) - t0)) s"
+    quiet /tmp/log_ppo.txt 3; quiet /tmp/log_vmpo.txt 3
+    python3 -m benchmarks.results_csv /tmp/ppo_s0.json --card "$card" --commit "$commit" --out "$out/ppo_cheetahrun_s0.csv"
+    python3 -m benchmarks.results_csv /tmp/sweep_vmpo --card "$card" --commit "$commit" --out "$out/vmpo_cheetahrun_{variant}.csv"
+    python3 -m benchmarks.summarize_runs /tmp/sweep_vmpo | tee "$out/summary.txt"
+    ;;
+  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|vmpo-par" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"
