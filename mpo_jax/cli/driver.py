@@ -40,6 +40,7 @@ from mpo_jax.cli.metrics import (
     MetricsFileError,
     MetricsWriter,
     check_metrics,
+    eval_points,
     first_non_finite,
     read_metrics,
     to_float,
@@ -800,7 +801,11 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
     except RunWriteError as e:
         writer.close()
         return _not_started(prepared, e)
-    progress.start(run.total_env_steps, env_steps)
+    shown_eval = None
+    if prepared.resumed:  # the last evaluation before this process, shown until the next one
+        points = eval_points(read_metrics(paths.metrics))
+        shown_eval = (points[-1][0], points[-1][1]) if points else None
+    progress.start(run.total_env_steps, env_steps, last_eval=shown_eval)
     status, exit_code, message = "completed", errors.EXIT_OK, ""
     write_error: RunWriteError | None = None
     compile_s: float | None = None

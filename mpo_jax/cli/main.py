@@ -89,7 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bundle of defaults: auto (the default: cpu without an accelerator, else gpu), cpu, gpu, "
                    "none; --set values override it")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue this run from its latest checkpoint")
-    t.add_argument("--no-progress", action="store_true", help="no progress bar; print a line per log point")
+    t.add_argument("--no-progress", action="store_true",
+                   help="no progress bar; print a line per log point (as when stdout is not a terminal): "
+                   "env steps, steps/s, ETA, the last evaluation, losses")
 
     e = sub.add_parser("eval", help="evaluate the deterministic policy of a run's latest checkpoint")
     e.add_argument("run_dir", metavar="RUN_DIR")
