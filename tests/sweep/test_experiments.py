@@ -29,7 +29,7 @@ def test_cpu_example_validates_and_is_one_vmapped_program(tmp_path):
 
 def test_trpo_comparison_batches_seeds_not_the_boolean_axis(tmp_path):
     # A bool changes the traced program (a Python branch), so each variant is its own
-    # program of 3 vmapped seeds, as the file's comment and RESULTS.md say.
+    # program of 3 vmapped seeds, as the file's comment and docs/notes/2026-12-14-cpu-runs.md say.
     specs = expand(load_sweep(EXPERIMENTS / "trpo_cartpole_balance_cpu.toml"))
     prepared = [(s, _prepare(s, tmp_path / s.name)) for s in specs]
     units = plan_units(prepared, vmap=True)
@@ -41,11 +41,11 @@ def test_trpo_comparison_batches_seeds_not_the_boolean_axis(tmp_path):
         True, False}
 
 
-def test_readme_sweep_example_is_the_shipped_cpu_example():
+def test_documented_sweep_example_is_the_shipped_cpu_example():
     import tomllib
 
-    readme = (EXPERIMENTS.parent / "README.md").read_text()
-    block = readme.split("## Sweeps", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
+    doc = (EXPERIMENTS.parent / "docs" / "sweeps.md").read_text()
+    block = doc.split("```toml", 1)[1].split("```", 1)[0]
     shipped = tomllib.loads((EXPERIMENTS / "example_cpu.toml").read_text())
     assert tomllib.loads(block) == shipped
 
