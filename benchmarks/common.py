@@ -1,4 +1,4 @@
-"""Shared helpers for the benchmark scripts: device info, timing, Brax peers."""
+"""Code the benchmark scripts share: device info, timing, Brax peers."""
 
 from __future__ import annotations
 
@@ -191,7 +191,7 @@ def stop_on_sigterm() -> None:
 
     The handler only sets a flag. Raising from it directly, wherever the main thread
     happened to be inside JAX's dispatch and compilation code, crashed the process once
-    (a segfault in CI, session 13). A second SIGTERM still raises at once."""
+    (a segfault in CI, 2026-12-21). A second SIGTERM still raises at once."""
     import signal
 
     global _sigterm_pending

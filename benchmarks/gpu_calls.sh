@@ -78,7 +78,8 @@ case "${1:-}" in
     timeout 170 $ONPOLICY_SPS --algos vmpo,trpo --out "$out/sps_onpolicy.json" >"$out/log_rates.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_rates.txt" || quiet "$out/log_rates.txt" 6
     # PPO's minibatch at 2048 x 30 is 30,720 samples; V-MPO's default (8 minibatches) is 7,680. The rate and
-    # refresh period are the ones that learnt best with 2 minibatches on the CPU (RESULTS.md, session 6).
+    # refresh period are the ones that learnt best with 2 minibatches on the CPU
+    # (docs/notes/2026-12-16-vmpo-data-reuse-and-minibatches.md).
     timeout 100 $ONPOLICY_SPS --algos vmpo --set num_minibatches=2 --set learning_rate=2e-3 --set target_update_period=2 \
       --skip-ceiling --out "$out/sps_vmpo_mb2.json" >"$out/log_mb2.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_mb2.txt" || quiet "$out/log_mb2.txt" 6
@@ -92,7 +93,7 @@ case "${1:-}" in
     fi
     ;;
   vmpo-net)  # (~4 min) is the rest of V-MPO's gap to PPO its policy network? 2 minibatches, with PPO's policy
-    # (4 x 32) and then also PPO's value (5 x 256); RESULTS.md predicts ~PPO's 648k for the first.
+    # (4 x 32) and then also PPO's value (5 x 256); docs/notes/2026-12-21-vmpo-trpo-ppo-h100.md predicts ~PPO's 648k for the first.
     S="$ONPOLICY_SPS --algos vmpo --skip-ceiling --set num_minibatches=2"
     timeout 100 $S --set 'policy_hidden_sizes=(32,32,32,32)' --out "$out/sps_vmpo_pol32.json" >"$out/log_net.txt" 2>&1
     timeout 100 $S --set 'policy_hidden_sizes=(32,32,32,32)' --set 'value_hidden_sizes=(256,256,256,256,256)' \

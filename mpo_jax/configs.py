@@ -1,7 +1,7 @@
-"""Generic helpers for frozen-dataclass configs, and the run-level :class:`RunConfig`.
+"""Functions for frozen-dataclass configs, and the run-level :class:`RunConfig`.
 
 Every algorithm config (and :class:`RunConfig`) is a frozen dataclass that checks
-itself in ``__post_init__``. The helpers here turn configs into JSON-friendly dicts
+itself in ``__post_init__``. The functions here turn configs into JSON-friendly dicts
 and back, and apply ``key=value`` strings from the command line, parsing each value
 by the field's type annotation. They never catch the ``ValueError`` a config raises
 in ``__post_init__``: that message already names the field and the allowed range.

@@ -33,7 +33,7 @@ run on the same global batch*, up to float reduction order:
   dual updates are then identical on every device. Observation statistics
   merge all devices' envs.
 
-With ``devices=1`` every helper here is the identity and nothing is wrapped, so
+With ``devices=1`` every function here is the identity and nothing is wrapped, so
 the single-device program is exactly the one without this module.
 
 Multi-host: :func:`initialize_distributed` calls ``jax.distributed.initialize``

@@ -1,4 +1,4 @@
-"""Config helpers: dict round trips, key=value overrides, and their error messages."""
+"""Config functions: dict round trips, key=value overrides, and their error messages."""
 
 from __future__ import annotations
 

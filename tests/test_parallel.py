@@ -151,7 +151,7 @@ def test_scaling_benchmark_writes_json_for_each_device_count(checks):
 # ---- in this process (one device) ----------------------------------------------------------
 
 
-def test_single_device_helpers_are_the_plain_computation():
+def test_single_device_functions_are_the_plain_computation():
     dp = parallel.DataParallel(1)
     assert not dp.sharded and dp.axis_name is None and dp.mesh is None
     key = jax.random.PRNGKey(0)

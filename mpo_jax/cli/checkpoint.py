@@ -103,7 +103,7 @@ def abstract_state(init: Callable[[jax.Array], Any], key: jax.Array, device: jax
 # compute the new leaf from the old checkpoint's packed leaves). A checkpoint that has the
 # old key and lacks the new one is read through the old key and converted.
 RENAMED_LEAVES: dict[str, tuple[str, Callable[[dict[str, Any]], Any]]] = {
-    # V-MPO's PopArt statistics held the second moment until session 11; now the variance.
+    # V-MPO's PopArt statistics: the second moment in checkpoints written before 2026-12-17, the variance since.
     "popart.variance": ("popart.second_moment",
                         lambda old: old["popart.second_moment"] - jnp.square(old["popart.mean"])),
 }

@@ -518,7 +518,7 @@ def gaussian_kl_constraint(
     kl_mean_bd = gaussian_kl(old_mean, old_std, new_mean, old_std, per_dimension=True)
     kl_std_bd = gaussian_kl(old_mean, old_std, old_mean, new_std, per_dimension=True)
     # (V7) E_s over the global batch, as a one-row [1, D] "batch" for the shared
-    # Lagrangian helper of the MPO M-step (its own batch mean is then the identity).
+    # Lagrangian function of the MPO M-step (its own batch mean is then the identity).
     kl_mean_1d = _global_mean(kl_mean_bd, axis_name)[None]
     kl_std_1d = _global_mean(kl_std_bd, axis_name)[None]
     loss, kl_fields = _decoupled_kl_constraints(

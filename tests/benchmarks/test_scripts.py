@@ -1,4 +1,4 @@
-"""The benchmark scripts: their helpers against hand-computed answers, bad input, and a tiny
+"""The benchmark scripts: their functions against hand-computed answers, bad input, and a tiny
 CPU run of each on a builtin task with the Brax peers skipped."""
 
 import json

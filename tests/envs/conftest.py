@@ -1,5 +1,5 @@
 import os
 import sys
 
-# Lets test modules share helpers (e.g. the pendulum hand controller).
+# Lets test modules share functions (e.g. the pendulum hand controller).
 sys.path.insert(0, os.path.dirname(__file__))
