@@ -7,9 +7,10 @@ Sources: :class:`mpo_jax.configs.RunConfig` and the ``Config`` class, ``PRESETS`
 ``default_run_overrides()`` and ``LEGACY_DEFAULTS`` of every module in
 :data:`mpo_jax.agents.registry.KNOWN_ALGORITHMS`. A field's meaning is its comment in
 the source: the comment block directly above it and the comment at the end of its line,
-joined. A one-line comment that starts a paragraph (a blank line or the class line above
-it) is a section heading, not a field's meaning. A subclass field without a comment of its
-own (NPG's ``line_search``) takes its parent's.
+joined. In a comment block that starts a paragraph (a blank line or the class line above
+it), the first line is a section heading, not part of the field's meaning, when it is the
+block's only line or ends with a full stop. A subclass field without a comment of its own
+(NPG's ``line_search``) takes its parent's.
 """
 
 from __future__ import annotations
@@ -72,9 +73,9 @@ def _source_comments(cls: type) -> tuple[dict[str, tuple[str, str | None]], str]
             line -= 1
         above = text_lines[line - 1].strip() if line >= 1 else ""
         starts_paragraph = line < 1 or above == "" or above.startswith("class ")
-        if block and starts_paragraph and len(block) == 1:
+        if block and starts_paragraph and (len(block) == 1 or block[0].endswith(".")):
             section = block[0].rstrip(".")
-            block = []
+            block = block[1:]
         trailing = comments.get(node.end_lineno) if node.end_lineno in code_lines else None
         meaning = " ".join(block + ([trailing] if trailing else []))
         out[node.target.id] = (meaning, section)

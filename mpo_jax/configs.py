@@ -490,21 +490,22 @@ class RunConfig:
     end. An algorithm may change the defaults via ``default_run_overrides()``.
     """
 
-    algo: str = "mpo"
-    env: str = "dmc:CartpoleBalance"
-    total_env_steps: int = 1_000_000
-    seed: int = 0
-    num_envs: int = 256
-    eval_num_envs: int = 16
-    action_repeat: int = 1
-    episode_length: int = 0  # 0 = the task's default
+    algo: str = "mpo"  # algorithm name (mpo-jax list-algos)
+    env: str = "dmc:CartpoleBalance"  # task name, e.g. builtin:pendulum, brax:ant, dmc:CheetahRun (mpo-jax list-envs)
+    total_env_steps: int = 1_000_000  # run length in agent steps summed over envs, prefill included
+    seed: int = 0  # random seed of the run
+    num_envs: int = 256  # parallel training envs
+    eval_num_envs: int = 16  # envs of the separate evaluation batch (one full episode each, policy mean)
+    action_repeat: int = 1  # simulator steps per agent step
+    episode_length: int = 0  # time limit in agent steps; 0 = the task's default
+    # Running observation normaliser (statistics of the observations acted on); off: observations stay raw.
     normalize_observations: bool = True
-    impl: str = "jax"  # MuJoCo Playground / MJX implementation
+    impl: str = "jax"  # MuJoCo Playground implementation: jax (MJX) or warp (MuJoCo Warp)
     devices: int = 0  # data-parallel devices; 0 = all that JAX sees (1 for algorithms without data parallelism)
-    log_every_env_steps: int = 10_000
-    eval_every_env_steps: int = 50_000
-    checkpoint_every_env_steps: int = 100_000
-    keep_checkpoints: int = 3
+    log_every_env_steps: int = 10_000  # interval of metrics.jsonl / TensorBoard log points
+    eval_every_env_steps: int = 50_000  # interval of evaluations
+    checkpoint_every_env_steps: int = 100_000  # interval of checkpoints
+    keep_checkpoints: int = 3  # newest checkpoints kept
 
     def __post_init__(self):
         def need(cond: bool, name: str, allowed: str) -> None:

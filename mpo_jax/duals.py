@@ -10,11 +10,10 @@ one of two parametrisations:
   dual by a fixed *absolute* amount (~learning rate).
 * ``"log"``: ``value = exp(raw) + floor`` (V-MPO's default). An Adam step moves the
   dual by a fixed *relative* amount (~learning rate x value), so a multiplier that
-  must grow from 5 to 60 gets there in a few hundred steps instead of thousands.
-  Measured on V-MPO (RESULTS.md): with softplus and Adam 1e-2 the std constraint
-  ran at 3-16x its 5e-5 bound for the first ~10k SGD steps; with ``"log"`` near 1x.
+  must grow from 5 to 60 gets there in a few hundred steps instead of thousands
+  (measurements: ``docs/notes/2026-12-17-vmpo-log-duals.md``).
   Its optimiser (:func:`make_dual_optimizer`) is fed the gradient with respect to
-  the value, not ``raw``: the raw gradient grows with the dual and made Adam run a
+  the value, not ``raw``: the raw gradient grows with the dual, which lets Adam run a
   multiplier up by orders of magnitude under a lasting violation. Its steps stop at
   ``exp(raw) = min_value`` (1e-3) so a long-slack dual can come back.
 
@@ -150,9 +149,8 @@ def make_dual_optimizer(
       grow with the dual: while a constraint stays violated, ``value x (epsilon -
       KL)`` grows as fast as the dual, Adam's slow second moment (``b2 = 0.999``) lags
       behind it, and the steps on ``raw`` exceed the learning rate several times over,
-      so a multiplier ran from 162 to 7.6e7 in 800 MPO SGD steps on pendulum
-      (RESULTS.md, V-MPO duals). Fed the value-space gradient, the raw dual moves by
-      about the learning rate per step: a relative change of the dual.
+      running a multiplier up by orders of magnitude. Fed the value-space gradient, the
+      raw dual moves by about the learning rate per step: a relative change of the dual.
     * The step never takes ``exp(raw)`` below ``min_value``: a constraint that stays
       slack lowers its dual by the same relative amount per step without end (to
       ``exp(raw)`` underflowing to 0 after ~8k steps at 1e-2, where it could never

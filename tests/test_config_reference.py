@@ -60,6 +60,15 @@ class _Base:
     c: float = 0.5
     d: bool = True  # d itself
 
+    # Group three.
+    # e's meaning under a heading,
+    # on two lines.
+    e: int = 0
+
+    # f's meaning starts a paragraph and
+    # goes on.
+    f: int = 0
+
 
 @dataclasses.dataclass(frozen=True)
 class _Child(_Base):
@@ -73,6 +82,8 @@ def test_comment_rules_headings_blocks_trailing_and_inherited():
     assert docs["b"].section == "Group one"
     assert docs["c"].meaning == "" and docs["c"].section == "Group two"
     assert docs["d"].meaning == "d itself" and docs["d"].section == "Group two"
+    assert docs["e"].meaning == "e's meaning under a heading, on two lines." and docs["e"].section == "Group three"
+    assert docs["f"].meaning == "f's meaning starts a paragraph and goes on." and docs["f"].section == "Group three"
     child = {d.name: d for d in GEN.field_docs(_Child)[0]}
     assert child["c"].default == 2.0 and child["c"].section == "Group two"
     assert [d.name for d in GEN.field_docs(NPGConfig)[0]] == [f.name for f in dataclasses.fields(TRPOConfig)]

@@ -24,9 +24,9 @@ E_STEPS = ("nonparametric", "parametric")
 @dataclasses.dataclass(frozen=True)
 class MPOConfig:
     # Networks (static: they decide shapes).
-    policy_hidden_sizes: tuple[int, ...] = (256, 256, 256)  # Acme uses (256, 256, 256)
-    critic_hidden_sizes: tuple[int, ...] = (256, 256, 256)  # Acme: (512, 512, 256); smaller is faster and enough for DMC
-    activation: str = "elu"  # Acme LayerNormMLP
+    policy_hidden_sizes: tuple[int, ...] = (256, 256, 256)  # policy MLP widths (Acme: (256, 256, 256))
+    critic_hidden_sizes: tuple[int, ...] = (256, 256, 256)  # critic MLP widths (Acme: (512, 512, 256))
+    activation: str = "elu"  # hidden activation: elu (Acme's LayerNormMLP), relu, swish, tanh or gelu
     init_std: float = 0.5  # policy std at initialisation, in normalised action units (Acme: 0.3-0.7)
     min_std: float = 1e-4  # floor on the policy std
     tanh_mean: bool = True  # squash the mean into the action box (False: linear mean, Acme's choice)
@@ -39,7 +39,7 @@ class MPOConfig:
     # "first": layer norm + tanh after the first layer only (Acme's LayerNormMLP); "all": layer norm
     # after every hidden layer (Brax/Playground SAC's critic), which tolerates higher critic learning rates.
     critic_layer_norm: str = "first"
-    policy_layer_norm: str = "first"
+    policy_layer_norm: str = "first"  # the same choice for the policy torso
     # Independent critics; with 2 (SAC, TD3) the Retrace targets and the E-step use the minimum of the
     # target critics, which counters the over-estimation a max-seeking E-step feeds on.
     num_critics: int = 1
@@ -48,9 +48,9 @@ class MPOConfig:
     # targets r + gamma Z'(x', a' ~ pi_old) from every step of the sampled sequences (no traces). The
     # support must cover the discounted returns: DM Control's rewards in [0, 1] at discount 0.99 give [0, 100].
     critic_type: str = "scalar"
-    num_atoms: int = 51  # Acme DMPO
-    v_min: float = -150.0  # Acme DMPO (control suite)
-    v_max: float = 150.0
+    num_atoms: int = 51  # atoms of the categorical critic (Acme DMPO: 51)
+    v_min: float = -150.0  # lowest atom (Acme DMPO, control suite)
+    v_max: float = 150.0  # highest atom
     # Start the categorical critic's distribution on the atom nearest 0 instead of spread over the support.
     categorical_init_at_zero: bool = True
 
@@ -67,8 +67,8 @@ class MPOConfig:
     # Critic (float hyper-parameters: may be traced / vmapped).
     discount: float = 0.99  # Acme, Brax SAC
     retrace_lambda: float = 0.95  # Acme's retrace_lambda
-    reward_scale: float = 1.0
-    critic_learning_rate: float = 3e-4  # Acme: 1e-4; 3e-4 learns faster at our update-to-data ratio
+    reward_scale: float = 1.0  # rewards are multiplied by this before the targets
+    critic_learning_rate: float = 3e-4  # Adam on the critic (Acme: 1e-4)
     target_update_period: int = 100  # hard target copy every N SGD steps (Acme: 100); 0 = Polyak
     target_update_tau: float = 0.005  # Polyak rate when target_update_period == 0
     # The policy anchor pi_old (E-step samples, KL trust region): copied every N SGD steps, 0 = Polyak at
@@ -83,37 +83,37 @@ class MPOConfig:
     # decoupled mean / std bounds (the seed's Algorithm 3; mpo_jax.losses.mpo.parametric_e_step),
     # no temperature and no separate M-step.
     e_step: str = "nonparametric"
-    epsilon: float = 0.1  # KL(q||pi) bound (paper, Acme: 0.1)
-    # Acme: 10. Settles at 0.15-0.55 on the builtin tasks; from 10 the E-step is slack
-    # (KL(q||pi) ~ 0 against its 0.1 bound) for the first ~8k env steps (RESULTS.md, MPO dual defaults).
+    epsilon: float = 0.1  # bound on KL(q||pi) of the E-step (paper, Acme: 0.1)
+    # The E-step temperature eta at initialisation (Acme: 10, from which the E-step starts slack;
+    # docs/notes/2026-12-21-mpo-dual-defaults.md).
     init_temperature: float = 1.0
 
     # M-step (decoupled KL constraints).
-    epsilon_mean: float = 0.0025  # Acme: 0.0025 (paper range 0.0025-0.1)
-    # Acme: 1e-6 (paper range 1e-6-5e-4). At 1e-6 the policy std stays at init_std for a
-    # whole run (0.50 -> 0.497); at 1e-4 it adapts (0.50 -> 0.32-0.43 on the builtin tasks).
+    epsilon_mean: float = 0.0025  # bound on the mean part of KL(pi_old||pi) (Acme: 0.0025; paper range 0.0025-0.1)
+    # Bound on the std part of KL(pi_old||pi) (Acme: 1e-6, which holds the std near init_std; paper
+    # range 1e-6-5e-4).
     epsilon_std: float = 1e-4
-    init_alpha_mean: float = 10.0  # Acme (comes down to its working value within a chunk or two)
-    # Acme: 1000. A softplus dual above ~3 moves ~0.01 per Adam step, so 1000 never comes down to
-    # the 6-23 that epsilon_std=1e-4 needs: the std would stay frozen. The three values here are
-    # the ones the GPU benchmarks ran with (RESULTS.md); Acme's: --set init_temperature=10
-    # --set epsilon_std=1e-6 --set init_alpha_std=1000.
+    init_alpha_mean: float = 10.0  # multiplier of the mean constraint at initialisation (Acme: 10)
+    # Multiplier of the std constraint at initialisation (Acme: 1000; a softplus dual moves ~0.01 per
+    # Adam step, too slowly to come down from 1000 to what epsilon_std=1e-4 needs). Acme's three dual
+    # settings: --set init_temperature=10 --set epsilon_std=1e-6 --set init_alpha_std=1000.
     init_alpha_std: float = 10.0
     per_dim_constraining: bool = True  # Acme: one multiplier per action dimension
     # MO-MPO's action penalisation (Acme's default on the control suite): a second E-step on the
     # out-of-box cost -||a - clip(a)|| with its own temperature and bound epsilon_penalty, whose weights
     # are added to the M-step's. It keeps a linear mean (tanh_mean=False) inside the box.
     action_penalization: bool = False
-    epsilon_penalty: float = 1e-3  # Acme: 0.001
-    policy_learning_rate: float = 3e-4  # Acme: 1e-4
-    dual_learning_rate: float = 1e-2  # Acme
+    epsilon_penalty: float = 1e-3  # KL bound of the penalty's E-step (Acme: 0.001)
+    policy_learning_rate: float = 3e-4  # Adam on the policy (Acme: 1e-4)
+    dual_learning_rate: float = 1e-2  # Adam on the temperature(s) and multipliers (Acme: 1e-2)
     dual_floor: float = 1e-8  # duals are softplus(raw) + floor (or exp(raw) + floor, below)
-    # "softplus" (Acme) or "log" (exp(raw) + floor: Adam moves the duals by a relative amount per step,
-    # V-MPO's default; mpo_jax.duals). Not MPO's default: with log, one KL spike ran alpha_mean /
-    # alpha_std up to 1e2-6e4 in 5 of 6 pendulum and cartpole runs (RESULTS.md, MPO dual defaults).
+    # How the raw duals map to eta, alpha > 0 (mpo_jax.duals): "softplus" (Acme) or "log" (exp(raw) +
+    # floor: Adam moves the duals by a relative amount per step; V-MPO's default, prone to runaway
+    # multipliers in MPO: docs/notes/2026-12-21-mpo-dual-defaults.md).
     dual_parametrization: str = "softplus"
-    grad_norm_clip: float = 40.0  # Acme
+    grad_norm_clip: float = 40.0  # global gradient-norm clip of the policy and critic updates (Acme: 40)
 
+    # Evaluation.
     # Evaluation also acts greedily on the critic (the best of the mean and this many policy samples,
     # eval/greedy_q_return_mean): the gap to the mean's return tells an actor that lags its critic. 0: off.
     greedy_eval_samples: int = 64
@@ -212,9 +212,8 @@ def default_run_overrides() -> dict[str, Any]:
 
 # Named bundles of overrides, applied under the user's ``--set`` values. ``cpu``
 # shrinks networks and batches so one SGD step costs milliseconds on a laptop CPU
-# and raises the update-to-data ratio so learning is visible within minutes
-# (measured 2026-12-22, jax 0.10.2: brax:inverted_pendulum reaches the maximum return 1000 after ~66k
-# env steps, ~2 minutes on 2 cores with compilation); ``gpu`` keeps the paper-sized defaults at
+# and raises the update-to-data ratio so learning is visible within minutes (the bare run's
+# figures: benchmarks/RESULTS.md); ``gpu`` keeps the paper-sized defaults at
 # Brax SAC's batch shape (128 envs, 8 SGD steps of 512 samples per env step).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cpu": {

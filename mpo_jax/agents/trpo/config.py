@@ -9,8 +9,8 @@ over minibatch epochs). "rllab" = rllab's ``ConjugateGradientOptimizer``
 (backtrack ratio 0.8; accept when the constraint holds and the loss decreased).
 "modular_rl" = Schulman's modular_rl (10 backtracking steps in its line search).
 GAE lambda 0.95 (baselines uses 0.98 for TRPO, 0.95 for PPO; the GAE paper,
-Schulman et al. 2016, reports 0.92-0.99 as good); in single-seed runs on
-builtin:point_mass and builtin:cartpole 0.95 and 0.98 learned at about the same rate.
+Schulman et al. 2016, reports 0.92-0.99 as good; a comparison of the two:
+``docs/notes/2026-12-22-trpo-value-fit.md``).
 """
 
 from __future__ import annotations
@@ -25,24 +25,20 @@ from mpo_jax.configs import check_minibatch_split, require
 class TRPOConfig:
     # Networks (static).
     policy_hidden_sizes: tuple[int, ...] = (64, 64)  # paper / baselines: small MLPs (two hidden layers)
-    value_hidden_sizes: tuple[int, ...] = (64, 64)
-    activation: str = "tanh"  # baselines' MLP policies use tanh
+    value_hidden_sizes: tuple[int, ...] = (64, 64)  # value MLP widths
+    activation: str = "tanh"  # hidden activation (baselines' MLP policies use tanh): elu, relu, swish, tanh or gelu
     init_std: float = 0.5  # Gaussian policies: std at initialisation (normalised action units)
-    min_std: float = 1e-3
+    min_std: float = 1e-3  # floor on the Gaussian policy's std
 
     # Batch shape (static).
     unroll_length: int = 64  # steps per env per iteration; batch = num_envs x unroll_length
-    iterations_per_chunk: int = 5
-    cg_iters: int = 10  # baselines
+    iterations_per_chunk: int = 5  # iterations (rollout + update) compiled into one train_chunk call
+    cg_iters: int = 10  # conjugate-gradient iterations for the natural-gradient direction (baselines)
     line_search: bool = True  # False: natural policy gradient (the (T5) step, always taken)
     line_search_tries: int = 10  # modular_rl: 10 backtracking steps
     value_epochs: int = 5  # baselines trpo_mpi: vf_iters=5 (passes over the batch)
-    # Adam steps per iteration: value_epochs x value_minibatches (20 here). baselines trpo_mpi takes
-    # minibatches of 64, 16 per pass over its 1024-sample batch (80 steps). On builtin:cartpole (16 envs)
-    # the value lags the returns with 4 (loss 37 -> 15 over 20 chunks; seeds 0-4 first evaluate at 500
-    # after 2-12 chunks) and fits with 16 (loss 18 -> 0.8 by chunk 5; 500 after 2-5 chunks); 16 also
-    # speeds up builtin:point_mass, but on builtin:pendulum 3 seeds did worse with it over 40 chunks
-    # (best eval 91-109 against 132-151), so the default stays.
+    # Minibatches per pass of the value fit, which takes value_epochs x value_minibatches Adam steps per
+    # iteration (20 here; baselines trpo_mpi takes 80; a comparison: docs/notes/2026-12-22-trpo-value-fit.md).
     value_minibatches: int = 4
 
     # Trust region and CG (floats).
@@ -53,11 +49,11 @@ class TRPOConfig:
 
     # Returns and value function.
     discount: float = 0.99  # paper, baselines
-    gae_lambda: float = 0.95
-    reward_scale: float = 1.0
+    gae_lambda: float = 0.95  # GAE(lambda) advantages
+    reward_scale: float = 1.0  # rewards are multiplied by this before the advantages
     value_learning_rate: float = 1e-3  # baselines trpo_mpi: vf_stepsize=1e-3 (Adam)
-    value_grad_norm_clip: float = 40.0
-    standardize_advantages: bool = True  # baselines trpo_mpi
+    value_grad_norm_clip: float = 40.0  # global gradient-norm clip of the value update
+    standardize_advantages: bool = True  # advantages to zero mean and unit std per batch (baselines trpo_mpi)
 
     def __post_init__(self):
         def need(cond: bool, field: str, allowed: str):

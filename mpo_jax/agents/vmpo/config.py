@@ -18,38 +18,36 @@ from mpo_jax.configs import check_minibatch_split, require
 @dataclasses.dataclass(frozen=True)
 class VMPOConfig:
     # Networks (static).
-    policy_hidden_sizes: tuple[int, ...] = (256, 256, 256)  # paper: 256-unit MLPs for control
-    value_hidden_sizes: tuple[int, ...] = (256, 256, 256)
+    policy_hidden_sizes: tuple[int, ...] = (256, 256, 256)  # policy MLP widths (paper: 256-unit MLPs for control)
+    value_hidden_sizes: tuple[int, ...] = (256, 256, 256)  # value MLP widths
     shared_torso: bool = False  # one torso with a policy and a value head
-    activation: str = "elu"
+    activation: str = "elu"  # hidden activation: elu, relu, swish, tanh or gelu
     init_std: float = 0.5  # Gaussian policies: std at initialisation (normalised action units)
-    min_std: float = 1e-3
+    min_std: float = 1e-3  # floor on the Gaussian policy's std
     # Squash the Gaussian mean into the action box with tanh (False: a linear mean head; samples and the
-    # mean are clipped to the box when they reach the env, as before). A tanh mean pinned at +-1 has
-    # almost no gradient (policy/mean_saturated tells how often it is there).
+    # mean are clipped to the box when they reach the env). A tanh mean pinned at +-1 has almost no
+    # gradient (policy/mean_saturated tells how often it is there).
     tanh_mean: bool = True
 
     # Batch shape (static).
     unroll_length: int = 32  # steps per env per iteration (Brax PPO tuned: 30; paper: 40 for control)
     n_step: int = 0  # bootstrap horizon; 0 = the rest of the unroll (paper: n-step targets, n = unroll)
-    num_epochs: int = 16  # passes over each batch (Brax PPO tuned: 16; 2-4 learnt far slower, RESULTS.md)
-    num_minibatches: int = 8  # the top-k selection is per minibatch
-    iterations_per_chunk: int = 10
+    num_epochs: int = 16  # passes over each batch (Brax PPO tuned: 16)
+    num_minibatches: int = 8  # minibatches per pass; the top-k selection is per minibatch
+    iterations_per_chunk: int = 10  # iterations (rollout + SGD steps) compiled into one train_chunk call
 
     # Learning (floats, may be traced).
-    discount: float = 0.99
-    reward_scale: float = 1.0
-    learning_rate: float = 1e-3  # Brax PPO tuned: 1e-3; paper: 1e-4 at billions of env steps
-    dual_learning_rate: float = 1e-2
-    grad_norm_clip: float = 40.0
-    value_loss_scale: float = 0.5
-    # T_target: copy the policy to the old/target policy every N SGD steps (paper: 10-100). The paper's
-    # learner sees fresh data every step; here one rollout feeds num_epochs x num_minibatches = 128 SGD
-    # steps, so the default re-anchors the KL 16 times per rollout and the policy may move up to ~16 x
-    # epsilon_alpha_* from the one that collected the data (measured on point_mass: KL_mu 0.11 with 8,
-    # 0.006 with 128). Its fit target, psi on that data, stays fixed within the rollout; 16 refreshes per
-    # rollout learnt best on the CPU (RESULTS.md, V-MPO data reuse). Set it to num_epochs x
-    # num_minibatches for the paper's anchor (the behaviour policy) throughout.
+    discount: float = 0.99  # return discount
+    reward_scale: float = 1.0  # rewards are multiplied by this before the targets
+    learning_rate: float = 1e-3  # Adam, policy and value (Brax PPO tuned: 1e-3; paper: 1e-4 at billions of env steps)
+    dual_learning_rate: float = 1e-2  # Adam on the temperature and the KL multipliers
+    grad_norm_clip: float = 40.0  # global gradient-norm clip of the network update
+    value_loss_scale: float = 0.5  # weight of the value loss in the total loss
+    # T_target: copy the policy to the old/target policy every N SGD steps (paper: 10-100). One rollout
+    # feeds num_epochs x num_minibatches SGD steps (128 by default), so the default re-anchors the KL 16
+    # times per rollout and the policy may move up to ~16 x epsilon_alpha_* from the one that collected
+    # the data; its fit target, psi on that data, stays fixed within the rollout. num_epochs x
+    # num_minibatches keeps the paper's anchor (the behaviour policy) throughout.
     target_update_period: int = 8
     top_fraction: float = 0.5  # paper: top half of the advantages
 
@@ -60,19 +58,19 @@ class VMPOConfig:
     epsilon_alpha_mean: float = 0.01  # Gaussian mean (paper: 0.005-0.01)
     epsilon_alpha_std: float = 5e-5  # Gaussian std (paper: 1e-6-5e-5 range)
     init_alpha: float = 5.0  # paper: alpha_init = 5
-    init_alpha_std: float = 5.0
+    init_alpha_std: float = 5.0  # Gaussian std multiplier at initialisation
     per_dim_constraining: bool = False  # paper: one KL_mu and one KL_Sigma over the whole action (True: one per dimension)
-    dual_floor: float = 1e-8
+    dual_floor: float = 1e-8  # smallest value of every dual (added to its projection)
     # How the raw duals map to eta, alpha > 0 (mpo_jax.duals): "log" = exp(raw) + floor, so Adam changes
-    # them by ~dual_learning_rate *relative* per step; "softplus" (MPO's, Acme's) by ~that *absolute*. With
-    # softplus alpha_std needed ~12k SGD steps to climb from 5 to the ~60 point_mass asks for, and the std
-    # constraint ran at 3-16x its bound meanwhile; "log" holds it at ~1.1x (RESULTS.md, V-MPO duals).
+    # them by ~dual_learning_rate *relative* per step; "softplus" (MPO's, Acme's) by ~that *absolute*,
+    # which is too slow for a multiplier that must grow tenfold (docs/notes/2026-12-17-vmpo-log-duals.md).
     dual_parametrization: str = "log"
 
     # PopArt value normalisation (van Hasselt et al. 2016; used by V-MPO for multi-task).
-    popart: bool = False
-    popart_step_size: float = 3e-4
+    popart: bool = False  # normalise the value targets with PopArt, preserving the unnormalised outputs
+    popart_step_size: float = 3e-4  # step size of PopArt's running mean and variance
 
+    # Evaluation.
     # Evaluation also runs the *sampled* policy (eval/sampled_return_mean, same resets and key as the
     # policy mean's eval/return_mean): a mean-action return far below it says the mean is a poor
     # deterministic policy while the Gaussian around it is fine. One more episode batch per evaluation.
