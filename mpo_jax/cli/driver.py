@@ -23,6 +23,7 @@ import inspect
 import json
 import math
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -48,6 +49,7 @@ from mpo_jax.cli.metrics import (
 )
 from mpo_jax.cli.plots import plot_learning_curve
 from mpo_jax.cli.progress import PlainProgress, Progress
+from mpo_jax.cli import tracking
 from mpo_jax.cli.run_dir import (
     RunPaths,
     check_new_run_dir,
@@ -150,6 +152,8 @@ class PreparedRun:
     default_dir: bool = False  # paths.root is a generated name: train() claims a unique one
     notes: tuple[str, ...] = ()  # what preparing changed in the config, shown when training starts
     corrupt_checkpoints: tuple[Path, ...] = ()  # skipped on resume; train() moves them out of checkpoints/
+    loggers: tuple[str, ...] = tracking.DEFAULT_LOGGERS  # --logger (metrics.jsonl always)
+    wandb: dict[str, Any] | None = None  # {"id", "project"} of the run's W&B run (kept in config.json)
 
 
 @dataclasses.dataclass
@@ -304,6 +308,7 @@ def prepare_new_run(
     overrides: Sequence[str] = (),
     preset: str | None = None,
     devices: int | None = None,
+    loggers: str | Sequence[str] | None = None,
 ) -> PreparedRun:
     """Validates everything about a new run and builds its trainer (nothing compiles).
 
@@ -317,10 +322,13 @@ def prepare_new_run(
       preset: name of one of the algorithm's ``PRESETS`` applied under ``overrides``;
         ``"auto"`` picks ``"cpu"`` when JAX has no accelerator and ``"gpu"`` otherwise;
         None or ``"none"`` applies no preset.
+      loggers: ``--logger``: a comma-separated string or names from
+        :data:`~mpo_jax.cli.tracking.LOGGERS` (default jsonl and tensorboard).
 
     Raises:
       UsageError: with a one-line message, for any problem.
     """
+    chosen_loggers = _loggers(loggers, tracking.DEFAULT_LOGGERS)
     algo_name = algo or RunConfig.algo
     algorithm = get_algorithm(algo_name)
     run_sets, algo_sets = split_overrides(overrides, algorithm.config_cls, algorithm.name)
@@ -374,7 +382,15 @@ def prepare_new_run(
         trainer = _build_trainer(algorithm, algo_config, run)
     check_chunk_fits_budget(algorithm, algo_config, trainer, budget)
     return PreparedRun(paths=RunPaths(root), run_config=run, algorithm=algorithm, algo_config=algo_config,
-                       trainer=trainer, default_dir=out is None, notes=tuple(notes))
+                       trainer=trainer, default_dir=out is None, notes=tuple(notes), loggers=chosen_loggers,
+                       wandb={"id": tracking.new_wandb_id(), "project": None} if "wandb" in chosen_loggers else None)
+
+
+def _loggers(given: str | Sequence[str] | None, default: Sequence[str]) -> tuple[str, ...]:
+    """``--logger`` (or ``default``) parsed and checked: a missing package is refused here."""
+    chosen = tracking.parse_loggers(given if given is not None else default)
+    tracking.check_loggers(chosen)
+    return chosen
 
 
 def iterations_fitting_budget(algo_config: Any, trainer: Any, budget: int) -> tuple[int | None, int]:
@@ -485,7 +501,8 @@ def skipped_note(skipped: Sequence[tuple[Path, str]], used: Path, moved: str = "
     return f"skipped corrupt checkpoint{'s' * (len(skipped) > 1)} {names}{moved}; using {used}"
 
 
-def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int | None = None) -> PreparedRun:
+def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int | None = None,
+                   loggers: str | Sequence[str] | None = None) -> PreparedRun:
     """Validates a run directory, rebuilds its trainer and restores its latest checkpoint.
 
     Args:
@@ -493,12 +510,19 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
       steps: new ``total_env_steps`` (None keeps the saved one).
       devices: new ``devices`` (None keeps the saved one); the state is global, so a
         run may continue on another number of devices.
+      loggers: ``--logger`` (None: those the run logged to, recorded in ``config.json``).
+        A run that logged to W&B before continues the same W&B run.
 
     Raises:
       UsageError: not a run, unreadable config, missing/corrupt/mismatched checkpoint,
         or ``steps`` not beyond the checkpoint.
     """
     paths, run, algorithm, algo_config, doc = _load_run(run_dir)
+    saved = doc.get("loggers")
+    chosen_loggers = _loggers(loggers, saved if isinstance(saved, list) and saved else tracking.DEFAULT_LOGGERS)
+    wandb = doc.get("wandb") if isinstance(doc.get("wandb"), dict) and doc["wandb"].get("id") else None
+    if "wandb" in chosen_loggers and wandb is None:
+        wandb = {"id": tracking.new_wandb_id(), "project": None}
     if jax.process_index() == 0:  # before anything is read for writing (train() takes the lock)
         run_lock.check_unlocked(paths.root)
     try:
@@ -527,7 +551,7 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
     return PreparedRun(
         paths=paths, run_config=run, algorithm=algorithm, algo_config=algo_config, trainer=trainer,
         resumed=True, state=state, host=host, resume_checkpoint=where, config_doc=doc, notes=notes,
-        corrupt_checkpoints=tuple(where for where, _ in skipped),
+        corrupt_checkpoints=tuple(where for where, _ in skipped), loggers=chosen_loggers, wandb=wandb,
     )
 
 
@@ -625,14 +649,19 @@ def aot_compile(fn: Any, *args: Any) -> float | None:
 
 def write_config_doc(prepared: PreparedRun) -> None:
     run = prepared.run_config
+    tracked = {"loggers": list(prepared.loggers)}
+    if prepared.wandb is not None:
+        tracked["wandb"] = dict(prepared.wandb)
     if not (prepared.resumed and prepared.config_doc is not None):
         write_config(prepared.paths, run, prepared.algo_config, extra={
             "devices": [str(d.device_kind) for d in jax.devices()],
             "env_steps_per_chunk": int(prepared.trainer.env_steps_per_chunk),
+            **tracked,
         })
         return
     # A resumed run keeps its original document and records the resume.
     doc = dict(prepared.config_doc)
+    doc.update(tracked)
     doc["run"] = config_to_dict(run)
     doc.setdefault("resumes", []).append({
         "at": datetime.datetime.now().isoformat(timespec="seconds"),
@@ -745,15 +774,52 @@ def move_corrupt(paths: RunPaths, checkpoints: Sequence[Path]) -> None:
             raise RunWriteError(dest, e) from None
 
 
+def _start_wandb(prepared: PreparedRun) -> tuple[tracking.WandbRun | None, TrainResult | None]:
+    """``(the run's W&B run, None)``, or ``(None, the result of a run that did not start)``
+    when W&B refuses it (then nothing of this attempt is left in the run directory)."""
+    if prepared.wandb is None or "wandb" not in prepared.loggers or jax.process_index() != 0:
+        return None, None
+    root, run = prepared.paths.root, prepared.run_config
+    existed = (root / "wandb").exists()
+    config = {"algo": run.algo, "run": config_to_dict(run), "algo_config": config_to_dict(prepared.algo_config)}
+    try:
+        wandb_run = tracking.WandbRun(root, prepared.wandb["id"], root.name, prepared.wandb.get("project"), config,
+                                      prepared.resumed)
+    except tracking.WandbStartError as e:
+        if not existed:  # what this attempt wrote (a resumed run keeps its earlier W&B files)
+            shutil.rmtree(root / "wandb", ignore_errors=True)
+        start = int((prepared.host or {}).get("env_steps", 0)) if prepared.resumed else 0
+        message = (f"W&B could not start the run ({e}); nothing was trained: run `wandb login` or set "
+                   "WANDB_API_KEY, or log offline with WANDB_MODE=offline (upload later with wandb sync), or leave "
+                   "wandb out of --logger")
+        return None, TrainResult("error", errors.EXIT_USAGE, root, start, None, {}, message)
+    prepared.wandb = {**prepared.wandb, "project": wandb_run.project}
+    return wandb_run, None
+
+
 def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
     paths, run, trainer = prepared.paths, prepared.run_config, prepared.trainer
     per_chunk = int(trainer.env_steps_per_chunk)
+    wandb_run, refused = _start_wandb(prepared)
+    if refused is not None:
+        return refused
+    if wandb_run is not None:
+        progress.message(f"logging to {wandb_run.where}")
+
+    def drop_wandb() -> None:  # the run did not get to its metrics writer, which finishes it
+        if wandb_run is not None:
+            try:
+                wandb_run.finish(failed=True)
+            except Exception:
+                pass
+
     try:
         write_config_doc(prepared)
         move_corrupt(paths, prepared.corrupt_checkpoints)
         if prepared.resumed:
             truncate_metrics(paths.metrics, int((prepared.host or {}).get("env_steps", 0)))
     except RunWriteError as e:
+        drop_wandb()
         return _not_started(prepared, e)
 
     t_process = time.perf_counter()
@@ -767,6 +833,7 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
         try:
             state = trainer.init(jax.random.PRNGKey(run.seed))
         except BaseException as e:  # e.g. the first env reset or replay prefill fails: say so in the run dir
+            drop_wandb()
             stopped = isinstance(e, KeyboardInterrupt)
             write_json(paths.summary, {"run_dir": str(paths.root), "algo": run.algo, "env": run.env,
                                        "status": "interrupted" if stopped else "error", "env_steps": 0,
@@ -792,13 +859,26 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
     summary: dict[str, Any] = {"run_dir": str(paths.root), "algo": run.algo, "env": run.env,
                                "total_env_steps": run.total_env_steps, "env_steps_per_chunk": per_chunk}
     try:
-        writer = MetricsWriter(paths.metrics, paths.tensorboard,
-                               purge_after_step=env_steps if prepared.resumed else None)
+        writer = MetricsWriter(paths.metrics, paths.tensorboard if "tensorboard" in prepared.loggers else None,
+                               purge_after_step=env_steps if prepared.resumed else None, wandb=wandb_run,
+                               note=progress.message)
     except RunWriteError as e:
         return _not_started(prepared, e)
+    if not prepared.resumed:
+        try:
+            writer.write_config(env_steps, {"algo": run.algo, "run": config_to_dict(run),
+                                            "algo_config": config_to_dict(prepared.algo_config)})
+        except RunWriteError as e:
+            writer.mark_failed()
+            try:
+                writer.close()
+            except RunWriteError:
+                pass
+            return _not_started(prepared, e)
     try:
         store = CheckpointStore(paths.checkpoints, keep=run.keep_checkpoints)
     except RunWriteError as e:
+        writer.mark_failed()
         writer.close()
         return _not_started(prepared, e)
     shown_eval = None
@@ -954,8 +1034,13 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
         write_error = e
     except BaseException as e:
         summary.update(status="error", message=f"{type(e).__name__}: {one_line(e)}", env_steps=env_steps)
+        writer.mark_failed()
         finish_run(paths, run, writer, store, progress, summary, host)
         raise
+    if status == "nan" or write_error is not None:
+        writer.mark_failed()
+    writer.summarize({"status": status if write_error is None else "error", "env_steps": env_steps,
+                      "best_eval_return": host.get("best_eval_return")})
     closing_error = close_sinks(writer, store, progress)  # always: pending saves land (or fail) first
     write_error = write_error or closing_error
     if write_error is not None:

@@ -89,6 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bundle of defaults: auto (the default: cpu without an accelerator, else gpu), cpu, gpu, "
                    "none; --set values override it")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue this run from its latest checkpoint")
+    t.add_argument("--logger", metavar="LIST",
+                   help="where log points go besides metrics.jsonl (always written): a comma-separated list of "
+                   "jsonl, tensorboard, wandb (default: jsonl,tensorboard; on --resume: the run's own). wandb: pip "
+                   "install 'mpo_jax[wandb]'; WANDB_PROJECT, WANDB_ENTITY, WANDB_MODE=offline apply")
     t.add_argument("--no-progress", action="store_true",
                    help="no progress bar; print a line per log point (as when stdout is not a terminal): "
                    "env steps, steps/s, ETA, the last evaluation, losses")
@@ -182,12 +186,12 @@ def _train(args: argparse.Namespace) -> int:
                 f"{conflicting[0]} cannot be combined with --resume: a resumed run keeps its saved "
                 "config (only --steps and --devices may change)"
             )
-        prepared = driver.prepare_resume(args.resume, steps=args.steps, devices=args.devices)
+        prepared = driver.prepare_resume(args.resume, steps=args.steps, devices=args.devices, loggers=args.logger)
     else:
         prepared = driver.prepare_new_run(
             algo=args.algo, env=args.env, steps=args.steps, seed=args.seed,
             num_envs=args.num_envs, out=args.out, overrides=args.overrides, preset=args.preset or "auto",
-            devices=args.devices,
+            devices=args.devices, loggers=args.logger,
         )
     result = driver.train(prepared, progress=make_progress(enabled=not args.no_progress))
     if result.exit_code != errors.EXIT_OK:

@@ -1,4 +1,5 @@
-"""Metrics sinks: ``metrics.jsonl`` (one JSON object per log point) and TensorBoard (``tb/``)."""
+"""Metrics sinks: ``metrics.jsonl`` (one JSON object per log point), TensorBoard (``tb/``) and,
+optionally, Weights & Biases (:mod:`mpo_jax.cli.tracking`)."""
 
 from __future__ import annotations
 
@@ -147,37 +148,64 @@ class _EventFile:
             self._writer.write_event(self._event(wall_time=now, step=step, summary=scalar(key, value)))
         self._writer.flush()
 
+    def write_text(self, step: int, tag: str, text: str) -> None:
+        """A text summary (Markdown; TensorBoard's Text tab)."""
+        from tensorboardX.summary import text as text_summary
+
+        self._writer.write_event(self._event(wall_time=time.time(), step=step, summary=text_summary(tag, text)))
+        self._writer.flush()
+
+    def write_gif(self, step: int, tag: str, gif: bytes, height: int, width: int) -> None:
+        """An animated GIF as an image summary (TensorBoard's Images tab plays it)."""
+        from tensorboardX.proto.summary_pb2 import Summary
+
+        image = Summary.Image(height=height, width=width, colorspace=3, encoded_image_string=gif)
+        summary = Summary(value=[Summary.Value(tag=tag, image=image)])
+        self._writer.write_event(self._event(wall_time=time.time(), step=step, summary=summary))
+        self._writer.flush()
+
     def close(self) -> None:
         self._writer.close()
 
 
 class MetricsWriter:
-    """Appends log points to ``metrics.jsonl`` and mirrors numeric values to TensorBoard.
+    """Appends log points to ``metrics.jsonl`` and mirrors numeric values to TensorBoard
+    and W&B (same names; ``env_steps`` is the step).
 
     Every log point is on disk when :meth:`write` returns; a failed write raises
     :class:`~mpo_jax.cli.errors.RunWriteError` naming the file (after which the writer
-    only closes).
+    only closes). W&B is a mirror: a call to it that fails is reported once through
+    ``note`` and W&B is left out from then on, while the run goes on.
 
     Args:
       jsonl_path: the ``metrics.jsonl`` file (appended to; created if absent).
       tensorboard_dir: directory for TensorBoard event files, or None for none.
       purge_after_step: on resume, the env step of the restored checkpoint; TensorBoard
         hides older events logged after it, as ``truncate_metrics`` does for the jsonl.
+      wandb: a started :class:`~mpo_jax.cli.tracking.WandbRun` (this writer finishes it), or None.
+      note: prints a one-line note (default: stderr).
     """
 
-    def __init__(self, jsonl_path: Path, tensorboard_dir: Path | None = None, purge_after_step: int | None = None):
+    def __init__(self, jsonl_path: Path, tensorboard_dir: Path | None = None, purge_after_step: int | None = None,
+                 wandb: Any = None, note: Any = None):
         self._path = Path(jsonl_path)
         self._jsonl = None
         self._tb: _EventFile | None = None
+        self._wandb = wandb
+        self._note = note
+        self._failed = False
         try:
             self._jsonl = open(jsonl_path, "a", buffering=1)
         except OSError as e:
+            self.mark_failed()
+            self.close()  # finishes the W&B run
             raise RunWriteError(jsonl_path, e) from None
         if tensorboard_dir is not None:
             purge = None if purge_after_step is None else int(purge_after_step) + 1
             try:
                 self._tb = _EventFile(Path(tensorboard_dir), purge)
             except OSError as e:
+                self.mark_failed()
                 self.close()
                 raise RunWriteError(tensorboard_dir, e) from None
 
@@ -199,7 +227,63 @@ class MetricsWriter:
                 self._tb.write(int(clean[STEP_KEY]), values)
             except OSError as e:
                 raise RunWriteError(self._tb.path, e) from None
+        if self._wandb is not None:
+            values = {k: v for k, v in clean.items() if k != STEP_KEY and v is not None}
+            self._mirror("log", lambda: self._wandb.log(int(clean[STEP_KEY]), values))
         return clean
+
+    def _mirror(self, what: str, call: Any) -> None:
+        """Calls W&B; a failure is noted once and ends the mirroring (metrics.jsonl has it all)."""
+        try:
+            call()
+        except Exception as e:
+            run, self._wandb = self._wandb, None
+            self._say(f"W&B {what} failed ({type(e).__name__}: {' '.join(str(e).split())}); the run goes on "
+                      "without W&B (metrics.jsonl and TensorBoard have every log point)")
+            try:
+                run.finish(failed=True)
+            except Exception:
+                pass
+
+    def _say(self, text: str) -> None:
+        if self._note is not None:
+            self._note(text)
+        else:
+            import sys
+
+            print(f"mpo-jax: note: {text}", file=sys.stderr)
+
+    def write_config(self, step: int, config: Mapping[str, Any]) -> None:
+        """The run's config as a TensorBoard text summary (W&B gets it when its run starts)."""
+        if self._tb is None:
+            return
+        text = "```\n" + json.dumps(config, indent=2, sort_keys=True, default=str) + "\n```"
+        try:
+            self._tb.write_text(int(step), "config", text)
+        except OSError as e:
+            raise RunWriteError(self._tb.path, e) from None
+
+    def write_video(self, step: int, tag: str, path: Path, gif: bytes | None = None,
+                    size: tuple[int, int] | None = None) -> None:
+        """Mirrors a video file of the run: to W&B (GIF or MP4), and to TensorBoard when
+        ``gif`` (its GIF encoding) and ``size`` (``(height, width)``) are given."""
+        if self._tb is not None and gif is not None and size is not None:
+            try:
+                self._tb.write_gif(int(step), tag, gif, *size)
+            except OSError as e:
+                raise RunWriteError(self._tb.path, e) from None
+        if self._wandb is not None:
+            self._mirror("video upload", lambda: self._wandb.log_video(int(step), tag, Path(path)))
+
+    def summarize(self, values: Mapping[str, Any]) -> None:
+        """Final numbers for W&B's run summary (the run's summary.json has them too)."""
+        if self._wandb is not None:
+            clean = {k: _jsonable(v) for k, v in values.items()}
+            self._mirror("summary", lambda: self._wandb.summarize(clean))
+
+    def mark_failed(self) -> None:
+        """The run ends as failed (NaN, an error): W&B marks it so when the writer closes."""
+        self._failed = True
 
     def flush(self) -> None:
         try:
@@ -222,6 +306,10 @@ class MetricsWriter:
                 tb.close()
             except OSError as e:
                 error = error or RunWriteError(tb.path, e)
+        if self._wandb is not None:
+            failed = self._failed
+            self._mirror("finish", lambda: self._wandb.finish(failed=failed))
+            self._wandb = None
         if error is not None:
             raise error
 
