@@ -18,9 +18,10 @@ step"). Two planners share that loop:
   2017) for tasks where linearisation misleads: ``K`` Gaussian perturbations of
   the nominal sequence are rolled out through the model and the nominal moves to
   their average weighted by ``exp(-S_k / lambda)`` (``S_k`` the total cost of
-  sample ``k``). ``lambda -> 0`` keeps the cheapest sample (predictive sampling);
-  a large ``lambda`` averages all. The weights use the problem's trajectory cost
-  alone (its running cost already charges ``u^2``).
+  sample ``k``), or to the cheapest sample when that average costs more.
+  ``lambda -> 0`` keeps the cheapest sample (predictive sampling); a large
+  ``lambda`` averages all. The weights use the problem's trajectory cost alone
+  (its running cost already charges ``u^2``).
 
 Both take a :class:`mpo_jax.control.tasks.ControlProblem` (the builtin and
 ``mjx:`` tasks, or any problem with the same fields) and return a
@@ -128,9 +129,9 @@ class MPPIConfig:
     """
 
     horizon: int | None = None
-    num_samples: int = 64
+    num_samples: int = 128
     temperature: float = 1.0
-    noise_std: float = 0.5
+    noise_std: float = 0.3
     iterations: int = 1
     initial_iterations: int = 10
     shift_fill: str = "last"
@@ -163,9 +164,8 @@ class StepInfo(NamedTuple):
       plan_cost: ``[]`` the model's total cost of the plan whose first action was
         applied (``H`` running costs plus the terminal cost).
       warm_cost: ``[]`` the model's cost of the warm start before this step's
-        optimisation. iLQR accepts only improving steps, so there
-        ``plan_cost <= warm_cost``; MPPI's weighted average can cost more than
-        its warm start (see :func:`make_mppi`).
+        optimisation; ``plan_cost <= warm_cost`` (iLQR accepts only improving
+        steps, MPPI keeps its cheapest sample when the average costs more).
       improved: ``[]`` iLQR: iterations whose step was accepted; MPPI: the
         effective sample size ``1 / sum_k w_k^2`` of the last update.
     """
@@ -289,10 +289,17 @@ def make_mppi(problem: ControlProblem, config: MPPIConfig = MPPIConfig()) -> Con
     ``eps_k ~ N(0, noise_std^2 I)`` for ``k = 1..K-1`` (``eps_0 = 0``, the nominal
     itself), roll every ``ū + eps_k`` out through the model (vmapped) to its total
     cost ``S_k``, and set ``ū <- ū + sum_k w_k eps_k`` with
-    ``w = softmax(-(S - min S) / lambda)``. The weighted average is not itself
-    one of the samples, so its cost can exceed the best sample's; a step applies
-    the averaged plan's first action (``StepInfo.plan_cost`` is its cost, one
-    extra rollout). Non-finite sample costs get weight 0.
+    ``w = softmax(-(S - min S) / lambda)``. Through nonlinear dynamics the
+    average of good sequences can be a bad one (on the cart-pole swing-up it
+    cost 3x its warm start): the average is rolled out too (one more rollout)
+    and, if it costs more than the cheapest sample, that sample is kept instead,
+    so a plan never costs the model more than its warm start
+    (``plan_cost <= warm_cost``). Non-finite sample costs get weight 0.
+
+    Measured with the defaults (``tests/control/test_mpc.py``, the 2026-12-24
+    note): it swings the builtin pendulum up and holds it within a few degrees
+    of upright (iLQR-MPC holds it exactly); it did not swing the builtin
+    cart-pole up with up to 512 samples.
     """
     if not isinstance(config, MPPIConfig):
         raise ValueError(f"config must be an MPPIConfig, got {type(config).__name__}")
@@ -306,15 +313,20 @@ def make_mppi(problem: ControlProblem, config: MPPIConfig = MPPIConfig()) -> Con
         costs = jax.vmap(lambda e: rollout_cost(problem, x, us + e))(eps)
         costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
         w = jax.nn.softmax(-(costs - jnp.min(costs)) / lam)
-        return us + jnp.einsum("k,khu->hu", w, eps), 1.0 / jnp.sum(jnp.square(w))
+        average = us + jnp.einsum("k,khu->hu", w, eps)
+        average_cost = rollout_cost(problem, x, average)
+        best = jnp.argmin(costs)
+        keep_average = average_cost <= costs[best]
+        new = jnp.where(keep_average, average, us + eps[best])
+        return new, jnp.where(keep_average, average_cost, costs[best]), costs[0], 1.0 / jnp.sum(jnp.square(w))
 
     def optimise(x, us, key, iterations):
-        def body(carry, k):
-            us, _ = carry
-            return update(x, us, k), None
+        def body(us, k):
+            us, cost, warm_cost, ess = update(x, us, k)
+            return us, (cost, warm_cost, ess)
 
-        (us, ess), _ = lax.scan(body, (us, jnp.asarray(float(K), us.dtype)), jax.random.split(key, iterations))
-        return us, ess
+        us, (cost, warm_cost, ess) = lax.scan(body, us, jax.random.split(key, iterations))
+        return us, cost[-1], warm_cost[0], ess[-1]
 
     def init(x0: jax.Array, us_init: jax.Array, key: jax.Array) -> PlanState:
         _check_inputs(problem, horizon, x0, us_init)
@@ -325,9 +337,8 @@ def make_mppi(problem: ControlProblem, config: MPPIConfig = MPPIConfig()) -> Con
 
     def step(state: PlanState, x: jax.Array, key: jax.Array):
         _check_inputs(problem, horizon, x, state.us)
-        warm_cost = rollout_cost(problem, x, state.us)
-        us, ess = optimise(x, state.us, key, config.iterations)
-        info = StepInfo(plan_cost=rollout_cost(problem, x, us), warm_cost=warm_cost, improved=ess)
+        us, plan_cost, warm_cost, ess = optimise(x, state.us, key, config.iterations)
+        info = StepInfo(plan_cost=plan_cost, warm_cost=warm_cost, improved=ess)
         return us[0], PlanState(us=shift_plan(us, config.shift_fill)), info
 
     return Controller(init=init, step=step, horizon=horizon)

@@ -107,6 +107,8 @@ def test_mppi_on_the_linear_system_comes_within_5_percent_of_the_lqr_cost():
     assert np.all(cost <= 1.05 * optimum), (cost, optimum)
     zero = jax.vmap(lambda x0: mpc.rollout_cost(problem, x0, jnp.zeros((steps, U))))(x0s)
     assert np.all(np.asarray(zero) > 10 * optimum)  # the tolerance is tight against doing nothing
+    # No step's plan costs the model more than its warm start.
+    assert np.all(np.asarray(result.info.plan_cost) <= np.asarray(result.info.warm_cost) * (1 + 1e-6))
 
 
 PENDULUM_STARTS = jnp.array([[jnp.pi, 0.0], [jnp.pi + 0.2, -0.3], [jnp.pi - 0.3, 0.5], [jnp.pi + 0.1, 0.8]])
@@ -167,6 +169,7 @@ def test_mppi_swings_up_from_the_saddle_where_ilqr_mpc_stays_down(pendulum):
     result = jax.jit(jax.vmap(mpc.make_closed_loop(problem, mppi, PENDULUM_STEPS)))(x0s, us0, keys)
     assert np.all(np.asarray(result.cost) < 0.6 * zero_cost), (result.cost, zero_cost)
     assert np.all(np.cos(np.asarray(result.xs[:, -10:, 0])) > 0.9)
+    assert np.all(np.asarray(result.info.plan_cost) <= np.asarray(result.info.warm_cost) * (1 + 1e-6))
 
 
 def test_a_step_is_ilqr_from_the_shifted_plan(pendulum):
