@@ -1,5 +1,6 @@
 """``mpo-jax control``: trajectory optimisation runs (iLQR, LQR with fitted local models,
-guided policy search, DAgger and PLATO with iLQR experts).
+guided policy search, DAgger and PLATO with iLQR experts) and receding-horizon control
+(iLQR-MPC, MPPI).
 
 A run directory holds ``config.json``, ``metrics.jsonl`` (one record per
 iteration: ``control/cost`` and the method's own diagnostics), ``cost_curve.png``
@@ -11,6 +12,15 @@ none, so there it counts iterations. GPS's ``control/cost`` is its global policy
 controllers' is ``control/local_cost``; so is DAgger's and PLATO's learner's (the
 experts' is ``control/expert_cost``), and their ``env_steps`` count iterations x
 conditions x rollouts x horizon as GPS's do.
+
+``mpc`` and ``mppi`` (:mod:`mpo_jax.control.mpc`) run the closed loop instead: every
+control step plans ``--horizon`` steps ahead from the current state and applies the
+first action; ``--iterations`` is the number of control steps, each one record
+(``control/cost`` that step's running cost, mean over the ``conditions`` starts run
+as one vmapped batch; ``env_steps`` the transitions so far, steps x starts). The
+summary holds the closed loop's total cost, the builtin task's return (its own
+reward summed along the closed loop; ``mjx:`` tasks have none) and the control
+steps per second of the compiled batch (compilation timed apart).
 """
 
 from __future__ import annotations
@@ -26,8 +36,9 @@ from mpo_jax.cli.errors import EXIT_NAN, EXIT_OK, UsageError
 from mpo_jax.cli.metrics import MetricsWriter, first_non_finite
 from mpo_jax.cli.run_dir import RunPaths, check_new_run_dir, claim_run_dir, default_run_dir, versions, write_json
 
-METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato")
+METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato", "mpc", "mppi")
 SAMPLED = ("lqr-flm", "gps")  # methods that fit dynamics to rollouts
+RECEDING = ("mpc", "mppi")  # closed-loop receding-horizon control
 # --env name -> (module of mpo_jax.control, problem constructor). ``mjx:`` problems
 # step a small MuJoCo MJX model (``mpo_jax.control.mjx_tasks``; compiling them takes
 # tens of seconds on a CPU).
@@ -53,8 +64,10 @@ class ControlRunConfig:
     num_samples: int | None = None
     adapt_epsilon: bool = True  # lqr-flm: adapt the bound from predicted vs actual improvement
     action_std: float = 0.3  # lqr-flm, gps: std of the initial (local) controller
-    conditions: int = 4  # gps, dagger, plato: initial states the one policy is trained from (x0 and draws around it)
-    condition_spread: float = 0.3  # gps, dagger, plato: std of those draws around the task's x0
+    # gps, dagger, plato: initial states the one policy is trained from (x0 and draws around it); mpc, mppi:
+    # starts run as one vmapped batch. None = 4 (mpc, mppi: 1), resolved in __post_init__.
+    conditions: int | None = None
+    condition_spread: float = 0.3  # gps, dagger, plato, mpc, mppi: std of those draws around the task's x0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -63,6 +76,8 @@ class ControlRunConfig:
             raise UsageError(f"control task {self.env!r} is not available; allowed: {', '.join(TASKS)}")
         if self.num_samples is None:
             object.__setattr__(self, "num_samples", default_num_samples(self.method))
+        if self.conditions is None:
+            object.__setattr__(self, "conditions", 1 if self.method in RECEDING else 4)
         for name in ("iterations", "horizon", "num_samples", "conditions"):
             if getattr(self, name) < 1:
                 raise UsageError(f"{name}={getattr(self, name)} is invalid; allowed: >= 1")
@@ -82,6 +97,11 @@ class ControlRunConfig:
                 raise UsageError(f"samples x horizon = {self.num_samples} x {self.horizon} transitions are fewer than "
                                  f"the {components} mixture components of {self.method}'s dynamics prior; allowed: "
                                  f"samples x horizon >= {components}")
+        if self.method in RECEDING:
+            try:
+                planner_config(self)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
 
 
 def default_num_samples(method: str) -> int:
@@ -99,7 +119,21 @@ def default_num_samples(method: str) -> int:
         from mpo_jax.control.dagger import DAggerConfig
 
         return DAggerConfig().num_samples
+    if method == "mppi":
+        from mpo_jax.control.mpc import MPPIConfig
+
+        return MPPIConfig().num_samples
     return 1
+
+
+def planner_config(config: ControlRunConfig):
+    """The :mod:`mpo_jax.control.mpc` config of an ``mpc`` / ``mppi`` run: its library defaults
+    but for the horizon (``--horizon``) and MPPI's sample count (``num_samples``)."""
+    from mpo_jax.control import mpc
+
+    if config.method == "mppi":
+        return mpc.MPPIConfig(horizon=config.horizon, num_samples=config.num_samples)
+    return mpc.MPCConfig(horizon=config.horizon)
 
 
 def _problem(config: ControlRunConfig):
@@ -228,6 +262,78 @@ def _dagger_records(config: ControlRunConfig):
     yield summary
 
 
+def _builtin_rewards(env: str):
+    """``reward(x [X], u [U]) -> []`` of a builtin task at the flat state of its control problem
+    (:mod:`mpo_jax.control.tasks`; the task's action is ``tanh(u)``), or None for tasks without one."""
+    import jax.numpy as jnp
+
+    from mpo_jax.envs import builtin
+
+    states = {
+        "builtin:pendulum": (builtin.Pendulum, lambda x: builtin.PendulumState(theta=x[0], theta_dot=x[1])),
+        "builtin:cartpole_swingup": (builtin.CartpoleSwingup, lambda x: builtin.CartpoleState(
+            x=x[0], theta=x[1], x_dot=x[2], theta_dot=x[3])),
+        "builtin:point_mass": (builtin.PointMass, lambda x: builtin.PointMassState(pos=x[:2], vel=x[2:])),
+    }
+    if env not in states:
+        return None
+    task_class, state = states[env]
+    task = task_class()
+    return lambda x, u: task.step(state(x), jnp.tanh(u))[2]
+
+
+def _receding_records(config: ControlRunConfig):
+    import jax
+    import numpy as np
+
+    from mpo_jax.control import mpc
+    from mpo_jax.control.gps import default_conditions
+
+    problem = _problem(config)
+    planner = planner_config(config)
+    controller = (mpc.make_mppi if config.method == "mppi" else mpc.make_ilqr_mpc)(problem, planner)
+    closed_loop = mpc.make_closed_loop(problem, controller, config.iterations)
+    reward = _builtin_rewards(config.env)
+
+    def run(x0, us_init, key):
+        result = closed_loop(x0, us_init, key)
+        rewards = None if reward is None else jax.vmap(reward)(result.xs[:-1], result.us)
+        return result, rewards
+
+    k_starts, k_init, k_run = jax.random.split(jax.random.PRNGKey(config.seed), 3)
+    B = config.conditions
+    x0s = default_conditions(problem, B, config.condition_spread, k_starts)
+    # Small random controls: hanging still with zero controls is a stationary point of the swing-up costs.
+    us_init = 0.1 * jax.random.normal(k_init, (B, controller.horizon, problem.action_size))
+    keys = jax.random.split(k_run, B)
+    start = time.perf_counter()
+    compiled = jax.jit(jax.vmap(run)).lower(x0s, us_init, keys).compile()
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    result, rewards = jax.block_until_ready(compiled(x0s, us_init, keys))
+    wall = time.perf_counter() - start
+    result, rewards = jax.device_get((result, rewards))
+    step_costs = np.mean(result.step_costs, axis=0)
+    plan_costs = np.mean(result.info.plan_cost, axis=0)
+    improved = np.mean(result.info.improved, axis=0)
+    improved_key = "control/ess" if config.method == "mppi" else "control/accepted"
+    for t in range(config.iterations):
+        record = {"env_steps": (t + 1) * B, "iteration": t + 1, "control/cost": float(step_costs[t]),
+                  "control/plan_cost": float(plan_costs[t]), improved_key: float(improved[t])}
+        if rewards is not None:
+            record["control/reward"] = float(np.mean(rewards[:, t]))
+        yield record
+    summary = {"control_steps": config.iterations, "starts": B, "horizon": controller.horizon,
+               "steps_per_s": config.iterations / wall, "env_steps_per_s": B * config.iterations / wall,
+               "compile_s": compile_s, "final_cost": float(np.mean(result.cost)),
+               "cost_per_start": [float(c) for c in result.cost],
+               "final_states": [[float(v) for v in x] for x in result.xs[:, -1]]}
+    if rewards is not None:
+        returns = np.sum(rewards, axis=1)
+        summary.update(task_return=float(np.mean(returns)), return_per_start=[float(r) for r in returns])
+    yield {"summary": summary}
+
+
 def _plot(records: list[dict[str, Any]], path: Path, title: str) -> None:
     import matplotlib
 
@@ -257,7 +363,10 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
     records: list[dict[str, Any]] = []
     summary: dict[str, Any] = {"status": "done"}
     generator = {"ilqr": _ilqr_records, "lqr-flm": _lqr_flm_records, "gps": _gps_records,
-                 "dagger": _dagger_records, "plato": _dagger_records}[config.method](config)
+                 "dagger": _dagger_records, "plato": _dagger_records, "mpc": _receding_records,
+                 "mppi": _receding_records}[config.method](config)
+    # The closed loop has a record per control step: print about 20 of them.
+    print_every = max(1, config.iterations // 20) if config.method in RECEDING else 1
     exit_code = EXIT_OK
     with MetricsWriter(paths.metrics) as writer:
         try:
@@ -274,7 +383,7 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
                     break
                 writer.write(record)
                 records.append(record)
-                if not quiet:
+                if not quiet and (record["iteration"] % print_every == 0 or record["iteration"] == config.iterations):
                     extra = "  ".join(f"{k.split('/')[-1]} {v:.4g}" for k, v in record.items()
                                       if k.startswith("control/") and k != "control/cost")
                     print(f"iteration {record['iteration']:>4}  cost {record['control/cost']:.6g}  {extra}", flush=True)
@@ -291,7 +400,13 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
         summary["initial_cost"] = records[0]["control/cost"]
         _plot(records, root / "cost_curve.png", f"{config.method} on {config.env}")
     write_json(paths.summary, summary)
-    if not quiet:
+    if not quiet and "steps_per_s" in summary:
+        task_return = f", task return {summary['task_return']:.4g}" if "task_return" in summary else ""
+        print(f"{summary['status']}: {summary['control_steps']} control steps x {summary['starts']} start(s) at "
+              f"{summary['steps_per_s']:.1f} steps/s ({summary['env_steps_per_s']:.1f} env steps/s; compile "
+              f"{summary['compile_s']:.1f} s); closed-loop cost {summary['final_cost']:.6g}{task_return}; "
+              f"run dir {root}")
+    elif not quiet:
         print(f"{summary['status']}: cost {summary.get('initial_cost', math.nan):.6g} -> "
               f"{summary.get('final_cost', math.nan):.6g}; run dir {root}")
     if summary.get("message"):

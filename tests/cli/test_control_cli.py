@@ -85,12 +85,47 @@ def test_lqr_flm_lowers_the_sample_cost(tmp_path):
     assert records[-1]["env_steps"] == 6 * 8 * 30  # iterations x rollouts x horizon
 
 
+@pytest.mark.parametrize("method, min_return", [("mpc", 60.0), ("mppi", 35.0)])
+def test_receding_horizon_control_swings_the_pendulum_up_and_prints_steps_per_second(method, min_return, tmp_path,
+                                                                                       capsys):
+    # 120 control steps (6 s) from hanging down: measured returns 66.7 (mpc) and 46.3 (mppi);
+    # hanging still earns 0 per step.
+    run = tmp_path / method
+    assert main(["control", "--method", method, "--env", "builtin:pendulum", "--horizon", "40",
+                 "--iterations", "120", "--out", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "done: 120 control steps x 1 start(s) at " in out and " steps/s (" in out and "task return " in out
+    records = _records(run)
+    assert [r["iteration"] for r in records] == list(range(1, 121)) and records[-1]["env_steps"] == 120
+    assert records[-1]["control/cost"] < 0.25 * records[0]["control/cost"]  # a step's cost: near upright vs hanging
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "done" and summary["control_steps"] == 120 and summary["starts"] == 1
+    assert summary["steps_per_s"] > 0 and summary["horizon"] == 40
+    assert summary["task_return"] > min_return
+    assert math.isclose(summary["task_return"], sum(r["control/reward"] for r in records), rel_tol=1e-4)
+    assert math.cos(summary["final_states"][0][0]) > 0.9
+    config = json.loads((run / "config.json").read_text())["control_config"]
+    assert config["method"] == method and config["conditions"] == 1
+
+
+def test_receding_horizon_options_are_checked_before_compiling():
+    from mpo_jax.cli.control import ControlRunConfig
+    from mpo_jax.cli.errors import UsageError
+
+    with pytest.raises(UsageError, match=r"^MPPIConfig.num_samples=1 is invalid; allowed: an integer >= 2$"):
+        ControlRunConfig(method="mppi", num_samples=1)
+    assert ControlRunConfig(method="mppi").num_samples == 128  # MPPIConfig's default
+    assert ControlRunConfig(method="mpc").conditions == 1 and ControlRunConfig(method="gps").conditions == 4
+
+
 @pytest.mark.parametrize("argv, message", [
-    (["control", "--method", "ddp"], "unknown method 'ddp'; allowed: ilqr, lqr-flm, gps, dagger, plato"),
+    (["control", "--method", "ddp"], "unknown method 'ddp'; allowed: ilqr, lqr-flm, gps, dagger, plato, mpc, mppi"),
     (["control", "--env", "dmc:CheetahRun"], "control task 'dmc:CheetahRun' is not available"),
     (["control", "--env", "mjx:humanoid"], "allowed: builtin:pendulum, builtin:cartpole_swingup, "
                                            "builtin:point_mass, mjx:pendulum, mjx:cartpole_swingup"),
     (["control", "--iterations", "0"], "iterations=0 is invalid"),
+    (["control", "--method", "mpc", "--horizon", "0"], "horizon=0 is invalid; allowed: >= 1"),
+    (["control", "--method", "mppi", "--epsilon", "0.5"], "--epsilon (lqr-flm/gps only): not an option of --method mppi"),
     (["control", "--method", "lqr-flm", "--epsilon", "inf"], "epsilon=inf is invalid; allowed: finite and > 0"),
     (["control", "--seed", "1e30"], "allowed: 0 to 4294967295"),
     (["control", "--method", "lqr-flm", "--horizon", "1", "--samples", "2"],
