@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import contextlib
+import os
 from pathlib import Path
 
 import jax
 import pytest
+
+# The CLI turns JAX's persistent compilation cache on (mpo_jax.compile_cache); in the tests a user
+# cache directory would outlive the run and a cache hit would hide the compilations some tests count.
+# Off here and in the tests' subprocesses; tests/cli/test_compile_cache.py turns it on where it tests it.
+os.environ["MPO_JAX_NO_COMPILE_CACHE"] = "1"
 
 _CACHE_OPTIONS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
                   "jax_persistent_cache_min_entry_size_bytes")

@@ -22,6 +22,7 @@ import math
 import sys
 from typing import Sequence
 
+from mpo_jax import compile_cache
 from mpo_jax.cli import errors
 from mpo_jax.cli.errors import RunWriteError, UsageError
 from mpo_jax.cli.stop_signals import catch_stop_signals
@@ -155,6 +156,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--reps", type=_count, default=2000, metavar="N", help="bootstrap replicates (default 2000)")
     r.add_argument("--points", type=_count, default=20, metavar="N",
                    help="env-step grid points of the IQM curve (default 20)")
+    for p in (t, e, c, w):
+        p.add_argument("--no-compile-cache", action="store_true",
+                       help="do not use JAX's persistent compilation cache (on by default: a second run of "
+                       "the same shapes loads its compiled programs from disk; see mpo_jax.compile_cache)")
     sub.add_parser("list-envs", help="list the available environments")
     sub.add_parser("list-algos", help="list the available algorithms")
     return parser
@@ -340,6 +345,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return errors.EXIT_OK
     _quiet_third_party_logs()
     _ignore_sigxfsz()
+    if args.command in ("train", "eval", "control", "sweep"):
+        compile_cache.enable(disabled=args.no_compile_cache)
     try:
         if args.command == "train":
             with catch_stop_signals():

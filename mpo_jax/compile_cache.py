@@ -1,0 +1,67 @@
+"""JAX's persistent compilation cache, on by default for the CLI's commands.
+
+A run's start-up is mostly XLA compilation of the training chunk and the evaluation (tens of
+seconds on a GPU for an MJX task). With the persistent cache a second run of the same shapes
+(same algorithm config, task, batch sizes, JAX version and device) loads the executables from
+disk instead of compiling them again.
+
+Where the cache lives, first match wins:
+
+1. ``JAX_COMPILATION_CACHE_DIR`` (JAX's own variable) or a cache directory already set through
+   ``jax.config``: left as it is;
+2. ``MPO_JAX_COMPILE_CACHE_DIR``;
+3. ``$XDG_CACHE_HOME/mpo_jax/jax_compilation_cache`` (``~/.cache/...`` without ``XDG_CACHE_HOME``).
+
+``--no-compile-cache`` on ``train`` / ``eval`` / ``sweep`` / ``control``, or
+``MPO_JAX_NO_COMPILE_CACHE=1``, turns it off. JAX only stores programs whose compilation took
+at least ``jax_persistent_cache_min_compile_time_secs`` (1 s by default; JAX's variable
+``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` sets it), so small programs are not written.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+__all__ = ["default_dir", "enable", "DISABLE_ENV", "DIR_ENV"]
+
+DISABLE_ENV = "MPO_JAX_NO_COMPILE_CACHE"
+DIR_ENV = "MPO_JAX_COMPILE_CACHE_DIR"
+
+
+def default_dir() -> Path:
+    """The cache directory used when neither JAX's nor mpo_jax's variable names one."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "mpo_jax" / "jax_compilation_cache"
+
+
+def _disabled_by_env() -> bool:
+    return os.environ.get(DISABLE_ENV, "").strip().lower() not in ("", "0", "false", "no", "off")
+
+
+def enable(disabled: bool = False) -> tuple[Path | None, str]:
+    """Turns the persistent compilation cache on (see the module docstring).
+
+    Args:
+      disabled: True for ``--no-compile-cache``.
+
+    Returns:
+      ``(directory or None, why)``: the cache directory in use, or None with the reason it is off
+      (``"--no-compile-cache"``, the variable, or a directory that could not be created).
+    """
+    if disabled:
+        return None, "--no-compile-cache"
+    if _disabled_by_env():
+        return None, f"{DISABLE_ENV} is set"
+    import jax  # here: the CLI's --help and argument errors do not wait for JAX's import
+
+    current = jax.config.jax_compilation_cache_dir
+    if current:  # JAX_COMPILATION_CACHE_DIR or an earlier jax.config.update: the user's choice
+        return Path(current), "set by JAX's configuration"
+    path = Path(os.environ.get(DIR_ENV) or default_dir()).expanduser()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        return None, f"cannot create {path} ({e.strerror or e})"
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    return path, "on"

@@ -1,0 +1,72 @@
+"""JAX's persistent compilation cache, on by default for the CLI (mpo_jax.compile_cache)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import pytest
+
+from mpo_jax import compile_cache
+
+FAKE_CLI = str(Path(__file__).with_name("fake_cli.py"))
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def no_cache_dir():
+    saved = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    yield
+    jax.config.update("jax_compilation_cache_dir", saved)
+
+
+def test_where_the_cache_goes_and_what_turns_it_off(tmp_path, monkeypatch, no_cache_dir):
+    monkeypatch.delenv(compile_cache.DISABLE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.delenv(compile_cache.DIR_ENV, raising=False)
+    assert compile_cache.default_dir() == tmp_path / "xdg" / "mpo_jax" / "jax_compilation_cache"
+    assert compile_cache.enable(disabled=True) == (None, "--no-compile-cache")
+    assert jax.config.jax_compilation_cache_dir is None
+    monkeypatch.setenv(compile_cache.DISABLE_ENV, "1")
+    assert compile_cache.enable()[0] is None and jax.config.jax_compilation_cache_dir is None
+    monkeypatch.setenv(compile_cache.DISABLE_ENV, "0")  # "0" is not "off"
+    path, why = compile_cache.enable()
+    assert path == compile_cache.default_dir() and path.is_dir() and why == "on"
+    assert jax.config.jax_compilation_cache_dir == str(path)
+    # A directory JAX already has (JAX_COMPILATION_CACHE_DIR, jax.config) is left as it is.
+    monkeypatch.setenv(compile_cache.DIR_ENV, str(tmp_path / "ours"))
+    assert compile_cache.enable() == (path, "set by JAX's configuration")
+    jax.config.update("jax_compilation_cache_dir", None)
+    assert compile_cache.enable()[0] == tmp_path / "ours"
+    # A directory that cannot be created: the run goes on without the cache.
+    jax.config.update("jax_compilation_cache_dir", None)
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv(compile_cache.DIR_ENV, str(tmp_path / "file" / "cache"))
+    path, why = compile_cache.enable()
+    assert path is None and why.startswith("cannot create") and jax.config.jax_compilation_cache_dir is None
+
+
+def _train(out: Path, cache: Path, *extra: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != compile_cache.DISABLE_ENV}
+    env.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), MPO_JAX_COMPILE_CACHE_DIR=str(cache),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")  # the fake algorithm compiles in well under 1 s
+    proc = subprocess.run([sys.executable, FAKE_CLI, "train", "--algo", "fake", "--steps", "96", "--out", str(out),
+                           "--no-progress", *extra], capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_a_second_run_of_the_same_shapes_compiles_nothing_new(tmp_path):
+    cache = tmp_path / "cache"
+    _train(tmp_path / "a", cache)
+    entries = sorted(p.name for p in cache.iterdir())
+    assert entries, "the first run wrote its compiled programs"
+    _train(tmp_path / "b", cache)
+    assert sorted(p.name for p in cache.iterdir()) == entries, "the second run loaded every program from the cache"
+    _train(tmp_path / "c", tmp_path / "off", "--no-compile-cache")
+    assert not (tmp_path / "off").exists()
