@@ -129,7 +129,7 @@ case "${1:-}" in
     done
     python3 -m benchmarks.summarize_runs $(for f in $variants; do echo /tmp/sweep_$f; done) | tee "$out/summary.txt"
     ;;
-  mpo-par)  # the sweeps experiments/mpo_cheetah_1m_$VARIANTS.toml and Brax SAC ($SAC_SEEDS, 1M steps) as
+  mpo-par)  # the sweeps experiments/mpo_cheetah_1m_$VARIANTS.toml (or mpo_cheetah_$VARIANT.toml) and Brax SAC ($SAC_SEEDS, 1M steps) as
     # parallel processes on the one GPU, each with its own wall limit ($WALL s, default 500): compilation
     # (about 90 s a program, CPU-bound) overlaps, and the programs' kernels interleave. Wall-clock
     # figures of such a call are shared-GPU times, not a single run's speed.
@@ -143,8 +143,8 @@ case "${1:-}" in
       pids+=($!)
     done
     for f in ${VARIANTS:-base tanh}; do
-      timeout "$wall" python3 -m mpo_jax sweep "experiments/mpo_cheetah_1m_$f.toml" --out "/tmp/sweep_$f" \
-        >"/tmp/log_$f.txt" 2>&1 &
+      file="experiments/mpo_cheetah_1m_$f.toml"; [ -f "$file" ] || file="experiments/mpo_cheetah_$f.toml"
+      timeout "$wall" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$f" >"/tmp/log_$f.txt" 2>&1 &
       pids+=($!)
     done
     wait "${pids[@]}"
