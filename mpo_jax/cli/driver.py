@@ -106,6 +106,8 @@ __all__ = [
 _EVAL_STREAM = 0x45564C  # "EVL"
 # Counter value of the stream used by ``mpo-jax eval`` (train-time evals count up from 0).
 _CLI_EVAL_COUNTER = 2**31 - 1
+# Counter value of the stream of training-time videos (folded with the env step of each).
+_VIDEO_COUNTER = 2**31 - 2
 
 
 def env_factory(task: str, num_envs: int, **kwargs: Any) -> Any:
@@ -154,6 +156,7 @@ class PreparedRun:
     corrupt_checkpoints: tuple[Path, ...] = ()  # skipped on resume; train() moves them out of checkpoints/
     loggers: tuple[str, ...] = tracking.DEFAULT_LOGGERS  # --logger (metrics.jsonl always)
     wandb: dict[str, Any] | None = None  # {"id", "project"} of the run's W&B run (kept in config.json)
+    video: Any = None  # VideoRecorder of --video-every-env-steps (settings kept in config.json), or None
 
 
 @dataclasses.dataclass
@@ -231,8 +234,10 @@ def resolve_devices(algorithm: registry.Algorithm, run: RunConfig) -> int:
     return n
 
 
-def _build_trainer(algorithm: registry.Algorithm, algo_config: Any, run: RunConfig) -> Any:
-    """Envs (train and eval) and ``make_trainer``; errors become :class:`UsageError`."""
+def _build_trainer(algorithm: registry.Algorithm, algo_config: Any, run: RunConfig,
+                   wrap_eval_env: Any = None) -> Any:
+    """Envs (train and eval) and ``make_trainer``; errors become :class:`UsageError`.
+    ``wrap_eval_env`` (``env -> env``) replaces the evaluation env (a video's recording env)."""
     num_devices = resolve_devices(algorithm, run)
     kwargs = env_kwargs(run)
     try:
@@ -243,6 +248,8 @@ def _build_trainer(algorithm: registry.Algorithm, algo_config: Any, run: RunConf
     except (ValueError, KeyError) as e:
         text = str(e.args[0]) if isinstance(e, KeyError) and e.args else one_line(e)
         raise UsageError(f"env {run.env!r}: {text}") from None
+    if wrap_eval_env is not None:
+        eval_env = wrap_eval_env(eval_env)
     try:
         extra = {"devices": num_devices} if num_devices > 1 else {}
         trainer = algorithm.make_trainer(algo_config, env, eval_env, **extra)
@@ -309,6 +316,7 @@ def prepare_new_run(
     preset: str | None = None,
     devices: int | None = None,
     loggers: str | Sequence[str] | None = None,
+    video: Mapping[str, Any] | None = None,
 ) -> PreparedRun:
     """Validates everything about a new run and builds its trainer (nothing compiles).
 
@@ -324,11 +332,14 @@ def prepare_new_run(
         None or ``"none"`` applies no preset.
       loggers: ``--logger``: a comma-separated string or names from
         :data:`~mpo_jax.cli.tracking.LOGGERS` (default jsonl and tensorboard).
+      video: videos during training: ``{"every_env_steps", "episodes", "width", "height"}``
+        (see :class:`~mpo_jax.cli.video.VideoSettings`; None values are defaults).
 
     Raises:
       UsageError: with a one-line message, for any problem.
     """
     chosen_loggers = _loggers(loggers, tracking.DEFAULT_LOGGERS)
+    video_settings = _video_settings(None, video)
     algo_name = algo or RunConfig.algo
     algorithm = get_algorithm(algo_name)
     run_sets, algo_sets = split_overrides(overrides, algorithm.config_cls, algorithm.name)
@@ -381,9 +392,84 @@ def prepare_new_run(
         algo_config = dataclasses.replace(algo_config, iterations_per_chunk=fitted)
         trainer = _build_trainer(algorithm, algo_config, run)
     check_chunk_fits_budget(algorithm, algo_config, trainer, budget)
+    recorder = _training_videos(algorithm, algo_config, run, video_settings, resolve_devices(algorithm, run))
     return PreparedRun(paths=RunPaths(root), run_config=run, algorithm=algorithm, algo_config=algo_config,
                        trainer=trainer, default_dir=out is None, notes=tuple(notes), loggers=chosen_loggers,
-                       wandb={"id": tracking.new_wandb_id(), "project": None} if "wandb" in chosen_loggers else None)
+                       wandb={"id": tracking.new_wandb_id(), "project": None} if "wandb" in chosen_loggers else None,
+                       video=recorder)
+
+
+@dataclasses.dataclass
+class VideoRecorder:
+    """A trainer whose evaluation env records (:class:`mpo_jax.cli.video.RecordingEnv`),
+    built beside the run's own; ``record`` gives the frames of its first episodes."""
+
+    settings: Any
+    trainer: Any
+    env: Any
+    renderer: Any
+
+    def record(self, state: Any, key: jax.Array) -> tuple[dict[str, float], list[Any], list[float]]:
+        from mpo_jax.cli import video
+
+        metrics, frames, returns = video.record(self.trainer.evaluate, state, key, self.env, self.renderer)
+        return float_dict(metrics), frames, returns
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def video_recorder(algorithm: registry.Algorithm, algo_config: Any, run: RunConfig, settings: Any,
+                   flag: str = "--video-episodes") -> VideoRecorder:
+    """Builds the recording trainer and its renderer (a MuJoCo task checks here that it
+    can render headless); nothing compiles.
+
+    Raises:
+      UsageError: more episodes than evaluation envs, a task without a renderer, no OpenGL.
+    """
+    from mpo_jax.cli import video
+
+    if settings.episodes > run.eval_num_envs:
+        raise UsageError(f"{flag} {settings.episodes} is more than the run's {run.eval_num_envs} evaluation envs "
+                         "(eval_num_envs); allowed: at most that many")
+    built: dict[str, Any] = {}
+
+    def wrap(eval_env: Any) -> Any:
+        built["renderer"] = video.make_renderer(eval_env, settings.width, settings.height)
+        built["env"] = video.RecordingEnv(eval_env, built["renderer"], settings.episodes)
+        return built["env"]
+
+    trainer = _build_trainer(algorithm, algo_config, dataclasses.replace(run, devices=1), wrap_eval_env=wrap)
+    return VideoRecorder(settings, trainer, built["env"], built["renderer"])
+
+
+def _training_videos(algorithm: registry.Algorithm, algo_config: Any, run: RunConfig, settings: Any,
+                     num_devices: int) -> VideoRecorder | None:
+    if settings is None or settings.every_env_steps is None:
+        return None
+    if num_devices > 1:
+        raise UsageError(f"--video-every-env-steps records on one device, but this run trains on {num_devices}; "
+                         "allowed: devices=1 (or record afterwards with mpo-jax eval RUN --video)")
+    return video_recorder(algorithm, algo_config, run, settings)
+
+
+def _video_settings(saved: Any, given: Mapping[str, Any] | None) -> Any:
+    """The run's video settings: ``config.json``'s (``saved``) with the flags ``given``
+    (``every_env_steps``, ``episodes``, ``width``, ``height``; None values not given) over them."""
+    from mpo_jax.cli.video import VideoSettings
+
+    given = {k: v for k, v in (given or {}).items() if v is not None}
+    if given.get("every_env_steps") == 0:  # --video-every-env-steps 0: no videos (also on a resume)
+        return None
+    base = VideoSettings.from_dict(saved)
+    if base is None and not given:
+        return None
+    if base is None and "every_env_steps" not in given:
+        flags = ", ".join("--video-size" if k in ("width", "height") else f"--video-{k.replace('_', '-')}"
+                          for k in given)
+        raise UsageError(f"{flags} without --video-every-env-steps: training records no videos (for a video of a "
+                         "checkpoint: mpo-jax eval RUN --video)")
+    return VideoSettings(**{**(base.to_dict() if base is not None else {}), **given})
 
 
 def _loggers(given: str | Sequence[str] | None, default: Sequence[str]) -> tuple[str, ...]:
@@ -502,7 +588,7 @@ def skipped_note(skipped: Sequence[tuple[Path, str]], used: Path, moved: str = "
 
 
 def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int | None = None,
-                   loggers: str | Sequence[str] | None = None) -> PreparedRun:
+                   loggers: str | Sequence[str] | None = None, video: Mapping[str, Any] | None = None) -> PreparedRun:
     """Validates a run directory, rebuilds its trainer and restores its latest checkpoint.
 
     Args:
@@ -512,6 +598,7 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
         run may continue on another number of devices.
       loggers: ``--logger`` (None: those the run logged to, recorded in ``config.json``).
         A run that logged to W&B before continues the same W&B run.
+      video: video settings given again (None values: those in ``config.json``).
 
     Raises:
       UsageError: not a run, unreadable config, missing/corrupt/mismatched checkpoint,
@@ -523,6 +610,7 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
     wandb = doc.get("wandb") if isinstance(doc.get("wandb"), dict) and doc["wandb"].get("id") else None
     if "wandb" in chosen_loggers and wandb is None:
         wandb = {"id": tracking.new_wandb_id(), "project": None}
+    video_settings = _video_settings(doc.get("video"), video)
     if jax.process_index() == 0:  # before anything is read for writing (train() takes the lock)
         run_lock.check_unlocked(paths.root)
     try:
@@ -536,6 +624,7 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
             except ValueError as e:
                 raise UsageError(one_line(e)) from None
     trainer = _build_trainer(algorithm, algo_config, run)
+    recorder = _training_videos(algorithm, algo_config, run, video_settings, resolve_devices(algorithm, run))
     step, state, host, where, skipped = _restore_latest(
         paths, trainer, run, read_only=False,
         check_host=lambda h, where: check_trained_config(h, run, algo_config, paths, where),
@@ -552,6 +641,7 @@ def prepare_resume(run_dir: str | Path, steps: int | None = None, devices: int |
         paths=paths, run_config=run, algorithm=algorithm, algo_config=algo_config, trainer=trainer,
         resumed=True, state=state, host=host, resume_checkpoint=where, config_doc=doc, notes=notes,
         corrupt_checkpoints=tuple(where for where, _ in skipped), loggers=chosen_loggers, wandb=wandb,
+        video=recorder,
     )
 
 
@@ -649,9 +739,10 @@ def aot_compile(fn: Any, *args: Any) -> float | None:
 
 def write_config_doc(prepared: PreparedRun) -> None:
     run = prepared.run_config
-    tracked = {"loggers": list(prepared.loggers)}
+    tracked: dict[str, Any] = {"loggers": list(prepared.loggers)}
     if prepared.wandb is not None:
         tracked["wandb"] = dict(prepared.wandb)
+    tracked["video"] = prepared.video.settings.to_dict() if prepared.video is not None else None
     if not (prepared.resumed and prepared.config_doc is not None):
         write_config(prepared.paths, run, prepared.algo_config, extra={
             "devices": [str(d.device_kind) for d in jax.devices()],
@@ -890,6 +981,18 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
     write_error: RunWriteError | None = None
     compile_s: float | None = None
 
+    recorder = prepared.video
+
+    def record_video(at: int) -> None:
+        """A video of the policy at env step ``at`` into videos/, TensorBoard and W&B."""
+        from mpo_jax.cli import video
+
+        _, frames, returns = recorder.record(state, jax.random.fold_in(eval_key(run.seed, _VIDEO_COUNTER), at))
+        path = video.free_path(paths.videos / f"train-{at}.gif")
+        gif = video.write_video(path, frames, recorder.renderer.fps)
+        writer.write_video(at, "video/eval", path, gif, frames[0].shape[:2])
+        progress.message(f"video {path} ({len(frames)} frames, return " + ", ".join(f"{r:.1f}" for r in returns) + ")")
+
     def stop(sig: int) -> tuple[str, int, str]:
         """Status, exit code and message of a run stopped by ``sig``, with a checkpoint of
         the current state (unless this step has one, or the state is not finite)."""
@@ -1012,6 +1115,8 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
                     sps_steps, sps_time = 0, 0.0
                 last_eval = host["last_eval"] or {}
                 progress.update(env_steps, sps, last_eval.get("eval/return_mean"))
+                if recorder is not None and (final or crossed(before, env_steps, recorder.settings.every_env_steps)):
+                    record_video(env_steps)
                 if do_ckpt:
                     # The metrics are computed before each update, so the chunk's last
                     # update can leave NaN parameters, duals or optimiser moments behind
@@ -1036,12 +1141,16 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
         summary.update(status="error", message=f"{type(e).__name__}: {one_line(e)}", env_steps=env_steps)
         writer.mark_failed()
         finish_run(paths, run, writer, store, progress, summary, host)
+        if recorder is not None:
+            recorder.close()
         raise
     if status == "nan" or write_error is not None:
         writer.mark_failed()
     writer.summarize({"status": status if write_error is None else "error", "env_steps": env_steps,
                       "best_eval_return": host.get("best_eval_return")})
     closing_error = close_sinks(writer, store, progress)  # always: pending saves land (or fail) first
+    if recorder is not None:
+        recorder.close()
     write_error = write_error or closing_error
     if write_error is not None:
         last_checkpoint = newest_checkpoint(paths)
@@ -1148,13 +1257,17 @@ def finish_run(paths: RunPaths, run: RunConfig, writer: MetricsWriter, store: Ch
     return error or summary_error
 
 
-def evaluate_run(run_dir: str | Path, num_envs: int | None = None, step: int | None = None) -> dict[str, Any]:
+def evaluate_run(run_dir: str | Path, num_envs: int | None = None, step: int | None = None,
+                 video: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Evaluates the deterministic policy of a run's latest (or ``step``) checkpoint.
 
     Args:
       run_dir: a run directory.
       num_envs: parallel eval envs (one episode each); default the run's ``eval_num_envs``.
       step: checkpoint env step; default the latest.
+      video: ``{"path", "episodes", "width", "height"}`` (None values: defaults; path
+        default ``RUN/videos/eval-<env_steps>.gif``) to also write a video of the first
+        ``episodes`` of these evaluation episodes.
 
     Returns:
       ``{"checkpoint": path, "env_steps": step, "eval/return_mean": ..., ...}``; with
@@ -1178,17 +1291,43 @@ def evaluate_run(run_dir: str | Path, num_envs: int | None = None, step: int | N
         except ValueError as e:
             raise UsageError(f"--episodes-envs: {one_line(e)}") from None
     run = dataclasses.replace(run, devices=1)  # evaluation is one program on one device
-    trainer = _build_trainer(algorithm, algo_config, run)
+    recorder, video_path = None, None
+    if video is not None:
+        from mpo_jax.cli.video import VideoSettings, video_format
+
+        video_path = Path(video["path"]) if video.get("path") else None
+        if video_path is not None:
+            video_format(video_path)
+            if video_path.exists():
+                raise UsageError(f"--video {video_path} exists; choose another path (nothing is overwritten)")
+        settings = VideoSettings(**{k: video[k] for k in ("episodes", "width", "height") if video.get(k) is not None})
+        recorder = video_recorder(algorithm, algo_config, run, settings)
+        trainer = recorder.trainer  # the same evaluation, its first episodes recorded
+    else:
+        trainer = _build_trainer(algorithm, algo_config, run)
     step, state, _, where, skipped = _restore_latest(paths, trainer, run, read_only=True, step=step,
                                                      check_host=check)
     key = eval_key(run.seed, _CLI_EVAL_COUNTER)
     compile_s = aot_compile(trainer.evaluate, state, key)
     t0 = time.perf_counter()
-    metrics = float_dict(jax.device_get(trainer.evaluate(state, key)))
+    if recorder is None:
+        metrics = float_dict(jax.device_get(trainer.evaluate(state, key)))
+    else:
+        metrics, frames, returns = recorder.record(state, key)
     metrics["eval/wall_s"] = time.perf_counter() - t0
     if compile_s is not None:
         metrics["eval/compile_s"] = compile_s
     result = {"checkpoint": str(where), "env_steps": step, "num_envs": run.eval_num_envs, **metrics}
+    if recorder is not None:
+        from mpo_jax.cli.video import free_path, write_video
+
+        try:  # a failed write is a RunWriteError: the CLI reports it, exit 74
+            path = video_path or free_path(paths.videos / f"eval-{step}.gif")
+            write_video(path, frames, recorder.renderer.fps)
+        finally:
+            recorder.close()
+        result["video"] = {"path": str(path), "frames": len(frames), "fps": round(recorder.renderer.fps, 3),
+                           "size": [int(frames[0].shape[1]), int(frames[0].shape[0])], "returns": returns}
     if skipped:
         result["skipped_checkpoints"] = [{"checkpoint": str(w), "reason": reason} for w, reason in skipped]
         result["note"] = skipped_note(skipped, where)
@@ -1201,6 +1340,10 @@ def format_eval(result: Mapping[str, Any]) -> str:
     for key, value in result.items():
         if key.startswith("eval/"):
             lines.append(f"  {key:<24} {value:.4f}" if isinstance(value, float) else f"  {key:<24} {value}")
+    if "video" in result:
+        v = result["video"]
+        lines.append(f"video {v['path']}: {v['frames']} frames of {v['size'][0]}x{v['size'][1]} at {v['fps']:g} fps, "
+                     f"episode return{'s' * (len(v['returns']) != 1)} " + ", ".join(f"{r:.2f}" for r in v["returns"]))
     return "\n".join(lines)
 
 

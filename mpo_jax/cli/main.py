@@ -52,6 +52,27 @@ def _non_negative_count(text: str) -> int:
     return value
 
 
+def _video_size(text: str) -> tuple[int, int]:
+    w, x, h = text.lower().partition("x")
+    try:
+        if not x:
+            raise ValueError
+        return int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is invalid; allowed: WIDTHxHEIGHT in pixels, e.g. 320x240") from None
+
+
+def _video_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--video-episodes", type=_count, metavar="K",
+                   help="episodes per video, one after another (default 1; at most the eval envs)")
+    p.add_argument("--video-size", type=_video_size, metavar="WxH", help="frame size in pixels (default 256x256)")
+
+
+def _video_options(args: argparse.Namespace) -> dict:
+    size = args.video_size or (None, None)
+    return {"episodes": args.video_episodes, "width": size[0], "height": size[1]}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,
@@ -94,6 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where log points go besides metrics.jsonl (always written): a comma-separated list of "
                    "jsonl, tensorboard, wandb (default: jsonl,tensorboard; on --resume: the run's own). wandb: pip "
                    "install 'mpo_jax[wandb]'; WANDB_PROJECT, WANDB_ENTITY, WANDB_MODE=offline apply")
+    t.add_argument("--video-every-env-steps", type=_non_negative_count, metavar="N",
+                   help="a video of evaluation episodes at every N env steps and at the end, into RUN/videos/ "
+                   "(GIF), TensorBoard and W&B (0: none; a resume keeps the run's setting)")
+    _video_flags(t)
     t.add_argument("--no-progress", action="store_true",
                    help="no progress bar; print a line per log point (as when stdout is not a terminal): "
                    "env steps, steps/s, ETA, the last evaluation, losses")
@@ -104,6 +129,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parallel eval environments, one episode each (default: the run's eval_num_envs)")
     e.add_argument("--step", type=_count, metavar="N", help="checkpoint env step (default: latest)")
     e.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    e.add_argument("--video", nargs="?", const="", default=None, metavar="PATH",
+                   help="also render the first evaluation episodes into a video: PATH.gif or PATH.mp4 (MP4: pip "
+                   "install 'mpo_jax[video]'); default RUN/videos/eval-<env_steps>.gif")
+    _video_flags(e)
 
     c = sub.add_parser("control", help="trajectory optimisation: iLQR, LQR with fitted local models (LQR-FLM), "
                        "guided policy search (GPS: a neural policy trained from LQR-FLM's local controllers), "
@@ -180,6 +209,11 @@ def _train(args: argparse.Namespace) -> int:
     from mpo_jax.cli.progress import make_progress
 
     _initialize_distributed(args)
+    video = {"every_env_steps": args.video_every_env_steps, **_video_options(args)}
+    if args.resume or any(v is not None for v in video.values()):
+        from mpo_jax.cli.video import choose_gl_backend
+
+        choose_gl_backend()  # before mujoco is imported (by a brax: or dmc: env)
     if args.resume:
         conflicting = [flag for flag, value in (
             ("--algo", args.algo), ("--env", args.env), ("--seed", args.seed),
@@ -191,12 +225,13 @@ def _train(args: argparse.Namespace) -> int:
                 f"{conflicting[0]} cannot be combined with --resume: a resumed run keeps its saved "
                 "config (only --steps and --devices may change)"
             )
-        prepared = driver.prepare_resume(args.resume, steps=args.steps, devices=args.devices, loggers=args.logger)
+        prepared = driver.prepare_resume(args.resume, steps=args.steps, devices=args.devices, loggers=args.logger,
+                                         video=video)
     else:
         prepared = driver.prepare_new_run(
             algo=args.algo, env=args.env, steps=args.steps, seed=args.seed,
             num_envs=args.num_envs, out=args.out, overrides=args.overrides, preset=args.preset or "auto",
-            devices=args.devices, loggers=args.logger,
+            devices=args.devices, loggers=args.logger, video=video,
         )
     result = driver.train(prepared, progress=make_progress(enabled=not args.no_progress))
     if result.exit_code != errors.EXIT_OK:
@@ -209,7 +244,15 @@ def _eval(args: argparse.Namespace) -> int:
 
     from mpo_jax.cli.metrics import first_non_finite
 
-    result = driver.evaluate_run(args.run_dir, num_envs=args.episodes_envs, step=args.step)
+    video = None
+    if args.video is not None:
+        from mpo_jax.cli.video import choose_gl_backend
+
+        choose_gl_backend()  # before mujoco is imported (by a brax: or dmc: env)
+        video = {"path": args.video or None, **_video_options(args)}
+    elif args.video_episodes is not None or args.video_size is not None:
+        raise UsageError("--video-episodes and --video-size go with --video")
+    result = driver.evaluate_run(args.run_dir, num_envs=args.episodes_envs, step=args.step, video=video)
     if "note" in result:
         print(f"{PROG}: {result['note']}", file=sys.stderr)
     print(driver.format_eval_json(result) if args.json else driver.format_eval(result))

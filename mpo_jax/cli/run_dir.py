@@ -9,6 +9,8 @@
       checkpoints/<env_steps>/   orbax checkpoints (TrainState + host state)
       learning_curve.png  eval return vs env steps (written at the end)
       summary.json        status, final numbers, last checkpoint (written at the end)
+      videos/             train-<env_steps>.gif (--video-every-env-steps), eval-<env_steps>.gif (eval --video)
+      wandb/              W&B's own files (--logger wandb)
       corrupt_checkpoints/<env_steps>/   checkpoints a resume found damaged (moved, not deleted)
       .mpo-jax.lock       held (flock) by the process writing the run (mpo_jax.cli.run_lock)
 """
@@ -60,6 +62,10 @@ class RunPaths:
     @property
     def summary(self) -> Path:
         return self.root / "summary.json"
+
+    @property
+    def videos(self) -> Path:
+        return self.root / "videos"
 
     @property
     def corrupt_checkpoints(self) -> Path:
