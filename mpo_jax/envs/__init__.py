@@ -12,11 +12,14 @@ auto-reset and time-limit semantics, and :class:`Transition` for the fields.
 
 from mpo_jax.envs.core import EnvSpec, Task, Transition, VecEnvState
 from mpo_jax.envs.evaluation import evaluate_episodes
+from mpo_jax.envs.multitask import MultiTaskState, MultiTaskVecEnv
 from mpo_jax.envs.registry import check_task, list_envs, make_env, print_env_list
 from mpo_jax.envs.wrappers import VecEnv
 
 __all__ = [
     "EnvSpec",
+    "MultiTaskState",
+    "MultiTaskVecEnv",
     "Task",
     "Transition",
     "VecEnv",

@@ -22,7 +22,9 @@ def test_builtin_tasks_build():
         ("pendulum", r"'<prefix>:<name>'.*builtin:pendulum"),
         ("gym:pendulum", r"unknown task prefix 'gym'.*\['builtin', 'brax', 'dmc'\]"),
         ("bultin:pendulum", r"did you mean 'builtin:pendulum'"),
-        ("builtin:pendulm", r"unknown builtin task 'pendulm'\. Did you mean builtin:pendulum\?.*Available builtin tasks: cartpole, cartpole_swingup, catch, pendulum, point_mass"),
+        ("builtin:pendulm", r"unknown builtin task 'pendulm'\. Did you mean builtin:pendulum, builtin:pendulum_no_velocity\?"
+                            r".*Available builtin tasks: cartpole, cartpole_no_velocity, cartpole_swingup, catch, "
+                            r"pendulum, pendulum_no_velocity, point_mass"),
         ("builtin:Point_Mass", r"Did you mean builtin:point_mass"),
         ("builtin:", r"unknown builtin task ''"),
     ],

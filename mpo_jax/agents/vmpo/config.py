@@ -28,6 +28,15 @@ class VMPOConfig:
     # mean are clipped to the box when they reach the env). A tanh mean pinned at +-1 has almost no
     # gradient (policy/mean_saturated tells how often it is there).
     tanh_mean: bool = True
+    # "mlp": the heads read the torso's features of the observation alone. "lstm" (the paper's agent,
+    # its Fig. 5b): the torso (policy_hidden_sizes) feeds an LSTM that also reads the previous action and
+    # reward, and both heads read its output (needs shared_torso=True); the LSTM state is reset at
+    # episode starts, carried across chunks and checkpointed, and the learner reruns the LSTM over each
+    # rollout from the state the rollout started with (minibatches of whole env sequences). The value
+    # then shares the network: popart=True keeps its gradient at the policy's scale (without it the
+    # LSTM agent barely learnt builtin:cartpole_no_velocity, docs/notes/2026-12-24-vmpo-lstm.md).
+    core: str = "mlp"
+    lstm_size: int = 128  # LSTM units (core="lstm")
 
     # Batch shape (static).
     unroll_length: int = 32  # steps per env per iteration (Brax PPO tuned: 30; paper: 40 for control)
@@ -79,6 +88,8 @@ class VMPOConfig:
     # Values for fields added after runs were saved without them (mpo_jax.configs.saved_defaults):
     # a run directory or checkpoint record without ``dual_parametrization`` was trained with softplus.
     LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {"dual_parametrization": "softplus"}
+    # make_trainer takes a multi-task env (mpo_jax.envs.MultiTaskVecEnv, task strings joined by ",").
+    MULTI_TASK: ClassVar[bool] = True
 
     def __post_init__(self):
         def need(cond: bool, field: str, allowed: str):
@@ -88,6 +99,11 @@ class VMPOConfig:
             sizes = getattr(self, f)
             need(len(sizes) >= 1 and all(int(s) >= 1 for s in sizes), f, "a non-empty tuple of positive ints")
         need(self.activation in ("elu", "relu", "swish", "tanh", "gelu"), "activation", "elu, relu, swish, tanh, gelu")
+        need(self.core in ("mlp", "lstm"), "core", "mlp, lstm")
+        need(int(self.lstm_size) >= 1, "lstm_size", ">= 1")
+        if self.core == "lstm":
+            need(self.shared_torso, "shared_torso",
+                 "True with core='lstm' (one torso and LSTM feed the policy and the value heads)")
         need(self.init_std > 0, "init_std", "> 0")
         need(0 <= self.min_std < self.init_std, "min_std", "0 <= min_std < init_std")
         for f in ("unroll_length", "num_epochs", "num_minibatches", "iterations_per_chunk", "target_update_period"):
