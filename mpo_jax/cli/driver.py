@@ -24,6 +24,7 @@ import json
 import math
 import os
 import shutil
+import threading
 import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -737,6 +738,29 @@ def aot_compile(fn: Any, *args: Any) -> float | None:
     return time.perf_counter() - t0
 
 
+class _CompileAhead:
+    """:func:`aot_compile` of ``fn(*args)`` in a daemon thread; :meth:`result` waits for it and
+    returns its seconds (None for a function that is not jitted) or raises what it raised."""
+
+    def __init__(self, fn: Any, *args: Any):
+        self._out: list[Any] = []
+        self._thread = threading.Thread(target=self._run, args=(fn, args), name="mpo-jax-compile", daemon=True)
+        self._thread.start()
+
+    def _run(self, fn: Any, args: tuple) -> None:
+        try:
+            self._out.append((aot_compile(fn, *args), None))
+        except BaseException as e:  # handed to the caller by result()
+            self._out.append((None, e))
+
+    def result(self) -> float | None:
+        self._thread.join()
+        seconds, error = self._out[0]
+        if error is not None:
+            raise error
+        return seconds
+
+
 def write_config_doc(prepared: PreparedRun) -> None:
     run = prepared.run_config
     tracked: dict[str, Any] = {"loggers": list(prepared.loggers)}
@@ -922,6 +946,7 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
         saved_at: int | None = env_steps
     else:
         try:
+            progress.message("initialising (env reset, parameters, replay prefill where the algorithm has one) ...")
             state = trainer.init(jax.random.PRNGKey(run.seed))
         except BaseException as e:  # e.g. the first env reset or replay prefill fails: say so in the run dir
             drop_wandb()
@@ -1023,10 +1048,16 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
             )
             for note in prepared.notes:
                 progress.message(note)
-            progress.message("compiling train_chunk ...")
+            # The evaluation compiles in a second thread while this one compiles the chunk (XLA
+            # releases the GIL: on a multi-core host the two take about as long as the longer one);
+            # it finishes before the first chunk runs, which donates the state it was lowered with.
+            progress.message("compiling train_chunk and the evaluation ...")
+            eval_compile = _CompileAhead(trainer.evaluate, state, eval_key(run.seed, int(host["eval_counter"])))
             compile_s = aot_compile(trainer.train_chunk, state)
+            eval_compile_s = eval_compile.result()
             if compile_s is not None:
-                progress.message(f"compiled train_chunk in {compile_s:.1f}s")
+                progress.message(f"compiled train_chunk in {compile_s:.1f}s"
+                                 + (f", the evaluation in {eval_compile_s:.1f}s beside it" if eval_compile_s else ""))
             first_chunk_is_compile = compile_s is None
             summary["compile_s"] = compile_s
             pending_first_record = {"train/compile_s": compile_s} if compile_s is not None else {}
@@ -1081,7 +1112,7 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
                     key = eval_key(run.seed, int(host["eval_counter"]))
                     record_eval_compile = None
                     if not eval_compiled:
-                        record_eval_compile = aot_compile(trainer.evaluate, state, key)
+                        record_eval_compile = eval_compile_s
                         eval_compiled = True
                     t_eval = time.perf_counter()
                     eval_metrics = float_dict(jax.device_get(trainer.evaluate(state, key)))

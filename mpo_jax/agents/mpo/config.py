@@ -234,6 +234,9 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "policy_learning_rate": 1e-3,
             "target_update_period": 0,
             "target_update_tau": 0.01,
+            # A linear mean (the Gaussian sample clipped to the box): ahead of the tanh mean on every
+            # CPU task measured (benchmarks/RESULTS.md, "MPO's cpu preset: the policy mean").
+            "tanh_mean": False,
         },
     },
     "gpu": {"run": {"num_envs": 128}, "algo": {}},
