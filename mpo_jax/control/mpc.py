@@ -40,7 +40,6 @@ import dataclasses
 import math
 from typing import Callable, NamedTuple
 
-import chex
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -296,10 +295,10 @@ def make_mppi(problem: ControlProblem, config: MPPIConfig = MPPIConfig()) -> Con
     so a plan never costs the model more than its warm start
     (``plan_cost <= warm_cost``). Non-finite sample costs get weight 0.
 
-    Measured with the defaults (``tests/control/test_mpc.py``, the 2026-12-24
-    note): it swings the builtin pendulum up and holds it within a few degrees
-    of upright (iLQR-MPC holds it exactly); it did not swing the builtin
-    cart-pole up with up to 512 samples.
+    Measured with the defaults (``docs/notes/2026-12-24-mpc.md``): it swings the
+    builtin pendulum up and holds it within a few degrees of upright (iLQR-MPC
+    holds it exactly); no setting tried there (up to 512 samples) swung the
+    builtin cart-pole up.
     """
     if not isinstance(config, MPPIConfig):
         raise ValueError(f"config must be an MPPIConfig, got {type(config).__name__}")
@@ -357,7 +356,6 @@ def make_closed_loop(problem: ControlProblem, controller: Controller, num_steps:
     plant = problem.dynamics if plant is None else plant
 
     def run(x0: jax.Array, us_init: jax.Array, key: jax.Array) -> ClosedLoop:
-        chex.assert_shape(key, (2,))
         k_init, k_steps = jax.random.split(key)
         state = controller.init(x0, us_init, k_init)
 
@@ -368,7 +366,8 @@ def make_closed_loop(problem: ControlProblem, controller: Controller, num_steps:
             return (plant(x, u, t), state), (x, u, problem.cost(x, u, t), info)
 
         (x_last, _), (xs, us, step_costs, info) = lax.scan(
-            body, (jnp.asarray(x0, us_init.dtype), state), (jnp.arange(num_steps), jax.random.split(k_steps, num_steps)))
+            body, (jnp.asarray(x0, us_init.dtype), state),
+            (jnp.arange(num_steps), jax.random.split(k_steps, num_steps)))
         xs = jnp.concatenate([xs, x_last[None]], axis=0)
         cost = jnp.sum(step_costs) + problem.final_cost(x_last)
         return ClosedLoop(xs=xs, us=us, step_costs=step_costs, cost=cost, info=info)

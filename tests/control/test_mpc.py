@@ -219,7 +219,8 @@ def test_bad_shapes_raise():
     problem = tasks.point_mass(horizon=5)
     for controller in (mpc.make_ilqr_mpc(problem), mpc.make_mppi(problem)):
         key = jax.random.PRNGKey(0)
-        with pytest.raises(ValueError, match=r"actions must have shape \(5, 2\) \(horizon, action size\), got \(4, 2\)"):
+        with pytest.raises(ValueError, match=r"actions must have shape \(5, 2\) \(horizon, action size\), "
+                                             r"got \(4, 2\)"):
             controller.init(problem.x0, jnp.zeros((4, 2)), key)
         with pytest.raises(ValueError, match=r"state must have shape \(4,\), got \(3,\)"):
             controller.init(jnp.zeros((3,)), jnp.zeros((5, 2)), key)
