@@ -16,11 +16,13 @@ Modules:
   ``tasks``            differentiable task definitions built on ``envs.builtin``.
   ``mjx_tasks``        problems whose dynamics is a MuJoCo MJX step (small MJCF
                        pendulum and cart-pole; ``mujoco`` is imported on use).
+  ``mpc``              receding-horizon control: warm-started iLQR (``make_ilqr_mpc``) and
+                       MPPI (``make_mppi``), and the closed loop that runs either.
 """
 
 import importlib as _importlib
 
-_SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "gps", "dagger", "tasks", "mjx_tasks")
+_SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "gps", "dagger", "tasks", "mjx_tasks", "mpc")
 __all__ = list(_SUBMODULES)
 
 

@@ -132,9 +132,9 @@ def test_receding_horizon_options_are_checked_before_compiling():
     (["control", "--method", "lqr-flm", "--horizon", "1", "--samples", "2"],
      "samples x horizon = 2 x 1 transitions are fewer than the 4 mixture components"),
     (["control", "--samples", "4", "--fixed-epsilon"],
-     "--samples (lqr-flm/gps/dagger/plato only), --fixed-epsilon (lqr-flm only): not an option of --method ilqr"),
+     "--samples (lqr-flm/gps/dagger/plato/mppi only), --fixed-epsilon (lqr-flm only): not an option of --method ilqr"),
     (["control", "--method", "lqr-flm", "--conditions", "3"],
-     "--conditions (gps/dagger/plato only): not an option of --method lqr-flm"),
+     "--conditions (gps/dagger/plato/mpc/mppi only): not an option of --method lqr-flm"),
     (["control", "--method", "dagger", "--epsilon", "0.5"],
      "--epsilon (lqr-flm/gps only): not an option of --method dagger"),
     (["control", "--method", "gps", "--fixed-epsilon"],
@@ -209,3 +209,12 @@ def test_samples_default_is_the_methods_library_default(method, expected):
 
     assert ControlRunConfig(method=method).num_samples == expected
     assert ControlRunConfig(method=method, num_samples=3).num_samples == 3
+
+
+def test_receding_horizon_batch_and_sample_flags_reach_the_planner(tmp_path):
+    out = tmp_path / "mppi"
+    assert main(["control", "--method", "mppi", "--env", "builtin:pendulum", "--horizon", "10", "--iterations", "3",
+                 "--samples", "8", "--conditions", "2", "--out", str(out)]) == 0
+    config = json.loads((out / "config.json").read_text())
+    flat = json.dumps(config)
+    assert '"num_samples": 8' in flat and '"conditions": 2' in flat, flat
