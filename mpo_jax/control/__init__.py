@@ -18,11 +18,14 @@ Modules:
                        pendulum and cart-pole; ``mujoco`` is imported on use).
   ``mpc``              receding-horizon control: warm-started iLQR (``make_ilqr_mpc``) and
                        MPPI (``make_mppi``), and the closed loop that runs either.
+  ``dynamics_model``   a global neural dynamics model (an ensemble of MLPs) fitted on
+                       all transitions, usable as a problem's differentiable dynamics.
 """
 
 import importlib as _importlib
 
-_SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "gps", "dagger", "tasks", "mjx_tasks", "mpc")
+_SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "gps", "dagger", "tasks", "mjx_tasks", "mpc",
+               "dynamics_model")
 __all__ = list(_SUBMODULES)
 
 
