@@ -20,12 +20,14 @@ Modules:
                        MPPI (``make_mppi``), and the closed loop that runs either.
   ``dynamics_model``   a global neural dynamics model (an ensemble of MLPs) fitted on
                        all transitions, usable as a problem's differentiable dynamics.
+  ``model_based_mpc``  iLQR-MPC planning on that model against the plant, the visited
+                       transitions aggregated and the model refitted each round.
 """
 
 import importlib as _importlib
 
 _SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "gps", "dagger", "tasks", "mjx_tasks", "mpc",
-               "dynamics_model")
+               "dynamics_model", "model_based_mpc")
 __all__ = list(_SUBMODULES)
 
 
