@@ -249,6 +249,9 @@ def _build_trainer(algorithm: registry.Algorithm, algo_config: Any, run: RunConf
     except (ValueError, KeyError) as e:
         text = str(e.args[0]) if isinstance(e, KeyError) and e.args else one_line(e)
         raise UsageError(f"env {run.env!r}: {text}") from None
+    if getattr(env, "num_tasks", 1) > 1 and not getattr(algorithm.config_cls, "MULTI_TASK", False):
+        raise UsageError(f"env {run.env!r} is several tasks (a multi-task env); {algorithm.name} trains on one task, "
+                         "allowed: one task string, or --algo vmpo")
     if wrap_eval_env is not None:
         eval_env = wrap_eval_env(eval_env)
     try:

@@ -8,6 +8,10 @@ Usage::
 
 See :func:`make_env` for task strings and options, :class:`VecEnv` for the
 auto-reset and time-limit semantics, and :class:`Transition` for the fields.
+Task strings joined by commas (``make_env("builtin:pendulum,builtin:point_mass",
+64)``) give a :class:`MultiTaskVecEnv`: every task's envs stepped in the same
+program, observations zero-padded, actions and task ids as in
+:mod:`mpo_jax.envs.multitask`.
 """
 
 from mpo_jax.envs.core import EnvSpec, Task, Transition, VecEnvState

@@ -1,5 +1,8 @@
 """Task strings -> :class:`VecEnv`: ``builtin:<name>``, ``brax:<name>``, ``dmc:<Name>``.
 
+Several task strings joined by commas (``builtin:pendulum,builtin:cartpole_swingup``)
+give one :class:`~mpo_jax.envs.multitask.MultiTaskVecEnv` over all of them.
+
 All arguments are validated here, in Python, before anything is traced or
 compiled. Brax and MuJoCo Playground are imported only when one of their tasks
 (or the full task list) is requested.
@@ -12,6 +15,7 @@ import functools
 import inspect
 
 from mpo_jax.envs.builtin import BUILTIN_TASKS
+from mpo_jax.envs.multitask import SEPARATOR, MultiTaskVecEnv, split_tasks
 from mpo_jax.envs.playground_adapter import IMPLS
 from mpo_jax.envs.wrappers import RESET_MODES, VecEnv
 
@@ -99,8 +103,22 @@ def _parse_task(task: str) -> tuple[str, str]:
 
 def check_task(task: str) -> None:
     """Raises ValueError (naming the allowed tasks and close matches) unless ``task`` is
-    a task string :func:`make_env` knows; builds nothing."""
+    a task string :func:`make_env` knows (or comma-separated distinct ones); builds nothing."""
+    if isinstance(task, str) and SEPARATOR in task:
+        _check_multi_task(split_tasks(task))
+        return
     _parse_task(task)
+
+
+def _check_multi_task(tasks: list[str]) -> None:
+    for t in tasks:
+        if not t:
+            raise ValueError(f"make_env: empty task in the multi-task list {SEPARATOR.join(tasks)!r}; "
+                             "allowed: task strings joined by ',' such as 'builtin:pendulum,builtin:cartpole_swingup'")
+        _parse_task(t)
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"make_env: the multi-task list {SEPARATOR.join(tasks)!r} names a task twice; "
+                         "allowed: distinct tasks")
 
 
 def _build_builtin(name: str, task_kwargs: dict):
@@ -135,7 +153,10 @@ def make_env(
     Args:
       task: ``"builtin:<name>"``, ``"brax:<name>"`` (Brax env, MJX backend) or
         ``"dmc:<Name>"`` (MuJoCo Playground DM Control Suite). See :func:`list_envs`.
-      num_envs: number of parallel envs ``E`` >= 1.
+        Distinct task strings joined by ``,`` build a
+        :class:`~mpo_jax.envs.multitask.MultiTaskVecEnv` (``num_envs`` split evenly
+        between the tasks; the other options apply to each; no ``task_kwargs``).
+      num_envs: number of parallel envs ``E`` >= 1 (all tasks together).
       action_repeat: simulator steps per agent step, >= 1; rewards are summed.
       episode_length: time limit in agent steps; ``None`` uses the task's default
         (200 for ``builtin:pendulum``, 100 for ``builtin:point_mass``, 1000
@@ -151,7 +172,7 @@ def make_env(
         class, of the Brax env constructor, or Playground config overrides.
 
     Returns:
-      A :class:`VecEnv`.
+      A :class:`VecEnv` (a :class:`~mpo_jax.envs.multitask.MultiTaskVecEnv` for several tasks).
 
     Raises:
       ValueError: on an unknown prefix or name (with the allowed names and close
@@ -166,6 +187,19 @@ def make_env(
         raise ValueError(
             f"make_env: reset_mode must be one of {list(RESET_MODES)} or None, got {reset_mode!r}"
         )
+    if isinstance(task, str) and SEPARATOR in task:
+        tasks = split_tasks(task)
+        _check_multi_task(tasks)
+        if task_kwargs:
+            raise ValueError(f"make_env: a multi-task env takes no task keyword arguments, got {sorted(task_kwargs)}")
+        if num_envs % len(tasks):
+            raise ValueError(f"make_env: num_envs={num_envs} does not split over the {len(tasks)} tasks of {task!r}; "
+                             f"allowed: a multiple of {len(tasks)}")
+        return MultiTaskVecEnv([
+            make_env(t, num_envs // len(tasks), action_repeat=action_repeat, episode_length=episode_length,
+                     normalize_observations=normalize_observations, impl=impl, reset_mode=reset_mode)
+            for t in tasks
+        ])
     prefix, name = _parse_task(task)
     if prefix == "builtin":
         inner = _build_builtin(name, task_kwargs)
