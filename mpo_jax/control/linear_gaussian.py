@@ -371,3 +371,74 @@ def joint_samples(samples: Samples) -> jax.Array:
     """All ``[x_t; u_t; x_{t+1}]`` of all trajectories and steps, ``[N * T, D]`` (for :func:`fit_gmm`)."""
     w = _joint(samples)
     return w.reshape(-1, w.shape[-1])
+
+
+class ModelPrior(NamedTuple):
+    """A global dynamics model as the prior of the per-step fits (seed 004, "linearised model").
+
+    Attributes:
+      dynamics: ``(x [X], u [U], t []) -> x_next [X]``, differentiable (e.g.
+        :func:`mpo_jax.control.dynamics_model.make_dynamics`).
+      residual_cov: ``[X, X]`` covariance of the model's one-step residuals.
+    """
+
+    dynamics: Callable
+    residual_cov: jax.Array
+
+
+def niw_prior_from_model(prior: ModelPrior, w_t: jax.Array, t: jax.Array, strength: float = 1.0,
+                         regularisation: float = 1e-4, tolerance: float = 10.0) -> NIWPrior:
+    """Prior for one step from the model linearised at the step's mean state-action (seed 004).
+
+    With ``z̄`` the mean of the step's ``[x_t; u_t]``, ``J = df/dz (z̄)`` ``[X, Z]`` and
+    ``Sigma_zz`` the step's empirical state-action covariance (plus ``regularisation``
+    on the diagonal, so directions the samples do not span take ``J``)::
+
+        mu0    = [z̄; f(z̄)]
+        Sigma0 = [[Sigma_zz,      Sigma_zz J^T],
+                  [J Sigma_zz,  J Sigma_zz J^T + residual_cov]]
+
+    and ``Phi = n0 Sigma0``, ``m = n0 = strength`` as :func:`niw_prior_from_gmm` -- unless
+    its linearisation mispredicts the step's own samples: with ``e`` their mean squared
+    error ``|x_{t+1} - f(z̄) - J (z_t - z̄)|^2`` and ``r = tr(residual_cov)``, the strength
+    is multiplied by ``min(1, tolerance r / e)``, so a model of another system (its
+    error far above its own residuals) fades out and the fit becomes the data's
+    (``tolerance=inf``: the seed's fixed strength). The linearisation, not the model
+    itself, is tested: near the pendulum's bottom a model with the wrong gravity
+    predicts the next state well (``sin theta ~ 0``) while its ``J`` is wrong. The conditional mean of the
+    posterior is ``(n0 J + N F_hat) / (n0 + N)`` when the samples span ``z``: a wrong
+    ``J`` at full strength would bias every fit by ``n0 / (n0 + N)``.
+    """
+    X = prior.residual_cov.shape[0]
+    Z = w_t.shape[-1] - X
+    z = w_t[:, :Z]
+    z_bar, S = _empirical(z)
+    S = S + regularisation * jnp.eye(Z, dtype=w_t.dtype)
+
+    def f(z):
+        return prior.dynamics(z[:X], z[X:], t)
+
+    J = jax.jacfwd(f)(z_bar)
+    mu0 = jnp.concatenate([z_bar, f(z_bar)])
+    SJ = S @ J.T
+    sigma0 = jnp.block([[S, SJ], [SJ.T, J @ SJ + prior.residual_cov]])
+    linearised = mu0[Z:] + (z - z_bar) @ J.T
+    error = jnp.mean(jnp.sum(jnp.square(w_t[:, Z:] - linearised), axis=-1))
+    weight = jnp.minimum(1.0, tolerance * jnp.trace(prior.residual_cov) / jnp.maximum(error, 1e-30))
+    n0 = jnp.asarray(strength, w_t.dtype) * weight.astype(w_t.dtype)
+    return NIWPrior(mu0=mu0, Phi=n0 * sigma0, m=n0, n0=n0)
+
+
+def fit_dynamics_with_model_prior(samples: Samples, prior: ModelPrior, strength: float = 1.0,
+                                  tolerance: float = 10.0) -> LinearGaussianDynamics:
+    """Bayesian per-step fit as :func:`fit_dynamics_with_prior`, the prior from a global model
+    (:func:`niw_prior_from_model`) instead of a mixture."""
+    X, U = samples.xs.shape[-1], samples.us.shape[-1]
+    w = jnp.swapaxes(_joint(samples), 0, 1)  # [T, N, D]
+
+    def one_step(w_t, t):
+        mu, sigma = niw_posterior(niw_prior_from_model(prior, w_t, t, strength, tolerance=tolerance), w_t)
+        return _condition(mu, sigma, X + U)
+
+    F, f, cov = jax.vmap(one_step)(w, jnp.arange(w.shape[0]))
+    return LinearGaussianDynamics(F=F, f=f, cov=cov)

@@ -45,6 +45,11 @@ class LQRFLMConfig(NamedTuple):
       dynamics_noise_floor: added to the fitted dynamics covariance's diagonal.
       adapt_epsilon: adapt the bound from predicted vs actual improvement.
       epsilon_min, epsilon_max: range of the adapted bound.
+      prior: prior of the per-step dynamics fits: ``"gmm"`` (the mixture above),
+        ``"model"`` (a global model's linearisation, :func:`lg.niw_prior_from_model`;
+        give the model to :func:`make_lqr_flm_step`) or ``"none"`` (least squares).
+      model_prior_tolerance: the model prior fades where the model's error on a
+        step's samples exceeds this many times its residuals (``inf``: never).
     """
 
     num_samples: int = 8
@@ -58,6 +63,8 @@ class LQRFLMConfig(NamedTuple):
     adapt_epsilon: bool = False
     epsilon_min: float = 1e-2
     epsilon_max: float = 1e2
+    prior: str = "gmm"
+    model_prior_tolerance: float = 10.0
 
 
 class LQRFLMState(NamedTuple):
@@ -206,14 +213,25 @@ def quadratise_cost(problem: ControlProblem, z_bar: jax.Array, x_final: jax.Arra
     return C, c, V, v, constant
 
 
-def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConfig()):
+PRIORS = ("gmm", "model", "none")
+
+
+def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConfig(),
+                      model_prior: lg.ModelPrior | None = None):
     """Builds ``step(key, state: LQRFLMState) -> (new_state, LQRFLMMetrics)``, jittable.
 
     Args:
       problem: a :class:`ControlProblem`; its ``dynamics`` play the real system
         (only sampled, never differentiated), its cost is quadratised.
       config: :class:`LQRFLMConfig`.
+      model_prior: the :class:`lg.ModelPrior` of ``config.prior="model"`` (a global
+        dynamics model and its residual covariance); only with that prior.
     """
+    if config.prior not in PRIORS:
+        raise ValueError(f"LQRFLMConfig.prior={config.prior!r} is invalid; allowed: {', '.join(PRIORS)}")
+    if (config.prior == "model") != (model_prior is not None):
+        raise ValueError(f"LQRFLMConfig.prior={config.prior!r} " + (
+            "needs model_prior (a linear_gaussian.ModelPrior)" if model_prior is None else "takes no model_prior"))
     if config.num_samples < 2:
         raise ValueError(f"LQRFLMConfig.num_samples must be >= 2, got {config.num_samples}")
     if not isinstance(config.prior_history, int) or config.prior_history < 1:
@@ -242,8 +260,17 @@ def make_lqr_flm_step(problem: ControlProblem, config: LQRFLMConfig = LQRFLMConf
         window = jnp.concatenate([joint, state.prior_samples[:kept]])
         window_weights = jnp.concatenate([jnp.ones((joint.shape[0],), state.prior_weights.dtype),
                                           state.prior_weights[:kept]])
-        gmm = lg.fit_gmm(k_gmm, window, config.num_components, config.em_iterations, sample_weights=window_weights)
-        dyn = fit_local_dynamics(samples, gmm, config.prior_strength, config.dynamics_noise_floor)
+        if config.prior == "gmm":
+            gmm = lg.fit_gmm(k_gmm, window, config.num_components, config.em_iterations,
+                             sample_weights=window_weights)
+            dyn = fit_local_dynamics(samples, gmm, config.prior_strength, config.dynamics_noise_floor)
+        else:
+            if config.prior == "model":
+                dyn = lg.fit_dynamics_with_model_prior(samples, model_prior, config.prior_strength,
+                                                       config.model_prior_tolerance)
+            else:
+                dyn = lg.fit_dynamics_least_squares(samples)
+            dyn = dyn._replace(cov=dyn.cov + config.dynamics_noise_floor * jnp.eye(X, dtype=dyn.cov.dtype))
         z_bar = jnp.mean(jnp.concatenate([samples.xs[:, :-1], samples.us], -1), axis=0)
         C, c, V, v, constant = quadratise_cost(problem, z_bar, jnp.mean(samples.xs[:, -1], axis=0))
         mu_x0, sigma_x0 = initial_state_gaussian(x0s, config.dynamics_noise_floor)
