@@ -1,6 +1,6 @@
 """``mpo-jax control``: trajectory optimisation runs (iLQR, LQR with fitted local models,
 guided policy search, DAgger and PLATO with iLQR experts) and receding-horizon control
-(iLQR-MPC, MPPI).
+(iLQR-MPC, MPPI), and iLQR-MPC on a learned dynamics model (mbmpc).
 
 A run directory holds ``config.json``, ``metrics.jsonl`` (one record per
 iteration: ``control/cost`` and the method's own diagnostics), ``cost_curve.png``
@@ -21,6 +21,13 @@ as one vmapped batch; ``env_steps`` the transitions so far, steps x starts). The
 summary holds the closed loop's total cost, the builtin task's return (its own
 reward summed along the closed loop; ``mjx:`` tasks have none) and the control
 steps per second of the compiled batch (compilation timed apart).
+
+``mbmpc`` (:mod:`mpo_jax.control.model_based_mpc`) fits an ensemble dynamics model to
+``--samples`` random-control rollouts on the task, then for ``--iterations`` rounds
+runs iLQR-MPC planning ``--horizon`` steps on the model against the task from
+``--conditions`` starts and refits on all transitions so far; one record per round
+(``control/cost`` the mean total cost of the round's closed loops, ``env_steps`` the
+transitions the model was fitted on plus the round's own).
 """
 
 from __future__ import annotations
@@ -36,7 +43,7 @@ from mpo_jax.cli.errors import EXIT_NAN, EXIT_OK, UsageError
 from mpo_jax.cli.metrics import MetricsWriter, first_non_finite
 from mpo_jax.cli.run_dir import RunPaths, check_new_run_dir, claim_run_dir, default_run_dir, versions, write_json
 
-METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato", "mpc", "mppi")
+METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato", "mpc", "mppi", "mbmpc")
 SAMPLED = ("lqr-flm", "gps")  # methods that fit dynamics to rollouts
 RECEDING = ("mpc", "mppi")  # closed-loop receding-horizon control
 # --env name -> (module of mpo_jax.control, problem constructor). ``mjx:`` problems
@@ -49,6 +56,9 @@ TASKS = {
     "mjx:pendulum": ("mjx_tasks", "pendulum_swingup"),
     "mjx:cartpole_swingup": ("mjx_tasks", "cartpole_swingup"),
 }
+# mbmpc: the state dimensions its model sees as (sin, cos).
+ANGLE_DIMS = {"builtin:pendulum": (0,), "builtin:cartpole_swingup": (1,), "mjx:pendulum": (0,),
+              "mjx:cartpole_swingup": (1,)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,15 +69,17 @@ class ControlRunConfig:
     horizon: int = 100
     seed: int = 0
     epsilon: float = 1.0  # lqr-flm, gps: KL bound per iteration (gps: of each local controller to the policy)
-    # lqr-flm, gps, dagger, plato: rollouts per iteration (per condition but for lqr-flm); None = the
-    # method's library default (LQRFLMConfig 8, GPSConfig 5, DAggerConfig 4), resolved in __post_init__.
+    # lqr-flm, gps, dagger, plato: rollouts per iteration (per condition but for lqr-flm); mbmpc: random
+    # rollouts before the first fit; None = the method's library default (LQRFLMConfig 8, GPSConfig 5,
+    # DAggerConfig 4, ModelBasedMPCConfig 16), resolved in __post_init__.
     num_samples: int | None = None
     adapt_epsilon: bool = True  # lqr-flm: adapt the bound from predicted vs actual improvement
     action_std: float = 0.3  # lqr-flm, gps: std of the initial (local) controller
     # gps, dagger, plato: initial states the one policy is trained from (x0 and draws around it); mpc, mppi:
-    # starts run as one vmapped batch. None = 4 (mpc, mppi: 1), resolved in __post_init__.
+    # starts run as one vmapped batch; mbmpc: closed-loop starts per round. None = 4 (mpc, mppi: 1),
+    # resolved in __post_init__.
     conditions: int | None = None
-    condition_spread: float = 0.3  # gps, dagger, plato, mpc, mppi: std of those draws around the task's x0
+    condition_spread: float = 0.3  # gps, dagger, plato, mpc, mppi, mbmpc: std of those draws around the task's x0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -102,6 +114,11 @@ class ControlRunConfig:
                 planner_config(self)
             except ValueError as e:
                 raise UsageError(str(e)) from None
+        if self.method == "mbmpc":
+            try:
+                model_based_config(self)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
 
 
 def default_num_samples(method: str) -> int:
@@ -123,7 +140,23 @@ def default_num_samples(method: str) -> int:
         from mpo_jax.control.mpc import MPPIConfig
 
         return MPPIConfig().num_samples
+    if method == "mbmpc":
+        from mpo_jax.control.model_based_mpc import ModelBasedMPCConfig
+
+        return ModelBasedMPCConfig().random_rollouts
     return 1
+
+
+def model_based_config(config: ControlRunConfig):
+    """The :class:`mpo_jax.control.model_based_mpc.ModelBasedMPCConfig` of an ``mbmpc`` run: its
+    library defaults but for the rounds (``--iterations``), random rollouts (``--samples``),
+    starts (``--conditions``), their spread, the planning horizon and the task's angles."""
+    from mpo_jax.control import dynamics_model, model_based_mpc, mpc
+
+    return model_based_mpc.ModelBasedMPCConfig(
+        rounds=config.iterations, random_rollouts=config.num_samples, starts=config.conditions,
+        initial_state_std=config.condition_spread, mpc=mpc.MPCConfig(horizon=config.horizon),
+        model=dynamics_model.ModelConfig(angle_dims=ANGLE_DIMS.get(config.env, ())))
 
 
 def planner_config(config: ControlRunConfig):
@@ -262,6 +295,26 @@ def _dagger_records(config: ControlRunConfig):
     yield summary
 
 
+def _mbmpc_records(config: ControlRunConfig):
+    import jax
+    import numpy as np
+
+    from mpo_jax.control import model_based_mpc
+
+    start = time.perf_counter()
+    results = model_based_mpc.run(jax.random.PRNGKey(config.seed), _problem(config), model_based_config(config))
+    wall = time.perf_counter() - start
+    for i, r in enumerate(results):
+        costs = np.asarray(jax.device_get(r.closed_loop.cost))
+        visited = int(np.prod(r.closed_loop.us.shape[:2]))
+        yield {"env_steps": r.transitions + visited, "iteration": i + 1, "control/cost": float(np.mean(costs)),
+               "control/model_error": r.model_error, "control/dataset_size": float(r.transitions)}
+    last = results[-1].closed_loop
+    yield {"summary": {"rounds": config.iterations, "wall_s_including_compile": wall,
+                       "cost_per_start": [float(c) for c in np.asarray(last.cost)],
+                       "final_states": [[float(v) for v in x] for x in np.asarray(last.xs[:, -1])]}}
+
+
 def _builtin_rewards(env: str):
     """``reward(x [X], u [U]) -> []`` of a builtin task at the flat state of its control problem
     (:mod:`mpo_jax.control.tasks`; the task's action is ``tanh(u)``), or None for tasks without one."""
@@ -364,7 +417,7 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
     summary: dict[str, Any] = {"status": "done"}
     generator = {"ilqr": _ilqr_records, "lqr-flm": _lqr_flm_records, "gps": _gps_records,
                  "dagger": _dagger_records, "plato": _dagger_records, "mpc": _receding_records,
-                 "mppi": _receding_records}[config.method](config)
+                 "mppi": _receding_records, "mbmpc": _mbmpc_records}[config.method](config)
     # The closed loop has a record per control step: print about 20 of them.
     print_every = max(1, config.iterations // 20) if config.method in RECEDING else 1
     exit_code = EXIT_OK

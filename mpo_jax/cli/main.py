@@ -136,8 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("control", help="trajectory optimisation: iLQR, LQR with fitted local models (LQR-FLM), "
                        "guided policy search (GPS: a neural policy trained from LQR-FLM's local controllers), "
-                       "DAgger or PLATO (a neural policy imitating iLQR experts)")
-    c.add_argument("--method", default="ilqr", help="ilqr, lqr-flm, gps, dagger or plato")
+                       "DAgger or PLATO (a neural policy imitating iLQR experts), iLQR-MPC or MPPI, iLQR-MPC on a "
+                       "learned dynamics model (mbmpc)")
+    c.add_argument("--method", default="ilqr", help="ilqr, lqr-flm, gps, dagger, plato, mpc, mppi or mbmpc")
     c.add_argument("--env", default="builtin:pendulum",
                    help="builtin:pendulum, builtin:cartpole_swingup, builtin:point_mass, "
                         "mjx:pendulum or mjx:cartpole_swingup (MuJoCo MJX dynamics)")
@@ -149,12 +150,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lqr-flm, gps: KL bound per iteration and local controller (default 1.0)")
     c.add_argument("--samples", type=_count, default=None, metavar="N",
                    help="lqr-flm, gps, dagger, plato: rollouts per iteration (per condition but for lqr-flm); "
-                        "mppi: sampled plans per control step (default: the method's config, lqr-flm 8, gps 5, "
-                        "dagger/plato 4, mppi 128)")
+                        "mppi: sampled plans per control step; mbmpc: random rollouts before the first model fit "
+                        "(default: the method's config, lqr-flm 8, gps 5, dagger/plato 4, mppi 128, mbmpc 16)")
     c.add_argument("--fixed-epsilon", action="store_true", default=None, help="lqr-flm: do not adapt the KL bound")
     c.add_argument("--conditions", type=_count, default=None, metavar="M",
                    help="gps, dagger, plato: initial states the policy is trained from (default 4); mpc, mppi: "
-                        "starts controlled as one vmapped batch (default 1)")
+                        "starts controlled as one vmapped batch (default 1); mbmpc: closed-loop starts per round "
+                        "(default 4)")
     c.add_argument("--out", metavar="DIR", help="run directory (must be new or empty)")
     w = sub.add_parser("sweep", help="train every run of a sweep file (grid / random axes, tasks, seeds)",
                        description="Train a sweep: vmapped batches where configs differ only in seed and float "
@@ -405,10 +407,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             # An option given to a method that does not take it is refused by name (an unknown method is
             # left to ControlRunConfig, which lists the methods).
             options = [("--epsilon", "epsilon", args.epsilon, ("lqr-flm", "gps")),
-                       ("--samples", "num_samples", args.samples, ("lqr-flm", "gps", "dagger", "plato", "mppi")),
+                       ("--samples", "num_samples", args.samples,
+                        ("lqr-flm", "gps", "dagger", "plato", "mppi", "mbmpc")),
                        ("--fixed-epsilon", "adapt_epsilon", None if args.fixed_epsilon is None else False,
                         ("lqr-flm",)),
-                       ("--conditions", "conditions", args.conditions, ("gps", "dagger", "plato", "mpc", "mppi"))]
+                       ("--conditions", "conditions", args.conditions,
+                        ("gps", "dagger", "plato", "mpc", "mppi", "mbmpc"))]
             given = [option for option in options if option[2] is not None]
             refused = [option for option in given if args.method in METHODS and args.method not in option[3]]
             if refused:

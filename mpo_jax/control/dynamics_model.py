@@ -31,6 +31,7 @@ aggregation recompiles the epoch only when it crosses a power of two.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable, NamedTuple
 
@@ -233,6 +234,13 @@ def _make_epoch(config: ModelConfig, num_batches: int):
 _EPOCHS: dict = {}
 
 
+@functools.partial(jax.jit, static_argnames=("action", "angle_dims"))
+def _residual_cov(model, xs, us, next_xs, action, angle_dims):
+    r = next_xs - jax.vmap(lambda x, u: predict(model, x, u, action, angle_dims))(xs, us)
+    r = r - jnp.mean(r, axis=0)
+    return r.T @ r / xs.shape[0]
+
+
 def fit(key: jax.Array, xs, us, next_xs, config: ModelConfig = ModelConfig(),
         action: Callable = lambda u: u) -> tuple[DynamicsModel, FitInfo]:
     """Fits a fresh ensemble to transitions ``x -> x_next`` under control ``u``.
@@ -277,8 +285,6 @@ def fit(key: jax.Array, xs, us, next_xs, config: ModelConfig = ModelConfig(),
 
     model = DynamicsModel(params=params, in_mean=in_mean, in_std=in_std, out_mean=out_mean, out_std=out_std,
                           residual_cov=jnp.zeros((X, X), jnp.float32))
-    pred = jax.jit(jax.vmap(lambda x, u: predict(model, x, u, action, angle_dims)))(jnp.asarray(xs), jnp.asarray(us))
-    r = jnp.asarray(next_xs) - pred
-    r = r - jnp.mean(r, axis=0)
-    model = model._replace(residual_cov=r.T @ r / M)
+    model = model._replace(residual_cov=_residual_cov(model, jnp.asarray(xs), jnp.asarray(us), jnp.asarray(next_xs),
+                                                      action, angle_dims))
     return model, FitInfo(losses=losses)

@@ -108,6 +108,26 @@ def test_receding_horizon_control_swings_the_pendulum_up_and_prints_steps_per_se
     assert config["method"] == method and config["conditions"] == 1
 
 
+def test_model_based_mpc_through_the_cli(tmp_path, capsys):
+    # Plumbing only (the swing-up is tests/control/test_model_based_mpc.py): 2 rounds on the
+    # pendulum from 3 random rollouts and 1 start a round (300 and 420 rows: one padded size).
+    run = tmp_path / "mbmpc"
+    assert main(["control", "--method", "mbmpc", "--env", "builtin:pendulum", "--horizon", "10",
+                 "--iterations", "2", "--samples", "3", "--conditions", "1", "--out", str(run)]) == 0
+    assert "done: cost " in capsys.readouterr().out
+    records = _records(run)
+    assert [r["iteration"] for r in records] == [1, 2]
+    # Fitted on 3 x 100 random transitions, then those and the first round's 120.
+    assert [r["control/dataset_size"] for r in records] == [300, 420]
+    assert [r["env_steps"] for r in records] == [420, 540]
+    assert all(r["control/model_error"] >= 0 for r in records)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "done" and summary["rounds"] == 2 and len(summary["cost_per_start"]) == 1
+    assert math.isclose(summary["final_cost"], summary["cost_per_start"][0], rel_tol=1e-5)
+    config = json.loads((run / "config.json").read_text())["control_config"]
+    assert config["method"] == "mbmpc" and config["num_samples"] == 3 and config["conditions"] == 1
+
+
 def test_receding_horizon_options_are_checked_before_compiling():
     from mpo_jax.cli.control import ControlRunConfig
     from mpo_jax.cli.errors import UsageError
@@ -116,6 +136,12 @@ def test_receding_horizon_options_are_checked_before_compiling():
         ControlRunConfig(method="mppi", num_samples=1)
     assert ControlRunConfig(method="mppi").num_samples == 128  # MPPIConfig's default
     assert ControlRunConfig(method="mpc").conditions == 1 and ControlRunConfig(method="gps").conditions == 4
+    assert ControlRunConfig(method="mbmpc").num_samples == 16 and ControlRunConfig(method="mbmpc").conditions == 4
+    from mpo_jax.cli.control import model_based_config
+
+    mb = model_based_config(ControlRunConfig(method="mbmpc", iterations=3, horizon=40, condition_spread=0.2))
+    assert (mb.rounds, mb.random_rollouts, mb.starts, mb.initial_state_std, mb.mpc.horizon) == (3, 16, 4, 0.2, 40)
+    assert mb.model.angle_dims == (0,)  # the pendulum's angle as (sin, cos)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -132,15 +158,20 @@ def test_receding_horizon_options_are_checked_before_compiling():
     (["control", "--method", "lqr-flm", "--horizon", "1", "--samples", "2"],
      "samples x horizon = 2 x 1 transitions are fewer than the 4 mixture components"),
     (["control", "--samples", "4", "--fixed-epsilon"],
-     "--samples (lqr-flm/gps/dagger/plato/mppi only), --fixed-epsilon (lqr-flm only): not an option of --method ilqr"),
+     "--samples (lqr-flm/gps/dagger/plato/mppi/mbmpc only), --fixed-epsilon (lqr-flm only): not an option of "
+     "--method ilqr"),
     (["control", "--method", "lqr-flm", "--conditions", "3"],
-     "--conditions (gps/dagger/plato/mpc/mppi only): not an option of --method lqr-flm"),
+     "--conditions (gps/dagger/plato/mpc/mppi/mbmpc only): not an option of --method lqr-flm"),
     (["control", "--method", "dagger", "--epsilon", "0.5"],
      "--epsilon (lqr-flm/gps only): not an option of --method dagger"),
     (["control", "--method", "gps", "--fixed-epsilon"],
      "--fixed-epsilon (lqr-flm only): not an option of --method gps"),
     (["control", "--method", "gps", "--conditions", "0"], "conditions=0 is invalid; allowed: >= 1"),
     (["control", "--method", "gps", "--samples", "1"], "num_samples must be >= 2 for gps"),
+    (["control", "--method", "mbmpc", "--epsilon", "0.5"],
+     "--epsilon (lqr-flm/gps only): not an option of --method mbmpc"),
+    (["control", "--method", "mbmpc", "--fixed-epsilon"],
+     "--fixed-epsilon (lqr-flm only): not an option of --method mbmpc"),
 ])
 def test_bad_control_input_exits_2(argv, message, capsys, tmp_path):
     out = tmp_path / "run"
