@@ -128,10 +128,6 @@ def _mlp(params, z: jax.Array) -> jax.Array:
     return h @ W + b + z @ W_skip
 
 
-def _member(params, e):
-    return [(W[e], b[e]) for W, b in params]
-
-
 def _init_params(key, sizes: list[int], E: int):
     params = []
     for k, (n_in, n_out) in zip(jax.random.split(key, len(sizes) - 1), zip(sizes[:-1], sizes[1:])):
