@@ -2,11 +2,12 @@
 to the first evaluation, with JAX's persistent compilation cache cold, then warm, then off.
 
     python -m benchmarks.startup --algo mpo --env brax:inverted_pendulum --steps 5248 --out results/startup.json
-    python -m benchmarks.startup --algo vmpo --env dmc:CheetahRun --preset gpu --out results/startup_gpu.json
+    python -m benchmarks.startup --algo vmpo --env dmc:CartpoleBalance --steps 10240 --out results/startup_vmpo.json
+    python -m benchmarks.startup --algo vmpo --env dmc:CheetahRun --preset gpu --steps 655360 --out results/startup_gpu.json
 
-Each case runs ``python -m mpo_jax train`` in a fresh process for a short budget (``--steps``, default 1:
-one chunk, after which the run evaluates and ends; MPO first fills its replay, so give it its prefill
-plus one chunk: 2048 + 3200 for the cpu preset, which the CLI's error message names) and polls
+Each case runs ``python -m mpo_jax train`` in a fresh process for ``--steps`` env steps: one chunk (MPO:
+its replay prefill plus one chunk), after which the run evaluates and ends. A budget that does not fit
+is refused by the CLI with the chunk size in the message. The script polls
 the run's ``metrics.jsonl``; the cold and warm cases share one new cache directory, "off" passes
 ``--no-compile-cache``. Besides the wall times the table shows what the run itself recorded:
 ``train/compile_s`` (the training chunk) and ``eval/compile_s`` (the evaluation).
@@ -86,9 +87,9 @@ def main(argv=None) -> int:
     p.add_argument("--env", default="brax:inverted_pendulum")
     p.add_argument("--preset", default=None)
     p.add_argument("--num-envs", type=int, default=None)
-    p.add_argument("--steps", type=int, default=1,
-                   help="run length in env steps (default 1: one training chunk, then the final evaluation; "
-                   "MPO needs more than its replay prefill)")
+    p.add_argument("--steps", type=int, required=True,
+                   help="run length in env steps: one training chunk (MPO: its replay prefill plus one chunk), "
+                   "then the final evaluation")
     p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE")
     p.add_argument("--cases", default=",".join(CASES), help="comma-separated subset of cold,warm,off (in order)")
     p.add_argument("--out", default=None, help="results JSON")
