@@ -236,7 +236,7 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         )
         return env_state, rows, stats
 
-    def nonparametric_e_and_m_step(params, raw_duals, q_sampled, sampled, online_mean, online_std,
+    def nonparametric_e_and_m_step(raw_duals, q_sampled, sampled, online_mean, online_std,
                                    target_mean, target_std, live, flat):
         """The non-parametric E-step (temperature dual, weights) and the weighted-likelihood M-step."""
         # E-step: q(a|x) proportional to pi_old(a|x) exp(Q(x,a)/eta) on the N samples,
@@ -355,8 +355,7 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             )
         else:
             m_loss, m_extras, temperature_loss, e_metrics = nonparametric_e_and_m_step(
-                params, raw_duals, q_sampled, sampled, online_mean, online_std, target_mean, target_std,
-                live, flat)
+                raw_duals, q_sampled, sampled, online_mean, online_std, target_mean, target_std, live, flat)
         total = critic_loss + temperature_loss + m_loss
         metrics = {
             "loss/critic": critic_loss,
