@@ -386,6 +386,31 @@ def _decoupled_kl_constraints(
     return loss, fields
 
 
+def _check_decoupled_args(online_mean: Array, online_std: Array, target_mean: Array, target_std: Array,
+                          alpha_mean: Array, alpha_std: Array, epsilon_mean: Numeric, epsilon_std: Numeric,
+                          per_dimension: bool, mask: Array | None) -> None:
+    """The argument checks :func:`decoupled_gaussian_m_step` and :func:`parametric_e_step` share."""
+    chex.assert_equal_shape([online_mean, online_std, target_mean, target_std])
+    chex.assert_rank([epsilon_mean, epsilon_std], 0)
+    if mask is not None:
+        chex.assert_shape(mask, online_mean.shape[:1])
+    num_dims = online_mean.shape[-1]
+    _check_alpha(alpha_mean, per_dimension, num_dims, "alpha_mean")
+    _check_alpha(alpha_std, per_dimension, num_dims, "alpha_std")
+
+
+def _decoupled_trust_region(online_mean: Array, online_std: Array, target_mean: Array, target_std: Array,
+                            alpha_mean: Array, alpha_std: Array, epsilon_mean: Numeric, epsilon_std: Numeric,
+                            per_dimension: bool, mask: Array | None, axis_name: AxisName
+                            ) -> tuple[Array, dict[str, Array]]:
+    """(M3)'s two trust regions, ``KL(pi_target || pi_mu)`` and ``KL(pi_target || pi_Sigma)``, through
+    :func:`_decoupled_kl_constraints`; the target's mean and std must be stop-gradiented already."""
+    kl_mean_bd = gaussian_kl(target_mean, target_std, online_mean, target_std, per_dimension=True)
+    kl_std_bd = gaussian_kl(target_mean, target_std, target_mean, online_std, per_dimension=True)
+    return _decoupled_kl_constraints(
+        kl_mean_bd, kl_std_bd, alpha_mean, alpha_std, epsilon_mean, epsilon_std, per_dimension, mask, axis_name)
+
+
 @functools.partial(jax.jit, static_argnames=("per_dimension", "axis_name"))
 def decoupled_gaussian_m_step(
     normalized_weights: Array,
@@ -458,15 +483,10 @@ def decoupled_gaussian_m_step(
       ``(loss, extras)``: scalar loss and :class:`MStepExtras`.
     """
     chex.assert_rank([normalized_weights, actions, online_mean], [2, 3, 2])
-    chex.assert_equal_shape([online_mean, online_std, target_mean, target_std])
     chex.assert_equal_shape_prefix([normalized_weights, actions], 2)
     chex.assert_equal_shape_suffix([actions, online_mean], 2)
-    chex.assert_rank([epsilon_mean, epsilon_std], 0)
-    if mask is not None:
-        chex.assert_shape(mask, online_mean.shape[:1])
-    num_dims = online_mean.shape[-1]
-    _check_alpha(alpha_mean, per_dimension, num_dims, "alpha_mean")
-    _check_alpha(alpha_std, per_dimension, num_dims, "alpha_std")
+    _check_decoupled_args(online_mean, online_std, target_mean, target_std, alpha_mean, alpha_std,
+                          epsilon_mean, epsilon_std, per_dimension, mask)
 
     weights = sg(normalized_weights)
     actions = sg(actions)
@@ -478,13 +498,8 @@ def decoupled_gaussian_m_step(
     loss_policy_std = _weighted_nll(weights, actions, target_mean, online_std, mask, axis_name)
 
     # (M3) trust regions KL(pi_target || pi_mu) and KL(pi_target || pi_Sigma).
-    kl_mean_bd = gaussian_kl(target_mean, target_std, online_mean, target_std,
-                             per_dimension=True)
-    kl_std_bd = gaussian_kl(target_mean, target_std, target_mean, online_std,
-                            per_dimension=True)
-
-    kl_loss, kl_fields = _decoupled_kl_constraints(
-        kl_mean_bd, kl_std_bd, alpha_mean, alpha_std, epsilon_mean, epsilon_std, per_dimension, mask, axis_name)
+    kl_loss, kl_fields = _decoupled_trust_region(online_mean, online_std, target_mean, target_std, alpha_mean,
+                                                 alpha_std, epsilon_mean, epsilon_std, per_dimension, mask, axis_name)
     loss = loss_policy_mean + loss_policy_std + kl_loss
     extras = MStepExtras(
         loss_policy_mean=sg(loss_policy_mean),
@@ -641,23 +656,16 @@ def parametric_e_step(
     """
     chex.assert_rank([q_mean, q_std, online_mean], [2, 2, 2])
     chex.assert_equal_shape([q_mean, q_std])
-    chex.assert_equal_shape([online_mean, online_std, target_mean, target_std])
     chex.assert_equal_shape_suffix([q_mean, online_mean[..., 0]], 1)
-    chex.assert_rank([epsilon_mean, epsilon_std], 0)
-    if mask is not None:
-        chex.assert_shape(mask, online_mean.shape[:1])
-    num_dims = online_mean.shape[-1]
-    _check_alpha(alpha_mean, per_dimension, num_dims, "alpha_mean")
-    _check_alpha(alpha_std, per_dimension, num_dims, "alpha_std")
+    _check_decoupled_args(online_mean, online_std, target_mean, target_std, alpha_mean, alpha_std,
+                          epsilon_mean, epsilon_std, per_dimension, mask)
     target_mean = sg(target_mean)
     target_std = sg(target_std)
 
     loss_policy_mean = -_mean_b(jnp.mean(q_mean, axis=0), mask, axis_name)
     loss_policy_std = -_mean_b(jnp.mean(q_std, axis=0), mask, axis_name)
-    kl_mean_bd = gaussian_kl(target_mean, target_std, online_mean, target_std, per_dimension=True)
-    kl_std_bd = gaussian_kl(target_mean, target_std, target_mean, online_std, per_dimension=True)
-    kl_loss, kl_fields = _decoupled_kl_constraints(
-        kl_mean_bd, kl_std_bd, alpha_mean, alpha_std, epsilon_mean, epsilon_std, per_dimension, mask, axis_name)
+    kl_loss, kl_fields = _decoupled_trust_region(online_mean, online_std, target_mean, target_std, alpha_mean,
+                                                 alpha_std, epsilon_mean, epsilon_std, per_dimension, mask, axis_name)
     loss = loss_policy_mean + loss_policy_std + kl_loss
     return loss, MStepExtras(loss_policy_mean=sg(loss_policy_mean), loss_policy_std=sg(loss_policy_std),
                              **kl_fields)
