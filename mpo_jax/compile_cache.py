@@ -13,7 +13,9 @@ Where the cache lives, first match wins:
 3. ``$XDG_CACHE_HOME/mpo_jax/jax_compilation_cache`` (``~/.cache/...`` without ``XDG_CACHE_HOME``).
 
 ``--no-compile-cache`` on ``train`` / ``eval`` / ``sweep`` / ``control``, or
-``MPO_JAX_NO_COMPILE_CACHE=1``, turns it off. JAX only stores programs whose compilation took
+``MPO_JAX_NO_COMPILE_CACHE=1``, turns it off. A directory chosen here is capped at
+:data:`MAX_BYTES` (JAX evicts the least recently used entries beyond it) unless
+``JAX_COMPILATION_CACHE_MAX_SIZE`` sets a size. JAX only stores programs whose compilation took
 at least ``jax_persistent_cache_min_compile_time_secs`` (1 s by default; JAX's variable
 ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` sets it), so small programs are not written.
 """
@@ -23,10 +25,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["default_dir", "enable", "DISABLE_ENV", "DIR_ENV"]
+__all__ = ["default_dir", "enable", "DISABLE_ENV", "DIR_ENV", "MAX_BYTES"]
 
 DISABLE_ENV = "MPO_JAX_NO_COMPILE_CACHE"
 DIR_ENV = "MPO_JAX_COMPILE_CACHE_DIR"
+MAX_BYTES = 4 * 2**30  # the cap of a cache directory chosen here (4 GiB)
 
 
 def default_dir() -> Path:
@@ -64,4 +67,6 @@ def enable(disabled: bool = False) -> tuple[Path | None, str]:
     except OSError as e:
         return None, f"cannot create {path} ({e.strerror or e})"
     jax.config.update("jax_compilation_cache_dir", str(path))
+    if "JAX_COMPILATION_CACHE_MAX_SIZE" not in os.environ and jax.config.jax_compilation_cache_max_size == -1:
+        jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
     return path, "on"

@@ -19,16 +19,19 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture
 def no_cache_dir():
-    saved = jax.config.jax_compilation_cache_dir
+    saved = jax.config.jax_compilation_cache_dir, jax.config.jax_compilation_cache_max_size
     jax.config.update("jax_compilation_cache_dir", None)
+    jax.config.update("jax_compilation_cache_max_size", -1)
     yield
-    jax.config.update("jax_compilation_cache_dir", saved)
+    jax.config.update("jax_compilation_cache_dir", saved[0])
+    jax.config.update("jax_compilation_cache_max_size", saved[1])
 
 
 def test_where_the_cache_goes_and_what_turns_it_off(tmp_path, monkeypatch, no_cache_dir):
     monkeypatch.delenv(compile_cache.DISABLE_ENV, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     monkeypatch.delenv(compile_cache.DIR_ENV, raising=False)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_MAX_SIZE", raising=False)
     assert compile_cache.default_dir() == tmp_path / "xdg" / "mpo_jax" / "jax_compilation_cache"
     assert compile_cache.enable(disabled=True) == (None, "--no-compile-cache")
     assert jax.config.jax_compilation_cache_dir is None
@@ -38,6 +41,7 @@ def test_where_the_cache_goes_and_what_turns_it_off(tmp_path, monkeypatch, no_ca
     path, why = compile_cache.enable()
     assert path == compile_cache.default_dir() and path.is_dir() and why == "on"
     assert jax.config.jax_compilation_cache_dir == str(path)
+    assert jax.config.jax_compilation_cache_max_size == compile_cache.MAX_BYTES  # a directory chosen here is capped
     # A directory JAX already has (JAX_COMPILATION_CACHE_DIR, jax.config) is left as it is.
     monkeypatch.setenv(compile_cache.DIR_ENV, str(tmp_path / "ours"))
     assert compile_cache.enable() == (path, "set by JAX's configuration")
