@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +17,8 @@ def evaluate_episodes(
     key: jax.Array,
     *,
     obs_stats: RunningStats | None = None,
+    policy_state: Any = None,
+    observe: Callable[[Any, Any], Any] | None = None,
 ) -> dict[str, jax.Array]:
     """Runs the first episode of every env in ``env`` and reports its return.
 
@@ -33,33 +35,46 @@ def evaluate_episodes(
       obs_stats: if given, ``act_fn`` receives ``normalize(obs_stats, obs)``
         (e.g. the training normaliser, which is not updated here); if ``None``
         it receives the raw observation.
+      policy_state: for a policy that carries state across steps (a recurrent core):
+        its initial value. ``act_fn`` is then ``(obs, key, policy_state) -> (action,
+        pending)`` and ``observe(pending, transition) -> policy_state`` gives the state
+        of the next step (e.g. reset where ``transition.done``).
+      observe: required with ``policy_state``.
 
     Returns:
       ``{"return_mean": [], "return_std": [], "length_mean": [], "returns": [E],
       "lengths": [E]}`` (float32; ``lengths`` int32).
     """
+    if (policy_state is None) != (observe is None):
+        raise ValueError("evaluate_episodes: policy_state and observe go together (a stateful policy needs both)")
     reset_key, act_key = jax.random.split(key)
     state = env.reset(reset_key)
     num_envs = env.num_envs
 
     def one_step(carry, step_key):
-        state, returns, lengths, running = carry
+        state, pstate, returns, lengths, running = carry
         obs = state.obs if obs_stats is None else normalize(obs_stats, state.obs)
-        action = act_fn(obs, step_key)
+        if observe is None:
+            action = act_fn(obs, step_key)
+        else:
+            action, pending = act_fn(obs, step_key, pstate)
         state, transition = env.step(state, action)
+        if observe is not None:
+            pstate = observe(pending, transition)
         returns = returns + jnp.where(running, transition.reward, 0.0)
         lengths = lengths + running.astype(jnp.int32)
         running = jnp.logical_and(running, transition.done < 0.5)
-        return (state, returns, lengths, running), None
+        return (state, pstate, returns, lengths, running), None
 
     carry = (
         state,
+        policy_state,
         jnp.zeros((num_envs,), jnp.float32),
         jnp.zeros((num_envs,), jnp.int32),
         jnp.ones((num_envs,), bool),
     )
     step_keys = jax.random.split(act_key, env.spec.episode_length)
-    (_, returns, lengths, _), _ = jax.lax.scan(one_step, carry, step_keys)
+    (_, _, returns, lengths, _), _ = jax.lax.scan(one_step, carry, step_keys)
     return {
         "return_mean": jnp.mean(returns),
         "return_std": jnp.std(returns),

@@ -4,6 +4,7 @@ everything after each env's first episode."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mpo_jax.envs import evaluate_episodes, make_env
 from mpo_jax.envs.builtin import PointMassState
@@ -52,3 +53,15 @@ def test_only_the_first_episode_counts():
     flip = lambda obs, key: jnp.clip(-obs[:, :2] * jnp.array([1.0, 0.0]), -1.0, 1.0)
     out_norm = jax.jit(lambda key: evaluate_episodes(env, flip, key, obs_stats=stats))(jax.random.PRNGKey(1))
     np.testing.assert_array_equal(out_norm["lengths"], length)
+
+
+def test_a_stateful_policy_needs_its_state_and_its_observe_function_together():
+    env = make_env("builtin:point_mass", 2)
+    zeros = jnp.zeros((2, env.spec.action_size))
+    with pytest.raises(ValueError, match="policy_state and observe"):
+        evaluate_episodes(env, lambda obs, key, n: (zeros, n), jax.random.PRNGKey(0), policy_state=jnp.zeros(()))
+    # A step counter as the carried state: the episodes run as they do without one.
+    counted = evaluate_episodes(env, lambda obs, key, n: (zeros, n + 1), jax.random.PRNGKey(0),
+                                policy_state=jnp.zeros((), jnp.int32), observe=lambda pending, transition: pending)
+    plain = evaluate_episodes(env, lambda obs, key: zeros, jax.random.PRNGKey(0))
+    assert float(counted["return_mean"]) == float(plain["return_mean"])

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from mpo_jax.networks import LayerNormMLP
+from mpo_jax.envs.evaluation import evaluate_episodes
 
 
 class CoreState(NamedTuple):
@@ -191,27 +192,12 @@ def evaluate_recurrent(env, act: Callable[[CoreState, jax.Array, jax.Array], tup
 
     ``act(core, raw_obs [E, O], key) -> (env_action, lstm_carry, action_input)``.
     """
-    reset_key, act_key = jax.random.split(key)
-    state = env.reset(reset_key)
-    num_envs = env.num_envs
+    def act_fn(obs, step_key, core):
+        env_action, lstm, action_input = act(core, obs, step_key)
+        return env_action, (lstm, action_input)
 
-    def one_step(carry, step_key):
-        state, core, returns, lengths, running = carry
-        env_action, lstm, action_input = act(core, state.obs, step_key)
-        state, transition = env.step(state, env_action)
-        core = advance(lstm, action_input, transition.reward, transition.done)
-        returns = returns + jnp.where(running, transition.reward, 0.0)
-        lengths = lengths + running.astype(jnp.int32)
-        running = jnp.logical_and(running, transition.done < 0.5)
-        return (state, core, returns, lengths, running), None
+    def observe(pending, transition):
+        lstm, action_input = pending
+        return advance(lstm, action_input, transition.reward, transition.done)
 
-    carry = (state, core0, jnp.zeros((num_envs,), jnp.float32), jnp.zeros((num_envs,), jnp.int32),
-             jnp.ones((num_envs,), bool))
-    (_, _, returns, lengths, _), _ = jax.lax.scan(one_step, carry, jax.random.split(act_key, env.spec.episode_length))
-    return {
-        "return_mean": jnp.mean(returns),
-        "return_std": jnp.std(returns),
-        "length_mean": jnp.mean(lengths.astype(jnp.float32)),
-        "returns": returns,
-        "lengths": lengths,
-    }
+    return evaluate_episodes(env, act_fn, key, policy_state=core0, observe=observe)
