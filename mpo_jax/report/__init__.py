@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from mpo_jax.cli.errors import RunWriteError, UsageError
+from mpo_jax.cli.run_dir import atomic_write_bytes
 from mpo_jax.report import stats
 from mpo_jax.report.runs import ReportRun, collect_runs, config_differences
 
@@ -90,19 +90,6 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
-def _write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except OSError as e:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
-        raise RunWriteError(path, e) from None
-
-
 def write_report(inputs: Sequence[str | Path], out: str | Path, score_ranges: Mapping[str, tuple[float, float]] = {},
                  title: str | None = None, reps: int = 2000, alpha: float = 0.05, num_points: int = 20) -> dict[str, Any]:
     """Reads the runs of ``inputs`` and writes the report into ``out``.
@@ -160,10 +147,10 @@ def write_report(inputs: Sequence[str | Path], out: str | Path, score_ranges: Ma
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise RunWriteError(out, e) from None
-    _write(out / "report.json", (json.dumps(data, indent=1, allow_nan=False) + "\n").encode())  # first: marks OUT
+    atomic_write_bytes(out / "report.json", (json.dumps(data, indent=1, allow_nan=False) + "\n").encode())  # first: marks OUT
     files = {"json": str(out / "report.json")}
     for name, png in figs.items():
-        _write(out / f"{name}.png", png)
+        atomic_write_bytes(out / f"{name}.png", png)
         files[name] = str(out / f"{name}.png")
     for name in ("learning_curves", "iqm"):  # an earlier report's figure of something this one lacks
         if name not in figs and (out / f"{name}.png").exists():
@@ -171,7 +158,7 @@ def write_report(inputs: Sequence[str | Path], out: str | Path, score_ranges: Ma
                 (out / f"{name}.png").unlink()
             except OSError as e:
                 raise RunWriteError(out / f"{name}.png", e) from None
-    _write(out / "report.html", text.encode("utf-8"))
+    atomic_write_bytes(out / "report.html", text.encode("utf-8"))
     files["html"] = str(out / "report.html")
     return {"out": str(out), "files": files, "runs": len(runs), "groups": len({r.group for r in runs}),
             "warnings": warnings}
