@@ -18,6 +18,11 @@ Where the cache lives, first match wins:
 ``JAX_COMPILATION_CACHE_MAX_SIZE`` sets a size. JAX only stores programs whose compilation took
 at least ``jax_persistent_cache_min_compile_time_secs`` (1 s by default; JAX's variable
 ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` sets it), so small programs are not written.
+
+The compilation cache still needs each program traced to find its entry; beside it, in
+``<dir>_programs``, :mod:`mpo_jax.program_cache` keeps the traced programs of ``mpo-jax train`` and
+``mpo-jax eval`` so that a second run of the same shapes skips tracing as well (off with the
+compilation cache, or alone with ``MPO_JAX_NO_PROGRAM_CACHE=1``).
 """
 
 from __future__ import annotations
@@ -25,11 +30,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["default_dir", "enable", "DISABLE_ENV", "DIR_ENV", "MAX_BYTES"]
+__all__ = ["default_dir", "enable", "active_dir", "DISABLE_ENV", "DIR_ENV", "MAX_BYTES"]
 
 DISABLE_ENV = "MPO_JAX_NO_COMPILE_CACHE"
 DIR_ENV = "MPO_JAX_COMPILE_CACHE_DIR"
 MAX_BYTES = 4 * 2**30  # the cap of a cache directory chosen here (4 GiB)
+_active: Path | None = None  # the directory enable() turned on in this process
 
 
 def default_dir() -> Path:
@@ -52,6 +58,8 @@ def enable(disabled: bool = False) -> tuple[Path | None, str]:
       ``(directory or None, why)``: the cache directory in use, or None with the reason it is off
       (``"--no-compile-cache"``, the variable, or a directory that could not be created).
     """
+    global _active
+    _active = None
     if disabled:
         return None, "--no-compile-cache"
     if _disabled_by_env():
@@ -60,7 +68,8 @@ def enable(disabled: bool = False) -> tuple[Path | None, str]:
 
     current = jax.config.jax_compilation_cache_dir
     if current:  # JAX_COMPILATION_CACHE_DIR or an earlier jax.config.update: the user's choice
-        return Path(current), "set by JAX's configuration"
+        _active = Path(current)
+        return _active, "set by JAX's configuration"
     path = Path(os.environ.get(DIR_ENV) or default_dir()).expanduser()
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -69,4 +78,10 @@ def enable(disabled: bool = False) -> tuple[Path | None, str]:
     jax.config.update("jax_compilation_cache_dir", str(path))
     if "JAX_COMPILATION_CACHE_MAX_SIZE" not in os.environ and jax.config.jax_compilation_cache_max_size == -1:
         jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
+    _active = path
     return path, "on"
+
+
+def active_dir() -> Path | None:
+    """The directory :func:`enable` turned on in this process, None if it did not (or was not called)."""
+    return _active

@@ -1,0 +1,319 @@
+"""Traced training programs kept on disk, so that a second run of the same shapes skips tracing.
+
+JAX's persistent compilation cache (:mod:`mpo_jax.compile_cache`) stores XLA executables, but it
+finds them by the program's text: every run still traces its Python functions first to produce
+that text. For an MJX task tracing is most of a warm start (on a 2-core CPU, V-MPO on
+``dmc:CheetahRun``: about 4 s for ``init``, 2 s for the training chunk and 7 s for the
+evaluation, whose program holds the physics twice). This module stores each traced program as a
+``jax.export`` artifact (StableHLO, :func:`jax.export.export`) under a key that names everything
+the program depends on; a later run with the same key deserialises it and lets jit compile it,
+which the compilation cache then answers from disk.
+
+The key (:meth:`ProgramCache.key`) is a SHA-256 over
+
+* the run's description that the caller passes (algorithm, its config, task, batch sizes, env
+  options, evaluation wrapper): everything the trainer's closures are built from;
+* the source text of every ``.py`` file of the ``mpo_jax`` package, and of the modules the
+  caller names (a user-registered algorithm or env factory), so an edit invalidates the entry;
+* the versions of JAX, jaxlib, MuJoCo, Brax, Playground, flax, optax and numpy, the backend and
+  the device kinds;
+* the program's name and its arguments' tree structure, shapes, dtypes and weak types.
+
+A cached program is used only with arguments of exactly that signature; any other signature is
+built (and stored) on its own. Anything that fails while exporting, writing or loading (no
+``flatbuffers``, a full disk, a truncated file) falls back to the plain jitted function and is
+reported once through ``note``; a file that cannot be loaded is removed. Entries are written
+atomically (temporary file + rename), touched on use, and the oldest are deleted past
+:data:`MAX_BYTES`. Single-device runs only: a data-parallel program's shardings are not part of
+the key.
+
+``MPO_JAX_NO_PROGRAM_CACHE=1`` turns this cache off alone; ``--no-compile-cache`` turns off both.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import inspect
+import json
+import os
+import pickle
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+import jax
+
+__all__ = ["ProgramCache", "CachedProgram", "DISABLE_ENV", "MAX_BYTES", "FORMAT", "directory_for"]
+
+DISABLE_ENV = "MPO_JAX_NO_PROGRAM_CACHE"
+MAX_BYTES = 1 * 2**30  # the cap of a program cache directory (1 GiB; an MJX task's program is ~0.5 MB)
+FORMAT = 1  # bumped when the file layout changes; part of every key
+_SUFFIX = ".program"
+_VERSIONED = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "playground", "flax", "optax", "chex", "numpy")
+
+
+def disabled_by_env() -> bool:
+    return os.environ.get(DISABLE_ENV, "").strip().lower() not in ("", "0", "false", "no", "off")
+
+
+def directory_for(compile_cache_dir: Path) -> Path:
+    """The program cache beside a compilation cache directory: ``<dir>_programs``."""
+    compile_cache_dir = Path(compile_cache_dir)
+    return compile_cache_dir.with_name(compile_cache_dir.name + "_programs")
+
+
+def _package_versions() -> dict[str, str | None]:
+    out = {}
+    for name in _VERSIONED:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+_SOURCE_HASHES: dict[str, str] = {}
+_SOURCE_LOCK = threading.Lock()
+
+
+def _tree_source_hash(root: Path) -> str:
+    """SHA-256 of every ``.py`` file under ``root`` (relative path and bytes), memoised per process."""
+    key = str(root)
+    with _SOURCE_LOCK:
+        if key not in _SOURCE_HASHES:
+            h = hashlib.sha256()
+            for path in sorted(root.rglob("*.py")):
+                h.update(str(path.relative_to(root)).encode())
+                h.update(b"\0")
+                h.update(path.read_bytes())
+                h.update(b"\0")
+            _SOURCE_HASHES[key] = h.hexdigest()
+        return _SOURCE_HASHES[key]
+
+
+def _file_hash(path: str) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _signature(args: tuple) -> str:
+    """Tree structure, shapes, dtypes and weak types of ``args`` (arrays or tracers)."""
+    leaves, tree = jax.tree.flatten(args)
+    parts = [str(tree)]
+    for x in leaves:
+        aval = jax.typeof(x) if not isinstance(x, jax.ShapeDtypeStruct) else x
+        parts.append(f"{tuple(aval.shape)}:{aval.dtype}:{int(bool(getattr(aval, 'weak_type', False)))}")
+    return "|".join(parts)
+
+
+class ProgramCache:
+    """A directory of exported programs for one run description (see the module docstring).
+
+    Args:
+      directory: where the ``*.program`` files live (created when the first one is written).
+      description: JSON-serialisable mapping of everything the run's trainer is built from.
+      modules: extra Python objects (functions, classes, modules) whose source files join the key,
+        e.g. a user-registered algorithm's ``make_trainer``; those inside ``mpo_jax`` are covered.
+      note: ``str -> None`` for the one-line reports (a fallback, a removed file).
+      max_bytes: the directory's cap.
+
+    Raises:
+      ValueError: ``description`` is not JSON-serialisable, or a module's source file is unknown
+        (the cache cannot tell when such code changes).
+    """
+
+    def __init__(self, directory: Path, description: Mapping[str, Any], modules: Iterable[Any] = (),
+                 note: Callable[[str], None] | None = None, max_bytes: int = MAX_BYTES):
+        self.directory = Path(directory)
+        self.max_bytes = int(max_bytes)
+        self._note = note or (lambda message: None)
+        self._noted: set[str] = set()
+        package_root = Path(__file__).resolve().parent
+        extra = {}
+        for obj in modules:
+            source = inspect.getsourcefile(obj) if not isinstance(obj, str) else obj
+            if source is None:
+                raise ValueError(f"program cache: no source file for {obj!r}")
+            resolved = Path(source).resolve()
+            if package_root not in resolved.parents:
+                extra[str(resolved)] = _file_hash(str(resolved))
+        devices = jax.local_devices()
+        self._base = json.dumps({
+            "format": FORMAT,
+            "description": description,
+            "mpo_jax_sources": _tree_source_hash(package_root),
+            "other_sources": extra,
+            "versions": _package_versions(),
+            "python": sys.version.split()[0],
+            "backend": jax.default_backend(),
+            "devices": [d.device_kind for d in devices],
+        }, sort_keys=True, default=_refuse)
+
+    def key(self, name: str, args: tuple) -> str:
+        """The file key of program ``name`` called with ``args``."""
+        h = hashlib.sha256(self._base.encode())
+        h.update(b"\0" + name.encode() + b"\0" + _signature(args).encode())
+        return h.hexdigest()
+
+    def path(self, name: str, args: tuple) -> Path:
+        return self.directory / f"{name}-{self.key(name, args)[:40]}{_SUFFIX}"
+
+    def note_once(self, what: str, message: str) -> None:
+        if what not in self._noted:
+            self._noted.add(what)
+            self._note(message)
+
+    def load(self, path: Path) -> tuple[Any, Any] | None:
+        """``(exported, out_tree)`` from ``path``, None if absent; an unreadable file is removed."""
+        try:
+            blob = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as e:
+            self.note_once("read", f"program cache: cannot read {path} ({e}); tracing instead")
+            return None
+        try:
+            from jax import export
+
+            payload = pickle.loads(blob)
+            if not (isinstance(payload, dict) and payload.get("format") == FORMAT):
+                raise ValueError("not a program file of this version")
+            exported = export.deserialize(bytearray(payload["exported"]))
+            out_tree = payload["out_tree"]
+        except Exception as e:  # a truncated or foreign file: drop it and trace
+            self.note_once("corrupt", f"program cache: {path.name} could not be loaded "
+                                      f"({type(e).__name__}: {e}); removed, tracing instead")
+            try:
+                path.unlink()
+            except OSError:
+                pass
+            return None
+        try:
+            os.utime(path)  # least recently used goes first when the directory is full
+        except OSError:
+            pass
+        return exported, out_tree
+
+    def store(self, path: Path, exported: Any, out_tree: Any) -> None:
+        """Writes ``path`` atomically; a failure is reported and leaves no partial file."""
+        try:
+            blob = pickle.dumps({"format": FORMAT, "exported": bytes(exported.serialize()), "out_tree": out_tree})
+            self.directory.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=self.directory, prefix=f".{path.name}.", suffix=".tmp")
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    f.write(blob)
+                os.replace(tmp, path)
+            except BaseException:
+                try:
+                    os.unlink(tmp)
+                except OSError:
+                    pass
+                raise
+        except Exception as e:
+            self.note_once("write", f"program cache: cannot store {path.name} ({type(e).__name__}: {e}); "
+                                    "the next run traces again")
+            return
+        self.prune()
+
+    def prune(self) -> None:
+        """Deletes the least recently used programs while the directory holds more than ``max_bytes``."""
+        try:
+            entries = [(p.stat().st_mtime, p.stat().st_size, p) for p in self.directory.glob(f"*{_SUFFIX}")]
+        except OSError:
+            return
+        total = sum(size for _, size, _ in entries)
+        for _, size, p in sorted(entries):
+            if total <= self.max_bytes:
+                break
+            try:
+                p.unlink()
+                total -= size
+            except OSError:
+                pass
+
+    def wrap(self, name: str, fn: Callable, donate_first: bool = False) -> "CachedProgram":
+        return CachedProgram(self, name, fn, donate_first)
+
+
+def _refuse(obj: Any) -> Any:
+    raise ValueError(f"program cache: the run description holds {type(obj).__name__} {obj!r}, "
+                     "which is not JSON-serialisable")
+
+
+class CachedProgram:
+    """``fn`` (a jitted function) with its traced program loaded from, or stored into, a
+    :class:`ProgramCache`. Call it as ``fn``; :meth:`precompile` loads or builds and compiles the
+    program for given arguments ahead of the first call and returns its seconds.
+
+    ``donate_first``: the first argument's buffers are donated, as the trainers' ``train_chunk`` does.
+    """
+
+    def __init__(self, cache: ProgramCache, name: str, fn: Callable, donate_first: bool = False):
+        self.cache, self.name, self.fn, self.donate_first = cache, name, fn, donate_first
+        self._programs: dict[str, Callable | None] = {}
+        self._lock = threading.Lock()
+        self.hits = 0  # programs loaded from disk (tests, reports)
+        self.__wrapped__ = fn
+
+    def _build(self, args: tuple) -> Callable | None:
+        """The jitted call of the exported program for ``args``' signature, or None (use ``fn``)."""
+        from jax import export
+
+        leaves, in_tree = jax.tree.flatten(args)
+        path = self.cache.path(self.name, args)
+        loaded = self.cache.load(path)
+        if loaded is not None:
+            exported, out_tree = loaded
+            self.hits += 1
+        else:
+            fn = self.fn
+            out_trees: list[Any] = []
+
+            def flat(*flat_args):
+                out = fn(*jax.tree.unflatten(in_tree, flat_args))
+                out_leaves, tree = jax.tree.flatten(out)
+                out_trees.append(tree)
+                return out_leaves
+
+            avals = [jax.ShapeDtypeStruct(jax.typeof(x).shape, jax.typeof(x).dtype,
+                                          weak_type=bool(getattr(jax.typeof(x), "weak_type", False)))
+                     for x in leaves]
+            try:
+                exported = export.export(jax.jit(flat))(*avals)
+            except Exception as e:  # e.g. a program jax.export cannot represent: trace as before
+                self.cache.note_once("export", f"program cache: {self.name} cannot be exported "
+                                               f"({type(e).__name__}: {e}); not cached")
+                return None
+            out_tree = out_trees[-1]
+            self.cache.store(path, exported, out_tree)
+        num_first = len(jax.tree.leaves(args[0])) if self.donate_first and args else 0
+        call = jax.jit(exported.call, donate_argnums=tuple(range(num_first)))
+
+        def run(*call_args):
+            return jax.tree.unflatten(out_tree, call(*jax.tree.leaves(call_args)))
+
+        run.lower = lambda *a: call.lower(*jax.tree.leaves(a))  # type: ignore[attr-defined]
+        return run
+
+    def _program(self, args: tuple) -> Callable | None:
+        sig = _signature(args)
+        with self._lock:
+            if sig not in self._programs:
+                self._programs[sig] = self._build(args)
+            return self._programs[sig]
+
+    def __call__(self, *args):
+        program = self._program(args)
+        return self.fn(*args) if program is None else program(*args)
+
+    def precompile(self, *args) -> float:
+        """Loads or builds the program for ``args`` and compiles it (the executable lands in jit's
+        cache, so the call that follows does not compile again); returns the seconds taken."""
+        t0 = time.perf_counter()
+        program = self._program(args)
+        (self.fn if program is None else program).lower(*args).compile()
+        return time.perf_counter() - t0
