@@ -317,3 +317,30 @@ class CachedProgram:
         program = self._program(args)
         (self.fn if program is None else program).lower(*args).compile()
         return time.perf_counter() - t0
+
+
+def cached_trainer(trainer: Any, directory: Path | None, description: Mapping[str, Any],
+                   modules: Iterable[Any] = (), note: Callable[[str], None] | None = None) -> Any:
+    """``trainer`` (a :class:`mpo_jax.agents.base.Trainer`) with ``init``, ``train_chunk`` (donating
+    its state, as the trainers' own does) and ``evaluate`` served by a :class:`ProgramCache` beside
+    the compilation cache ``directory`` (:func:`directory_for`); ``trainer`` itself when ``directory`` is None, when ``MPO_JAX_NO_PROGRAM_CACHE``
+    is set, for a data-parallel trainer, or when ``jax.export`` cannot serialise here."""
+    if directory is None or disabled_by_env() or trainer.state_sharding is not None:
+        return trainer
+    import importlib.util
+
+    if importlib.util.find_spec("flatbuffers") is None:
+        if note is not None:
+            note("program cache: off (jax.export's serialisation needs the flatbuffers package)")
+        return trainer
+    try:
+        cache = ProgramCache(directory_for(directory), description, modules, note=note)
+    except ValueError as e:  # e.g. a user module without a source file
+        if note is not None:
+            note(f"program cache: off ({e})")
+        return trainer
+    return trainer._replace(
+        init=cache.wrap("init", trainer.init),
+        train_chunk=cache.wrap("train_chunk", trainer.train_chunk, donate_first=True),
+        evaluate=cache.wrap("evaluate", trainer.evaluate),
+    )
