@@ -70,7 +70,8 @@ def test_popart_update_preserves_denormalised_values():
     # After the statistics move, the rescaled head must give the same unnormalised value.
     import jax.numpy as jnp
 
-    from mpo_jax.agents.vmpo.train import PopArtStats, VMPONet, popart_update
+    from mpo_jax.agents.vmpo.networks import VMPONet
+    from mpo_jax.agents.vmpo.popart import PopArtStats, popart_update
 
     net = VMPONet(False, 2, (16,), (16,), False, "elu", 0.5, 1e-3)
     obs = jax.random.normal(jax.random.PRNGKey(0), (32, 4))
@@ -95,7 +96,8 @@ def test_popart_statistics_average_exactly_before_the_exponential_rate_takes_ove
     moment of all batches so far (numpy), whatever the prior; later ones the EMA."""
     import jax.numpy as jnp
 
-    from mpo_jax.agents.vmpo.train import PopArtStats, VMPONet, popart_update
+    from mpo_jax.agents.vmpo.networks import VMPONet
+    from mpo_jax.agents.vmpo.popart import PopArtStats, popart_update
 
     net = VMPONet(False, 2, (8,), (8,), False, "elu", 0.5, 1e-3)
     params = net.init(jax.random.PRNGKey(1), jnp.zeros((1, 4)))
@@ -123,7 +125,8 @@ def test_popart_keeps_the_std_of_targets_far_from_zero():
     second_moment - mean**2 it fell to the 1e-2 floor, the normalised targets to ~+-500)."""
     import jax.numpy as jnp
 
-    from mpo_jax.agents.vmpo.train import PopArtStats, VMPONet, popart_update
+    from mpo_jax.agents.vmpo.networks import VMPONet
+    from mpo_jax.agents.vmpo.popart import PopArtStats, popart_update
 
     net = VMPONet(False, 2, (8,), (8,), False, "elu", 0.5, 1e-3)
     params = net.init(jax.random.PRNGKey(1), jnp.zeros((1, 4)))

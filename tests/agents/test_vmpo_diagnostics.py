@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from mpo_jax.agents.vmpo import VMPOConfig, make_trainer
-from mpo_jax.agents.vmpo.train import VMPONet, saturated_fraction
+from mpo_jax.agents.vmpo.networks import VMPONet
+from mpo_jax.agents.vmpo.train import saturated_fraction
 from mpo_jax.envs import make_env
 
 TINY = dict(

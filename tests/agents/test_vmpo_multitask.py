@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from mpo_jax.agents.vmpo import VMPOConfig, make_trainer
-from mpo_jax.agents.vmpo.train import PopArtStats, VMPONet, popart_update
+from mpo_jax.agents.vmpo.networks import VMPONet
+from mpo_jax.agents.vmpo.popart import PopArtStats, popart_update
 from mpo_jax.envs import MultiTaskVecEnv, VecEnv, make_env
 from mpo_jax.envs.builtin import PointMass
 from mpo_jax.running_stats import normalize

@@ -201,7 +201,7 @@ def test_sweep_max_batch_must_not_be_negative(tmp_path, capsys):
 def test_a_checkpoint_with_a_renamed_leaf_is_read_and_converted(tmp_path):
     # V-MPO checkpoints written before PopArt held the variance store its second moment:
     # they restore into the new state with variance = second_moment - mean^2.
-    from mpo_jax.agents.vmpo.train import PopArtStats
+    from mpo_jax.agents.vmpo.popart import PopArtStats
 
     old = {"w": jnp.arange(3.0), "popart": {"mean": jnp.float32(2.0), "second_moment": jnp.float32(29.0),
                                             "count": jnp.int32(4)}}

@@ -84,7 +84,7 @@ def advance(lstm_carry, action_input: jax.Array, reward: jax.Array, done: jax.Ar
 class RecurrentVMPONet(nn.Module):
     """MLP torso -> LSTM (with the previous action and reward) -> policy and value heads.
 
-    The policy head is :class:`~mpo_jax.agents.vmpo.train.VMPONet`'s (``(mean, std)``
+    The policy head is :class:`~mpo_jax.agents.vmpo.networks.VMPONet`'s (``(mean, std)``
     or ``logits``, the same names and initialisation); the value head is the Dense
     layer named ``head`` with ``num_tasks`` outputs (PopArt rescales it), and the
     value is ``[...]`` for one task, ``[..., num_tasks]`` for several.

@@ -40,8 +40,8 @@ Multi-task (a :class:`~mpo_jax.envs.MultiTaskVecEnv`, ``--env a,b``): one networ
 over all tasks, the one-hot task id appended to the (per-task normalised, zero-padded)
 observation, padded action dimensions / discrete actions masked (see
 :mod:`mpo_jax.envs.multitask`). The value head has one output per task, each sample
-reads its task's; with ``popart`` every task has its own statistics (``PopArtStats``
-leaves of shape ``[n]``), the value loss regresses each task's normalised targets, and
+reads its task's; with ``popart`` every task has its own statistics
+(:class:`~mpo_jax.agents.vmpo.popart.PopArtStats` leaves of shape ``[n]``), the value loss regresses each task's normalised targets, and
 the advantages are divided by their task's std, so that the top-k selection and the
 temperature compare tasks in the same units. Metrics gain per-task keys
 (``eval/<task>/return_mean``, ``train/<task>/episode_return``, ``popart/<task>/mean``
@@ -59,9 +59,8 @@ losses' means, sums and the top-k selection run over the global minibatch
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Sequence
+from typing import Any, NamedTuple
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
@@ -73,158 +72,20 @@ from mpo_jax.agents.base import Trainer
 from mpo_jax.agents.policy_ops import evaluate_policy, make_policy_ops
 from mpo_jax.agents.vmpo import recurrent
 from mpo_jax.agents.vmpo.config import VMPOConfig
+from mpo_jax.agents.vmpo.networks import VMPONet
+from mpo_jax.agents.vmpo.popart import PopArtStats, popart_update
 from mpo_jax.agents.vmpo.recurrent import CoreState, RecurrentVMPONet
 from mpo_jax.envs import MultiTaskVecEnv, VecEnv, evaluate_episodes
 from mpo_jax.losses import kl as kl_lib
 from mpo_jax.losses import retrace as retrace_lib
 from mpo_jax.losses import vmpo as vmpo_losses
-from mpo_jax.networks import LayerNormMLP
 from mpo_jax.running_stats import normalize
-
-
-class VMPONet(nn.Module):
-    """Policy and value in one module: separate torsos, or one shared torso.
-
-    Returns ``(policy_out, value)`` with ``policy_out = (mean, std)`` for a Gaussian
-    policy in ``[-1, 1]`` units or ``logits`` for a categorical one. The value head
-    is the Dense layer named ``head`` (PopArt rescales it), with ``num_tasks``
-    outputs: the value is ``[...]`` for one task, ``[..., num_tasks]`` for several.
-    """
-
-    discrete: bool
-    num_outputs: int  # action dims, or number of discrete actions
-    policy_hidden_sizes: Sequence[int]
-    value_hidden_sizes: Sequence[int]
-    shared_torso: bool
-    activation: str
-    init_std: float
-    min_std: float
-    tanh_mean: bool = True  # False: a linear mean head (the env clips what leaves the box)
-    num_tasks: int = 1
-
-    def setup(self):
-        if self.shared_torso:
-            self.torso = LayerNormMLP(self.policy_hidden_sizes, self.activation)
-        else:
-            self.policy_torso = LayerNormMLP(self.policy_hidden_sizes, self.activation)
-            self.value_torso = LayerNormMLP(self.value_hidden_sizes, self.activation)
-        self.head = nn.Dense(self.num_tasks)
-        small = nn.initializers.variance_scaling(1e-2, "fan_in", "uniform")
-        if self.discrete:
-            self.logits = nn.Dense(self.num_outputs, kernel_init=small)
-        else:
-            self.mean = nn.Dense(self.num_outputs, kernel_init=small)
-            self.std = nn.Dense(self.num_outputs, kernel_init=small)
-
-    def _policy_head(self, h):
-        if self.discrete:
-            return self.logits(h)
-        std = nn.softplus(self.std(h)) * (self.init_std / nn.softplus(0.0)) + self.min_std
-        mean = self.mean(h)
-        return (jnp.tanh(mean) if self.tanh_mean else mean), std
-
-    def policy(self, obs):
-        """The policy output alone: with separate torsos the value torso is not run
-        (acting and the old policy's KL term need only this)."""
-        return self._policy_head(self.torso(obs) if self.shared_torso else self.policy_torso(obs))
-
-    def _value_head(self, h):
-        value = self.head(h)
-        return value[..., 0] if self.num_tasks == 1 else value
-
-    def value(self, obs):
-        return self._value_head(self.torso(obs) if self.shared_torso else self.value_torso(obs))
-
-    def __call__(self, obs):
-        if self.shared_torso:
-            h = self.torso(obs)
-            return self._policy_head(h), self._value_head(h)
-        return self.policy(obs), self.value(obs)
 
 
 def saturated_fraction(mean: jax.Array, edge: float = 0.99) -> jax.Array:
     """Fraction of the components of a policy mean (normalised ``[-1, 1]`` units) with
     ``|mean| >= edge``: at the box's edge, where a tanh mean has almost no gradient left."""
     return jnp.mean((jnp.abs(mean) >= edge).astype(jnp.float32))
-
-
-class PopArtStats(NamedTuple):
-    mean: jax.Array
-    variance: jax.Array  # tracked directly: second_moment - mean**2 cancels in float32 for large returns
-    count: jax.Array  # updates so far (int32): the first ones average exactly
-
-    @property
-    def std(self):
-        return jnp.sqrt(jnp.maximum(self.variance, 1e-4))
-
-
-def popart_update(params, popart: PopArtStats, targets: jax.Array, step_size: float, axis_name=None,
-                  task_ids: jax.Array | None = None):
-    """Moves the value-target statistics and rescales the value head so that the
-    denormalised outputs ``v * std + mean`` are unchanged ("preserving outputs
-    precisely", van Hasselt et al. 2016, eq. 6-7).
-
-    The paper averages the first and second moments, ``std = sqrt(nu - mu^2)``. In
-    float32 that difference loses the variance once ``|mean| >> std`` (targets of
-    mean 1e4 and std 5: ``nu ~ 1e8``, whose float32 spacing is 8, so the std came out
-    at the 1e-2 floor). Here the mean and the variance are averaged instead, as the
-    moments of the same mixture: with ``d = m_batch - m``,
-
-        m'   = m + beta d
-        var' = (1 - beta) var + beta var_batch + beta (1 - beta) d^2,
-
-    which equals ``nu' - m'^2`` of the paper's update exactly in real arithmetic, and
-    ``var_batch`` is taken about the batch mean.
-
-    Args:
-      params: :class:`VMPONet` params whose Dense ``head`` gives the normalised value.
-      popart: current statistics.
-      targets: value targets of the new batch (any shape).
-      step_size: exponential-average rate beta. The t-th update uses
-        ``max(beta, 1 / t)``: the first 1 / beta updates are the exact running
-        average of the batches seen (the first sets the statistics to its own
-        moments), later ones an exponential average over the last ~1 / beta. A
-        plain average started from (mean 0, variance 1) would stay near its
-        prior for ~1 / beta updates (at beta = 3e-4, mean 4 for targets of 100 after
-        150 iterations), i.e. hardly normalise at all.
-      axis_name: optional mapped device axis holding equal shares of the targets;
-        the batch moments are then those of the global batch.
-      task_ids: multi-task statistics (``popart.mean`` of shape ``[n]``, a head of
-        ``n`` outputs): the task of each target, an int array broadcastable to
-        ``targets``; each task's statistics move with the moments of its own targets
-        only, and each head output is rescaled with its task's (one shared ``count``:
-        every task is updated every time).
-
-    Returns:
-      ``(params, popart)`` after the update.
-    """
-    count = popart.count + 1
-    beta = jnp.maximum(step_size, 1.0 / count.astype(popart.mean.dtype))
-    if task_ids is None:
-        mean = jnp.mean if axis_name is None else (lambda x: jax.lax.pmean(jnp.mean(x), axis_name))
-        batch_mean = mean(targets)
-        batch_var = mean(jnp.square(targets - batch_mean))
-    else:
-        if axis_name is not None:
-            raise ValueError("popart_update: per-task statistics are single-device only (axis_name=None)")
-        num_tasks = popart.mean.shape[-1]
-        flat = targets.reshape(-1)
-        weights = jax.nn.one_hot(jnp.broadcast_to(task_ids, targets.shape).reshape(-1), num_tasks)  # [B, n]
-        counts = jnp.maximum(jnp.sum(weights, axis=0), 1.0)
-        batch_mean = jnp.sum(weights * flat[:, None], axis=0) / counts
-        batch_var = jnp.sum(weights * jnp.square(flat[:, None] - batch_mean), axis=0) / counts
-    delta = batch_mean - popart.mean
-    new = PopArtStats(
-        popart.mean + beta * delta,
-        (1 - beta) * popart.variance + beta * batch_var + beta * (1 - beta) * jnp.square(delta),
-        count,
-    )
-    head = params["params"]["head"]
-    head = {
-        "kernel": head["kernel"] * (popart.std / new.std),
-        "bias": (popart.std * head["bias"] + popart.mean - new.mean) / new.std,
-    }
-    return dict(params, params=dict(params["params"], head=head)), new
 
 
 class TrainState(NamedTuple):
