@@ -3,18 +3,19 @@
 Submodules:
   :mod:`~mpo_jax.losses.mpo`      MPO E-steps (non-parametric: temperature; parametric) and M-step losses.
   :mod:`~mpo_jax.losses.kl`       closed-form KL divergences.
-  :mod:`~mpo_jax.losses.retrace`  Retrace(lambda) and n-step critic targets.
+  :mod:`~mpo_jax.losses.returns`  return and advantage estimators: Retrace(lambda), n-step,
+                                  GAE(lambda), V-MPO's advantages.
   :mod:`~mpo_jax.losses.vmpo`     V-MPO: top-k E-step, temperature, KL constraints, value loss.
-  :mod:`~mpo_jax.losses.trpo`     TRPO / natural gradient: surrogate, Fisher-vector
-                                  products, conjugate gradient, line search, GAE.
+  :mod:`~mpo_jax.losses.trpo`     TRPO's surrogate and mean KL (its natural-gradient optimiser
+                                  is :mod:`mpo_jax.agents.trpo.natural_gradient`).
 
-The MPO, KL and Retrace functions are re-exported here, so
+The MPO, KL and return functions are re-exported here, so
 ``losses.temperature_loss`` and ``losses.mpo.temperature_loss`` are the same
 object; V-MPO's and TRPO's share names with MPO's (``temperature_loss``), so they
 are reached through their modules: ``losses.vmpo.temperature_loss``.
 """
 
-from mpo_jax.losses import kl, mpo, retrace, vmpo
+from mpo_jax.losses import kl, mpo, returns, vmpo
 from mpo_jax.losses import trpo
 from mpo_jax.losses.kl import categorical_kl, gaussian_kl
 from mpo_jax.losses.mpo import (
@@ -28,12 +29,12 @@ from mpo_jax.losses.mpo import (
     parametric_e_step,
     temperature_loss,
 )
-from mpo_jax.losses.retrace import n_step_targets, retrace_targets
+from mpo_jax.losses.returns import gae_advantages, n_step_targets, retrace_targets
 
 __all__ = [
     "kl",
     "mpo",
-    "retrace",
+    "returns",
     "trpo",
     "vmpo",
     "categorical_kl",
@@ -47,6 +48,7 @@ __all__ = [
     "gaussian_m_step",
     "parametric_e_step",
     "temperature_loss",
+    "gae_advantages",
     "n_step_targets",
     "retrace_targets",
 ]

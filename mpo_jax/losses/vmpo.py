@@ -13,10 +13,11 @@ plus the value loss of the critic.
 
 (V1) Policy evaluation (Sec. 4.1). n-step targets
      ``G_t = sum_{k<n} gamma^k r_{t+k} + gamma^n V(s_{t+n})`` (see
-     :func:`mpo_jax.losses.retrace.n_step_targets`) and
+     :func:`mpo_jax.losses.returns.n_step_targets`) and
      ``L_V(phi) = 1 / (2 |D|) sum_{s_t in D} (V_phi(s_t) - G_t)^2``.
 
-(V2) Advantages ``A(s_t, a_t) = G_t - V_phi(s_t)``, with the value held fixed.
+(V2) Advantages ``A(s_t, a_t) = G_t - V_phi(s_t)``, with the value held fixed
+     (:func:`mpo_jax.losses.returns.advantages`).
 
 (V3) E-step (Sec. 4.2, "(Hard) Constrained E-step"):
      ``max_psi sum_{s,a} psi(s, a) A(s, a)
@@ -63,7 +64,8 @@ must already be positive (e.g. :func:`mpo_jax.duals.project` of a raw parameter)
 these functions do not project.
 
 Stop-gradients (all explicit, inside the functions):
-  * ``advantages`` stops the value; ``value_loss`` stops the targets.
+  * ``value_loss`` stops the targets (and
+    :func:`mpo_jax.losses.returns.advantages` the value).
   * ``temperature_loss`` stops the advantages, so only ``temperature`` gets a
     gradient; the returned weights and every extra are stopped.
   * ``weighted_log_likelihood_loss`` stops the weights.
@@ -264,27 +266,6 @@ def _global_mean(x: Array, axis_name: AxisName) -> Array:
 def _global_sum(x: Array, axis_name: AxisName) -> Array:
     total = jnp.sum(x)
     return total if axis_name is None else jax.lax.psum(total, axis_name)
-
-
-@jax.jit
-def advantages(targets: Array, values: Array) -> Array:
-    """Advantages ``A = G - sg(V)`` (V2) used by the V-MPO E-step.
-
-    The value is stop-gradiented so the advantage is a fixed signal for the policy
-    and temperature losses; the value network is trained by :func:`value_loss`
-    only. (The E-step stops the advantages again, so this is belt and braces.)
-
-    Args:
-      targets: ``[B]`` n-step targets ``G`` (e.g. flattened
-        :func:`mpo_jax.losses.retrace.n_step_targets`). Any shape is accepted as
-        long as ``values`` has the same one (the function is elementwise).
-      values: ``[B]`` value estimates ``V(s)`` of the same samples.
-
-    Returns:
-      ``[B]`` stop-gradiented advantages.
-    """
-    chex.assert_equal_shape([targets, values])
-    return sg(targets - values)
 
 
 @functools.partial(jax.jit, static_argnames="axis_name")

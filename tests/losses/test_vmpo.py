@@ -18,7 +18,7 @@ from scipy import optimize
 
 from mpo_jax import duals
 from mpo_jax.distributions import gaussian_log_prob
-from mpo_jax.losses import vmpo
+from mpo_jax.losses import returns, vmpo
 
 NUM_DEVICES = 4
 f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
@@ -206,8 +206,8 @@ def test_dual_minimisation_satisfies_kl_constraint(adv):
 def test_advantages_and_value_loss():
     rng = np.random.default_rng(2)
     g, v = rng.normal(size=12), rng.normal(size=12)
-    np.testing.assert_allclose(vmpo.advantages(f32(g), f32(v)), g - v, rtol=1e-6)
-    grad_v = jax.grad(lambda v_: jnp.sum(vmpo.advantages(f32(g), v_)))(f32(v))
+    np.testing.assert_allclose(returns.advantages(f32(g), f32(v)), g - v, rtol=1e-6)
+    grad_v = jax.grad(lambda v_: jnp.sum(returns.advantages(f32(g), v_)))(f32(v))
     np.testing.assert_array_equal(grad_v, np.zeros(12))
 
     loss, extras = vmpo.value_loss(f32(v), f32(g))
@@ -519,7 +519,7 @@ def test_shape_errors():
     with pytest.raises(AssertionError):
         vmpo.value_loss(a, f32(np.zeros(7)))
     with pytest.raises(AssertionError):
-        vmpo.advantages(a, f32(np.zeros(7)))
+        returns.advantages(a, f32(np.zeros(7)))
     g = f32(np.ones((4, 3)))
     with pytest.raises(AssertionError):
         vmpo.gaussian_kl_constraint(g, g, g, f32(np.ones((4, 2))), f32(1.0), f32(1.0), 0.1,

@@ -66,7 +66,7 @@ from mpo_jax.agents.mpo.config import MPOConfig
 from mpo_jax.distributions import gaussian_log_prob, gaussian_sample
 from mpo_jax.envs import VecEnv, evaluate_episodes
 from mpo_jax.losses import mpo as mpo_losses
-from mpo_jax.losses import retrace as retrace_lib
+from mpo_jax.losses import returns as returns_lib
 from mpo_jax.losses import categorical
 from mpo_jax.networks import CategoricalQCritic, GaussianPolicy, QCritic, QEnsemble
 from mpo_jax.running_stats import normalize
@@ -318,7 +318,7 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             v_tp1 = jnp.mean(q_sampled, axis=0)  # E_{a~pi_old} Q'(x'_t, a)
 
             # Critic: regress every Q_k(x_t, a_t) on the same Retrace targets (from min_k Q'_k).
-            targets = retrace_lib.retrace_targets(
+            targets = returns_lib.retrace_targets(
                 batch.reward * config.reward_scale, batch.discount, batch.done,
                 q_target_t, v_tp1, log_rhos, config.discount, config.retrace_lambda,
             )

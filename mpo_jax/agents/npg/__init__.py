@@ -2,7 +2,7 @@
 
 The same trainer as :mod:`mpo_jax.agents.trpo`, with ``line_search=False`` as the
 default: every iteration takes the full step ``beta x`` of eq. (T5) in
-:mod:`mpo_jax.losses.trpo`.
+:mod:`mpo_jax.agents.trpo.natural_gradient`.
 """
 
 import dataclasses

@@ -1,7 +1,8 @@
 """TRPO / natural-policy-gradient trainer: one jitted program per chunk of iterations.
 
 One ``iteration`` (Schulman et al. 2015, Algorithm "single path" with the
-practical steps of Appendix C; labels (T1)-(T6) refer to :mod:`mpo_jax.losses.trpo`):
+practical steps of Appendix C; labels (T1)-(T6) refer to :mod:`mpo_jax.losses.trpo` and
+:mod:`mpo_jax.agents.trpo.natural_gradient`):
 
 * ``rollout``      - ``unroll_length`` vmapped env steps with the current policy
 * ``advantages``   - GAE(gamma, lambda) with the value network before its fit,
@@ -33,8 +34,10 @@ from jax.flatten_util import ravel_pytree
 from mpo_jax import rollout as rollout_lib
 from mpo_jax.agents.base import Trainer
 from mpo_jax.agents.policy_ops import evaluate_policy, make_policy_ops
+from mpo_jax.agents.trpo import natural_gradient
 from mpo_jax.agents.trpo.config import TRPOConfig
 from mpo_jax.envs import VecEnv
+from mpo_jax.losses import returns as returns_lib
 from mpo_jax.losses import trpo as trpo_losses
 from mpo_jax.losses import vmpo as vmpo_losses
 from mpo_jax.networks import CategoricalPolicy, GaussianPolicy, ValueNet
@@ -104,7 +107,7 @@ def make_trainer(config: TRPOConfig, env: VecEnv, eval_env: VecEnv) -> Trainer:
             surrogate = trpo_losses.surrogate_loss(log_prob(out, action), behaviour_log_prob, adv)[0]
             return surrogate, mean_kl(old_out, out)
 
-        new_flat, e = trpo_losses.trpo_update(
+        new_flat, e = natural_gradient.trpo_update(
             loss_and_kl, flat0, max_kl=config.max_kl, cg_iters=config.cg_iters, cg_damping=config.cg_damping,
             cg_residual_tol=config.cg_residual_tol, backtrack_ratio=config.backtrack_ratio,
             line_search_tries=config.line_search_tries, line_search=config.line_search,
@@ -137,12 +140,12 @@ def make_trainer(config: TRPOConfig, env: VecEnv, eval_env: VecEnv) -> Trainer:
         obs = normalize(obs_stats, data.obs)
         next_obs = normalize(obs_stats, data.next_obs)
         values, v_tp1 = value_net.apply(state.value_params, jnp.stack([obs, next_obs]))  # 2 x [T, E], one call
-        adv = trpo_losses.gae_advantages(data.reward * config.reward_scale, data.discount, data.done,
+        adv = returns_lib.gae_advantages(data.reward * config.reward_scale, data.discount, data.done,
                                          values, v_tp1, config.discount, config.gae_lambda)
         targets = adv + values
         flat = lambda x: x.reshape((batch_size,) + x.shape[2:])
         obs_b, action_b, adv_b, targets_b = flat(obs), flat(data.action), flat(adv), flat(targets)
-        policy_adv = trpo_losses.standardize(adv_b) if config.standardize_advantages else adv_b
+        policy_adv = returns_lib.standardize(adv_b) if config.standardize_advantages else adv_b
 
         policy_params, metrics = policy_step(state.policy_params, obs_b, action_b, flat(data.aux), policy_adv)
 

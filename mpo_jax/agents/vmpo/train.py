@@ -77,7 +77,7 @@ from mpo_jax.agents.vmpo.popart import PopArtStats, popart_update
 from mpo_jax.agents.vmpo.recurrent import CoreState, RecurrentVMPONet
 from mpo_jax.envs import MultiTaskVecEnv, VecEnv, evaluate_episodes
 from mpo_jax.losses import kl as kl_lib
-from mpo_jax.losses import retrace as retrace_lib
+from mpo_jax.losses import returns as returns_lib
 from mpo_jax.losses import vmpo as vmpo_losses
 from mpo_jax.running_stats import normalize
 
@@ -395,10 +395,10 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         next_obs = normalize(obs_stats, data.next_obs)
         # V(s_t) and V(s_t+1) in one network call: [2, T, E].
         values, v_tp1 = denormalised_value(state.params, state.popart, jnp.stack([obs, next_obs]))
-        targets = retrace_lib.n_step_targets(
+        targets = returns_lib.n_step_targets(
             data.reward * config.reward_scale, data.discount, data.done, v_tp1, config.discount, n_step
         )
-        adv = vmpo_losses.advantages(targets, values)
+        adv = returns_lib.advantages(targets, values)
         params, popart = state.params, state.popart
         if config.popart:
             params, popart = popart_update(params, popart, targets, config.popart_step_size, axis_name=axis)
@@ -463,10 +463,10 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
             v, v_next = net.apply(state.params, jnp.stack([obs, next_obs]), method=VMPONet.value)
         values = denormalise(select_task(v, ids), state.popart, ids)
         v_tp1 = denormalise(select_task(v_next, ids), state.popart, ids)
-        targets = retrace_lib.n_step_targets(
+        targets = returns_lib.n_step_targets(
             data.reward * config.reward_scale, data.discount, data.done, v_tp1, config.discount, n_step
         )
-        adv = vmpo_losses.advantages(targets, values)
+        adv = returns_lib.advantages(targets, values)
         params, popart = state.params, state.popart
         if config.popart:
             params, popart = popart_update(params, popart, targets, config.popart_step_size, task_ids=ids)

@@ -1,4 +1,11 @@
-"""Off-policy critic targets from sequences: Retrace(lambda) and n-step returns.
+"""Return and advantage estimators from sequences: Retrace(lambda), n-step, GAE(lambda).
+
+* :func:`retrace_targets` - off-policy ``Q`` targets (MPO's critic).
+* :func:`n_step_targets`  - bootstrapped n-step value targets (V-MPO's value).
+* :func:`gae_advantages`  - GAE(gamma, lambda) advantages (TRPO / NPG); plus the
+  values they give the TD(lambda) returns.
+* :func:`advantages`      - ``G - sg(V)`` from any targets (V-MPO's E-step input).
+* :func:`standardize`     - per-batch advantage standardisation.
 
 Unlike the policy losses these return target arrays, not ``(loss, extras)``: the
 critic loss built on them is a plain regression (e.g.
@@ -8,7 +15,7 @@ the behaviour statistics.
 
 Shape legend (time axis FIRST):
   ``T``  time steps in a sampled sequence
-  ``B``  batch of sequences
+  ``B``  batch of sequences (``E`` environments for an on-policy unroll)
 
 Per-step conventions (all ``[T, B]``), for a transition ``(x_t, a_t, r_t, x'_t)``:
   * ``r_t``: reward received after ``a_t``.
@@ -219,3 +226,81 @@ def n_step_targets(
         scale = scale * gamma * d_i
         open_window = open_window & ~closes
     return sg(targets)
+
+
+@jax.jit
+def gae_advantages(r_t: Array, discount_t: Array, done_t: Array, values_t: Array, v_tp1: Array,
+                   gamma: Numeric, lambda_: Numeric) -> Array:
+    """GAE(gamma, lambda) advantages from sequences, cut at episode boundaries.
+
+    Schulman et al. 2016, "High-Dimensional Continuous Control Using Generalized
+    Advantage Estimation", eq. 16.
+
+    With ``delta_t = r_t + gamma d_t v_tp1_t - v_t`` (``d`` = ``discount_t``):
+
+        A_{T-1} = delta_{T-1}
+        A_t     = delta_t + gamma lambda (1 - done_t) A_{t+1},
+
+    evaluated with a reverse ``lax.scan``. A termination does not bootstrap
+    (``d = 0``); a truncation bootstraps from the pre-reset observation's value
+    and, like a termination, stops the trace (``done = 1``). Value targets for a
+    critic are ``A + values_t`` (the TD(lambda) returns).
+
+    Args:
+      r_t: ``[T, E]`` rewards.
+      discount_t: ``[T, E]`` 0 where terminated at t, else 1.
+      done_t: ``[T, E]`` 1 where the episode ended at t (terminated or truncated).
+      values_t: ``[T, E]`` ``V(x_t)``.
+      v_tp1: ``[T, E]`` ``V(x'_t)`` of the pre-reset next observation.
+      gamma: scalar discount.
+      lambda_: scalar GAE lambda in [0, 1].
+
+    Returns:
+      ``[T, E]`` stop-gradiented advantages.
+    """
+    chex.assert_rank([r_t, discount_t, done_t, values_t, v_tp1], 2)
+    chex.assert_equal_shape([r_t, discount_t, done_t, values_t, v_tp1])
+    dtype = values_t.dtype
+    r_t, discount_t, done_t, values_t, v_tp1 = (
+        sg(jnp.asarray(x, dtype)) for x in (r_t, discount_t, done_t, values_t, v_tp1))
+    # Scalars in the data's dtype: a float64 gamma must not promote float32 data.
+    gamma = jnp.asarray(gamma, r_t.dtype)
+    lambda_ = jnp.asarray(lambda_, r_t.dtype)
+    deltas = r_t + gamma * discount_t * v_tp1 - values_t
+    carry_scale = gamma * lambda_ * (1.0 - done_t)
+
+    def step(adv_tp1, inputs):
+        delta, scale = inputs
+        adv = delta + scale * adv_tp1
+        return adv, adv
+
+    _, adv = jax.lax.scan(step, jnp.zeros_like(deltas[0]), (deltas, carry_scale), reverse=True)
+    return sg(adv)
+
+
+@functools.partial(jax.jit, static_argnames=("eps",))
+def standardize(x: Array, eps: float = 1e-8) -> Array:
+    """``(x - mean) / (std + eps)`` over all elements (advantage standardisation)."""
+    return (x - jnp.mean(x)) / (jnp.std(x) + eps)
+
+
+@jax.jit
+def advantages(targets: Array, values: Array) -> Array:
+    """Advantages ``A = G - sg(V)`` (V-MPO's (V2), :mod:`mpo_jax.losses.vmpo`).
+
+    The value is stop-gradiented so the advantage is a fixed signal for the policy
+    and temperature losses; the value network is trained by
+    :func:`mpo_jax.losses.vmpo.value_loss` only. (The E-step stops the advantages
+    again, so this is belt and braces.)
+
+    Args:
+      targets: ``[B]`` targets ``G`` (e.g. flattened :func:`n_step_targets`). Any
+        shape is accepted as long as ``values`` has the same one (the function is
+        elementwise).
+      values: ``[B]`` value estimates ``V(s)`` of the same samples.
+
+    Returns:
+      ``[B]`` stop-gradiented advantages.
+    """
+    chex.assert_equal_shape([targets, values])
+    return sg(targets - values)
