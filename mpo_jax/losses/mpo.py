@@ -44,8 +44,14 @@ Shape legend (sample axis FIRST):
 
 Sign conventions: every returned ``loss`` is to be MINIMISED (by gradient descent)
 jointly over the policy parameters and the dual variables that are passed in.
-Dual variables (``temperature``, ``alpha_*``) must already be positive (e.g.
+Dual variables (``temperature``, the ``alpha`` of each
+:class:`~mpo_jax.losses.constraints.LagrangePenalty`) must already be positive (e.g.
 :func:`mpo_jax.duals.project` of a raw parameter); these functions do not project.
+
+Constraints. Each KL bound of (M2)/(M3) is passed as a
+:class:`~mpo_jax.losses.constraints.LagrangePenalty` (multiplier, bound, per-dimension
+or not), after the online and the target policy, as in V-MPO's losses; the shared
+Lagrangian is :mod:`mpo_jax.losses.constraints`.
 
 Stop-gradients (all explicit, inside the functions):
   * ``temperature_loss``: ``q_values`` are stopped, so only ``temperature`` gets a
@@ -64,19 +70,29 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Hashable, NamedTuple, Optional
+from typing import NamedTuple
 
 import chex
 import jax
 import jax.numpy as jnp
 
 from mpo_jax.distributions import gaussian_log_prob
+from mpo_jax.losses.constraints import (
+    AxisName,
+    ConstraintExtras,
+    DecoupledExtras,
+    LagrangePenalty,
+    any_kept,
+    check_decoupled_args,
+    check_penalty,
+    decoupled_kl_terms,
+    lagrangian_terms,
+    mean_over_states,
+)
 from mpo_jax.losses.kl import gaussian_kl
 
 Array = chex.Array
 Numeric = chex.Numeric
-#: Name of a mapped device axis (``shard_map`` / ``pmap``), or None for one device.
-AxisName = Optional[Hashable]
 
 sg = jax.lax.stop_gradient
 
@@ -98,64 +114,23 @@ class TemperatureExtras(NamedTuple):
     temperature: Array
 
 
-class MStepExtras(NamedTuple):
-    """Auxiliary outputs of :func:`decoupled_gaussian_m_step`.
-
-    All fields are stop-gradiented. Scalars are reduced so that each may be
-    compared directly with the corresponding epsilon: with ``per_dimension=False``
-    ``kl_*`` is the full KL (summed over ``D``); with ``per_dimension=True`` it is
-    the mean over ``D`` of the per-dimension KLs. ``kl_*_per_dim`` is always the
-    ``[D]`` vector of per-dimension KLs averaged over ``B`` (it sums to ``kl_*`` in
-    the full case). ``alpha_*`` are the multipliers averaged over ``D``.
-
-    Attributes:
-      loss_policy_mean: weighted negative log-likelihood of the mean-only policy.
-      loss_policy_std: weighted negative log-likelihood of the std-only policy.
-      kl_mean: KL(pi_target || pi_mu), reduced as above.
-      kl_std: KL(pi_target || pi_Sigma), reduced as above.
-      kl_mean_per_dim: ``[D]``.
-      kl_std_per_dim: ``[D]``.
-      loss_alpha_mean: ``sum_D alpha_mean (eps_mean - KL_mean)``.
-      loss_alpha_std: ``sum_D alpha_std (eps_std - KL_std)``.
-      penalty_kl_mean: ``sum_D alpha_mean KL_mean`` (the policy-side term).
-      penalty_kl_std: ``sum_D alpha_std KL_std``.
-      alpha_mean: multiplier of the mean constraint, averaged over ``D``.
-      alpha_std: multiplier of the std constraint, averaged over ``D``.
-    """
-
-    loss_policy_mean: Array
-    loss_policy_std: Array
-    kl_mean: Array
-    kl_std: Array
-    kl_mean_per_dim: Array
-    kl_std_per_dim: Array
-    loss_alpha_mean: Array
-    loss_alpha_std: Array
-    penalty_kl_mean: Array
-    penalty_kl_std: Array
-    alpha_mean: Array
-    alpha_std: Array
-
-
 class GaussianMStepExtras(NamedTuple):
-    """Auxiliary outputs of :func:`gaussian_m_step` (same reductions as
-    :class:`MStepExtras`).
+    """Auxiliary outputs of :func:`gaussian_m_step` (stop-gradiented).
 
     Attributes:
       loss_policy: weighted negative log-likelihood of the online policy.
-      kl: KL(pi_target || pi_online), reduced for comparison with epsilon.
-      kl_per_dim: ``[D]`` per-dimension KL averaged over ``B``.
-      loss_alpha: ``sum_D alpha (eps - KL)``.
-      penalty_kl: ``sum_D alpha KL``.
-      alpha: the multiplier averaged over ``D``.
+      constraint: :class:`~mpo_jax.losses.constraints.ConstraintExtras` of the
+        single trust region ``KL(pi_target || pi_online)``.
     """
 
     loss_policy: Array
-    kl: Array
-    kl_per_dim: Array
-    loss_alpha: Array
-    penalty_kl: Array
-    alpha: Array
+    constraint: ConstraintExtras
+
+
+#: Auxiliary outputs of :func:`decoupled_gaussian_m_step` and :func:`parametric_e_step`:
+#: the two constraints and the two policy terms. The same type as V-MPO's
+#: :func:`mpo_jax.losses.vmpo.gaussian_kl_constraint` returns (there without policy terms).
+MStepExtras = DecoupledExtras
 
 
 @functools.partial(jax.jit, static_argnames="axis_name")
@@ -215,8 +190,8 @@ def temperature_loss(
     shifted_lme = jax.nn.logsumexp((q_values - q_max) / temperature, axis=0) - math.log(num_samples)
     # With every state masked out there is nothing to fit: the bound term goes too,
     # so the temperature gets no gradient (it would otherwise shrink by eps per step).
-    mean_b = lambda x: _mean_b(x, mask, axis_name)
-    loss = temperature * epsilon * _any_kept(mask, axis_name) + mean_b(q_max) + temperature * mean_b(shifted_lme)
+    mean_b = lambda x: mean_over_states(x, mask, axis_name)
+    loss = temperature * epsilon * any_kept(mask, axis_name) + mean_b(q_max) + temperature * mean_b(shifted_lme)
 
     # (E2) on the samples: pi_target's density is absorbed by sampling from it. The
     # softmax takes the shifted values too: Q / eta itself (1e4 / 0.05 = 2e5) has a
@@ -260,158 +235,14 @@ def action_penalty(actions: Array) -> Array:
     return -jnp.where(sq > 0, jnp.sqrt(safe), 0.0)
 
 
-def _check_alpha(alpha: Array, per_dimension: bool, num_dims: int, name: str) -> None:
-    if per_dimension:
-        chex.assert_shape(alpha, (num_dims,), custom_message=(
-            f"{name} must have shape [D]=({num_dims},) when per_dimension=True"))
-    else:
-        chex.assert_shape(alpha, (), custom_message=(
-            f"{name} must be a scalar when per_dimension=False"))
-
-
-def _mean_b(x: Array, mask: Array | None, axis_name: AxisName = None) -> Array:
-    """Mean over the leading (state) axis ``B`` of ``x`` (``[B, ...] -> [...]``),
-    weighted by ``mask [B]`` if given (an all-zero mask gives 0, not NaN; the
-    losses then also drop their bound terms, see :func:`_any_kept`).
-
-    With ``axis_name`` (a mapped device axis, each device holding its share of the
-    batch) it is the mean over the global batch: the masked sum and the kept count
-    are each summed over devices before dividing, so a device with fewer kept
-    states weighs less (the mean of per-device masked means would not be the
-    global masked mean).
-    """
-    if mask is None:
-        mean = jnp.mean(x, axis=0)
-        return mean if axis_name is None else jax.lax.pmean(mean, axis_name)
-    w = sg(mask).astype(x.dtype).reshape(mask.shape + (1,) * (x.ndim - 1))
-    total, count = jnp.sum(w * x, axis=0), jnp.sum(w, axis=0)
-    if axis_name is not None:
-        total, count = jax.lax.psum((total, count), axis_name)
-    return total / jnp.maximum(count, 1e-8)
-
-
-def _any_kept(mask: Array | None, axis_name: AxisName = None) -> Array | float:
-    """1 if some state is kept (or there is no mask), else 0: the factor on the
-    constraint bounds, so that duals stay put on a batch with nothing kept
-    (on any device, with ``axis_name``)."""
-    if mask is None:
-        return 1.0
-    kept = jnp.sum(sg(mask) > 0).astype(jnp.float32)
-    if axis_name is not None:
-        kept = jax.lax.psum(kept, axis_name)
-    return (kept > 0).astype(jnp.float32)
-
-
 def _weighted_nll(weights: Array, actions: Array, mean: Array, std: Array, mask: Array | None = None,
                   axis_name: AxisName = None) -> Array:
     """``-mean_B sum_N w log N(a; mean, std)``, the likelihood term of (M1)."""
     log_prob = gaussian_log_prob(actions, mean[None], std[None])  # [N, B]
-    return -_mean_b(jnp.sum(weights * log_prob, axis=0), mask, axis_name)
+    return -mean_over_states(jnp.sum(weights * log_prob, axis=0), mask, axis_name)
 
 
-def _kl_constraint(
-    kl_per_state_dim: Array,
-    alpha: Array,
-    epsilon: Numeric,
-    per_dimension: bool,
-    mask: Array | None = None,
-    axis_name: AxisName = None,
-) -> tuple[Array, Array, Array, Array]:
-    """Lagrangian terms (M2) of one KL constraint.
-
-    Args:
-      kl_per_state_dim: ``[B, D]`` per-dimension KL for every state.
-      alpha: positive multiplier, ``[D]`` if per_dimension else scalar.
-      epsilon: the bound (per dimension when per_dimension).
-      per_dimension: one constraint per action dimension or one on the sum.
-      mask: optional ``[B]`` state weights of the mean over states.
-      axis_name: optional mapped device axis: the mean over the global batch.
-
-    Returns:
-      ``(loss_alpha, penalty, kl_reported, kl_per_dim)``.
-    """
-    kl_per_dim = _mean_b(kl_per_state_dim, mask, axis_name)  # [D]
-    if per_dimension:
-        kl = kl_per_dim  # [D]: one constraint per dimension.
-        kl_reported = jnp.mean(kl_per_dim)
-    else:
-        kl = jnp.sum(kl_per_dim)  # == mean_B sum_D KL_d, a scalar.
-        kl_reported = kl
-    # Multiplier side: alpha grows while KL > eps (gradient -(eps - KL) < 0 under
-    # descent), and shrinks towards 0 when the constraint is slack.
-    loss_alpha = jnp.sum(alpha * (epsilon * _any_kept(mask, axis_name) - sg(kl)))
-    # Policy side: the KL penalty with the multiplier held fixed.
-    penalty = jnp.sum(sg(alpha) * kl)
-    return loss_alpha, penalty, kl_reported, kl_per_dim
-
-
-def _decoupled_kl_constraints(
-    kl_mean_per_state_dim: Array,
-    kl_std_per_state_dim: Array,
-    alpha_mean: Array,
-    alpha_std: Array,
-    epsilon_mean: Numeric,
-    epsilon_std: Numeric,
-    per_dimension: bool,
-    mask: Array | None = None,
-    axis_name: AxisName = None,
-) -> tuple[Array, dict[str, Array]]:
-    """(M2) for both halves of a decoupled Gaussian trust region (mean and std).
-
-    Shared by :func:`decoupled_gaussian_m_step` and V-MPO's
-    :func:`mpo_jax.losses.vmpo.gaussian_kl_constraint`.
-
-    Returns:
-      ``(loss, fields)``: the sum of both multiplier losses and both penalties, and
-      the stop-gradiented diagnostics (``kl_mean`` ... ``alpha_std``) common to
-      :class:`MStepExtras` and :class:`mpo_jax.losses.vmpo.KLConstraintExtras`.
-    """
-    loss_alpha_mean, penalty_mean, kl_mean, kl_mean_per_dim = _kl_constraint(
-        kl_mean_per_state_dim, alpha_mean, epsilon_mean, per_dimension, mask, axis_name)
-    loss_alpha_std, penalty_std, kl_std, kl_std_per_dim = _kl_constraint(
-        kl_std_per_state_dim, alpha_std, epsilon_std, per_dimension, mask, axis_name)
-    loss = penalty_mean + penalty_std + loss_alpha_mean + loss_alpha_std
-    fields = dict(
-        kl_mean=sg(kl_mean),
-        kl_std=sg(kl_std),
-        kl_mean_per_dim=sg(kl_mean_per_dim),
-        kl_std_per_dim=sg(kl_std_per_dim),
-        loss_alpha_mean=sg(loss_alpha_mean),
-        loss_alpha_std=sg(loss_alpha_std),
-        penalty_kl_mean=sg(penalty_mean),
-        penalty_kl_std=sg(penalty_std),
-        alpha_mean=sg(jnp.mean(alpha_mean)),
-        alpha_std=sg(jnp.mean(alpha_std)),
-    )
-    return loss, fields
-
-
-def _check_decoupled_args(online_mean: Array, online_std: Array, target_mean: Array, target_std: Array,
-                          alpha_mean: Array, alpha_std: Array, epsilon_mean: Numeric, epsilon_std: Numeric,
-                          per_dimension: bool, mask: Array | None) -> None:
-    """The argument checks :func:`decoupled_gaussian_m_step` and :func:`parametric_e_step` share."""
-    chex.assert_equal_shape([online_mean, online_std, target_mean, target_std])
-    chex.assert_rank([epsilon_mean, epsilon_std], 0)
-    if mask is not None:
-        chex.assert_shape(mask, online_mean.shape[:1])
-    num_dims = online_mean.shape[-1]
-    _check_alpha(alpha_mean, per_dimension, num_dims, "alpha_mean")
-    _check_alpha(alpha_std, per_dimension, num_dims, "alpha_std")
-
-
-def _decoupled_trust_region(online_mean: Array, online_std: Array, target_mean: Array, target_std: Array,
-                            alpha_mean: Array, alpha_std: Array, epsilon_mean: Numeric, epsilon_std: Numeric,
-                            per_dimension: bool, mask: Array | None, axis_name: AxisName
-                            ) -> tuple[Array, dict[str, Array]]:
-    """(M3)'s two trust regions, ``KL(pi_target || pi_mu)`` and ``KL(pi_target || pi_Sigma)``, through
-    :func:`_decoupled_kl_constraints`; the target's mean and std must be stop-gradiented already."""
-    kl_mean_bd = gaussian_kl(target_mean, target_std, online_mean, target_std, per_dimension=True)
-    kl_std_bd = gaussian_kl(target_mean, target_std, target_mean, online_std, per_dimension=True)
-    return _decoupled_kl_constraints(
-        kl_mean_bd, kl_std_bd, alpha_mean, alpha_std, epsilon_mean, epsilon_std, per_dimension, mask, axis_name)
-
-
-@functools.partial(jax.jit, static_argnames=("per_dimension", "axis_name"))
+@functools.partial(jax.jit, static_argnames="axis_name")
 def decoupled_gaussian_m_step(
     normalized_weights: Array,
     actions: Array,
@@ -419,14 +250,11 @@ def decoupled_gaussian_m_step(
     online_std: Array,
     target_mean: Array,
     target_std: Array,
-    alpha_mean: Array,
-    alpha_std: Array,
-    epsilon_mean: Numeric,
-    epsilon_std: Numeric,
-    per_dimension: bool,
+    mean_penalty: LagrangePenalty,
+    std_penalty: LagrangePenalty,
     mask: Array | None = None,
     axis_name: AxisName = None,
-) -> tuple[Array, MStepExtras]:
+) -> tuple[Array, DecoupledExtras]:
     """KL-constrained weighted maximum likelihood with decoupled mean / std updates.
 
     Two auxiliary Gaussians share one parameter with the online policy and the
@@ -443,20 +271,18 @@ def decoupled_gaussian_m_step(
             + sg(alpha_std) KL_Sigma + alpha_std (eps_std - sg(KL_Sigma))
 
     with ``KL_mu = mean_B KL(pi_target || pi_mu)`` and
-    ``KL_Sigma = mean_B KL(pi_target || pi_Sigma)``. With ``per_dimension=False``
-    each KL is summed over ``D`` and constrained once (scalar alpha); with
-    ``per_dimension=True`` each action dimension has its own KL, bound and
-    multiplier (``[D]`` alpha; the ``[D]`` terms are summed into the loss, so each
-    epsilon is a per-dimension bound).
+    ``KL_Sigma = mean_B KL(pi_target || pi_Sigma)``, the trust region of
+    :func:`mpo_jax.losses.constraints.decoupled_gaussian_kl_constraint` (V-MPO's
+    :func:`mpo_jax.losses.vmpo.gaussian_kl_constraint` is the same function). With
+    ``per_dimension=False`` in a penalty its KL is summed over ``D`` and constrained
+    once (scalar alpha); with ``per_dimension=True`` each action dimension has its
+    own KL, bound and multiplier (``[D]`` alpha; the ``[D]`` terms are summed into
+    the loss, so epsilon is a per-dimension bound).
 
     Because ``pi_mu`` only depends on ``online_mean`` and ``pi_Sigma`` only on
     ``online_std``, the mean is driven by the mean terms alone and the std by the
     std terms alone; a std that collapses cannot be traded against a mean that
     moves, which is the point of decoupling.
-
-    The online policy comes before the target one here; V-MPO's
-    :func:`mpo_jax.losses.vmpo.gaussian_kl_constraint` takes old (target) first,
-    as in ``KL(old || new)``. Pass them by keyword when in doubt.
 
     Args:
       normalized_weights: ``[N, B]`` E-step weights (columns sum to one), e.g.
@@ -467,26 +293,22 @@ def decoupled_gaussian_m_step(
       online_std: ``[B, D]`` std of the policy being trained (> 0).
       target_mean: ``[B, D]`` mean of the target policy. Stop-gradiented.
       target_std: ``[B, D]`` std of the target policy. Stop-gradiented.
-      alpha_mean: positive multiplier of the mean constraint: scalar, or ``[D]``
-        when ``per_dimension``.
-      alpha_std: positive multiplier of the std constraint, same shape rule.
-      epsilon_mean: bound on the mean KL (per dimension when ``per_dimension``).
-      epsilon_std: bound on the std KL (per dimension when ``per_dimension``).
-      per_dimension: Python bool (static under ``jit``), one constraint per action
-        dimension instead of one on the full KL.
+      mean_penalty: :class:`~mpo_jax.losses.constraints.LagrangePenalty` of the mean
+        constraint (``alpha_mean``, ``epsilon_mean``).
+      std_penalty: the same for the std constraint.
       mask: optional ``[B]`` state weights: every ``mean_B`` above becomes the
         mask-weighted mean (pass the E-step's mask). ``None``: all states.
       axis_name: optional mapped device axis over which ``B`` is sharded: the
         means are over the global batch (as in :func:`temperature_loss`).
 
     Returns:
-      ``(loss, extras)``: scalar loss and :class:`MStepExtras`.
+      ``(loss, extras)``: scalar loss and
+      :class:`~mpo_jax.losses.constraints.DecoupledExtras`.
     """
     chex.assert_rank([normalized_weights, actions, online_mean], [2, 3, 2])
     chex.assert_equal_shape_prefix([normalized_weights, actions], 2)
     chex.assert_equal_shape_suffix([actions, online_mean], 2)
-    _check_decoupled_args(online_mean, online_std, target_mean, target_std, alpha_mean, alpha_std,
-                          epsilon_mean, epsilon_std, per_dimension, mask)
+    check_decoupled_args(online_mean, online_std, target_mean, target_std, mean_penalty, std_penalty, mask)
 
     weights = sg(normalized_weights)
     actions = sg(actions)
@@ -498,18 +320,15 @@ def decoupled_gaussian_m_step(
     loss_policy_std = _weighted_nll(weights, actions, target_mean, online_std, mask, axis_name)
 
     # (M3) trust regions KL(pi_target || pi_mu) and KL(pi_target || pi_Sigma).
-    kl_loss, kl_fields = _decoupled_trust_region(online_mean, online_std, target_mean, target_std, alpha_mean,
-                                                 alpha_std, epsilon_mean, epsilon_std, per_dimension, mask, axis_name)
+    kl_loss, mean_extras, std_extras = decoupled_kl_terms(
+        online_mean, online_std, target_mean, target_std, mean_penalty, std_penalty, mask, axis_name)
     loss = loss_policy_mean + loss_policy_std + kl_loss
-    extras = MStepExtras(
-        loss_policy_mean=sg(loss_policy_mean),
-        loss_policy_std=sg(loss_policy_std),
-        **kl_fields,
-    )
+    extras = DecoupledExtras(mean=mean_extras, std=std_extras, loss_policy_mean=sg(loss_policy_mean),
+                             loss_policy_std=sg(loss_policy_std))
     return loss, extras
 
 
-@functools.partial(jax.jit, static_argnames=("per_dimension", "axis_name"))
+@functools.partial(jax.jit, static_argnames="axis_name")
 def gaussian_m_step(
     normalized_weights: Array,
     actions: Array,
@@ -517,9 +336,7 @@ def gaussian_m_step(
     online_std: Array,
     target_mean: Array,
     target_std: Array,
-    alpha: Array,
-    epsilon: Numeric,
-    per_dimension: bool,
+    penalty: LagrangePenalty,
     mask: Array | None = None,
     axis_name: AxisName = None,
 ) -> tuple[Array, GaussianMStepExtras]:
@@ -541,9 +358,8 @@ def gaussian_m_step(
       online_std: ``[B, D]`` (> 0).
       target_mean: ``[B, D]``. Stop-gradiented.
       target_std: ``[B, D]``. Stop-gradiented.
-      alpha: positive multiplier, scalar or ``[D]`` when ``per_dimension``.
-      epsilon: KL bound (per dimension when ``per_dimension``).
-      per_dimension: Python bool (static under ``jit``).
+      penalty: :class:`~mpo_jax.losses.constraints.LagrangePenalty` (``alpha``
+        scalar, or ``[D]`` when ``per_dimension``).
       mask: optional ``[B]`` state weights of every mean over states.
       axis_name: optional mapped device axis: means over the global batch.
 
@@ -554,10 +370,9 @@ def gaussian_m_step(
     chex.assert_equal_shape([online_mean, online_std, target_mean, target_std])
     chex.assert_equal_shape_prefix([normalized_weights, actions], 2)
     chex.assert_equal_shape_suffix([actions, online_mean], 2)
-    chex.assert_rank(epsilon, 0)
     if mask is not None:
         chex.assert_shape(mask, online_mean.shape[:1])
-    _check_alpha(alpha, per_dimension, online_mean.shape[-1], "alpha")
+    check_penalty(penalty, online_mean.shape[-1])
 
     weights = sg(normalized_weights)
     actions = sg(actions)
@@ -567,18 +382,9 @@ def gaussian_m_step(
     loss_policy = _weighted_nll(weights, actions, online_mean, online_std, mask, axis_name)
     kl_bd = gaussian_kl(target_mean, target_std, online_mean, online_std,
                         per_dimension=True)
-    loss_alpha, penalty, kl, kl_per_dim = _kl_constraint(
-        kl_bd, alpha, epsilon, per_dimension, mask, axis_name)
-    loss = loss_policy + penalty + loss_alpha
-    extras = GaussianMStepExtras(
-        loss_policy=sg(loss_policy),
-        kl=sg(kl),
-        kl_per_dim=sg(kl_per_dim),
-        loss_alpha=sg(loss_alpha),
-        penalty_kl=sg(penalty),
-        alpha=sg(jnp.mean(alpha)),
-    )
-    return loss, extras
+    loss_alpha, penalty_kl, constraint = lagrangian_terms(kl_bd, penalty, mask, axis_name)
+    loss = loss_policy + penalty_kl + loss_alpha
+    return loss, GaussianMStepExtras(loss_policy=sg(loss_policy), constraint=constraint)
 
 
 def decoupled_reparameterized_actions(
@@ -603,7 +409,7 @@ def decoupled_reparameterized_actions(
             sg(target_mean)[None] + online_std[None] * noise)
 
 
-@functools.partial(jax.jit, static_argnames=("per_dimension", "axis_name"))
+@functools.partial(jax.jit, static_argnames="axis_name")
 def parametric_e_step(
     q_mean: Array,
     q_std: Array,
@@ -611,14 +417,11 @@ def parametric_e_step(
     online_std: Array,
     target_mean: Array,
     target_std: Array,
-    alpha_mean: Array,
-    alpha_std: Array,
-    epsilon_mean: Numeric,
-    epsilon_std: Numeric,
-    per_dimension: bool,
+    mean_penalty: LagrangePenalty,
+    std_penalty: LagrangePenalty,
     mask: Array | None = None,
     axis_name: AxisName = None,
-) -> tuple[Array, MStepExtras]:
+) -> tuple[Array, DecoupledExtras]:
     """MPO's E-step with a parametric variational distribution (the seed's Algorithm 3).
 
     (P1) ``max_theta E_s E_{pi_theta}[Q(s, a)]  s.t.  E_s KL(pi_target || pi_theta) < eps``:
@@ -636,6 +439,7 @@ def parametric_e_step(
 
     with the KLs of :func:`decoupled_gaussian_m_step` (``KL(pi_target || .)``, the same
     direction as the M-step's; for the mean half, whose stds are equal, it is symmetric).
+    The arguments after the first two are those of :func:`decoupled_gaussian_m_step`.
 
     Args:
       q_mean: ``[N, B]`` ``Q(s, a)`` at the mean half's actions of
@@ -644,28 +448,27 @@ def parametric_e_step(
       q_std: ``[N, B]`` the same at the std half's actions.
       online_mean, online_std: ``[B, D]`` of the policy being trained.
       target_mean, target_std: ``[B, D]`` of the target policy. Stop-gradiented.
-      alpha_mean, alpha_std: positive multipliers, scalars or ``[D]`` when ``per_dimension``.
-      epsilon_mean, epsilon_std: the bounds (per dimension when ``per_dimension``).
-      per_dimension: Python bool (static under ``jit``).
+      mean_penalty, std_penalty: the
+        :class:`~mpo_jax.losses.constraints.LagrangePenalty` of each half.
       mask: optional ``[B]`` state weights of every mean over states.
       axis_name: optional mapped device axis: means over the global batch.
 
     Returns:
-      ``(loss, extras)``: scalar loss and :class:`MStepExtras`, whose
+      ``(loss, extras)``: scalar loss and
+      :class:`~mpo_jax.losses.constraints.DecoupledExtras`, whose
       ``loss_policy_mean`` / ``loss_policy_std`` are ``-E[Q]`` of each half.
     """
     chex.assert_rank([q_mean, q_std, online_mean], [2, 2, 2])
     chex.assert_equal_shape([q_mean, q_std])
     chex.assert_equal_shape_suffix([q_mean, online_mean[..., 0]], 1)
-    _check_decoupled_args(online_mean, online_std, target_mean, target_std, alpha_mean, alpha_std,
-                          epsilon_mean, epsilon_std, per_dimension, mask)
+    check_decoupled_args(online_mean, online_std, target_mean, target_std, mean_penalty, std_penalty, mask)
     target_mean = sg(target_mean)
     target_std = sg(target_std)
 
-    loss_policy_mean = -_mean_b(jnp.mean(q_mean, axis=0), mask, axis_name)
-    loss_policy_std = -_mean_b(jnp.mean(q_std, axis=0), mask, axis_name)
-    kl_loss, kl_fields = _decoupled_trust_region(online_mean, online_std, target_mean, target_std, alpha_mean,
-                                                 alpha_std, epsilon_mean, epsilon_std, per_dimension, mask, axis_name)
+    loss_policy_mean = -mean_over_states(jnp.mean(q_mean, axis=0), mask, axis_name)
+    loss_policy_std = -mean_over_states(jnp.mean(q_std, axis=0), mask, axis_name)
+    kl_loss, mean_extras, std_extras = decoupled_kl_terms(
+        online_mean, online_std, target_mean, target_std, mean_penalty, std_penalty, mask, axis_name)
     loss = loss_policy_mean + loss_policy_std + kl_loss
-    return loss, MStepExtras(loss_policy_mean=sg(loss_policy_mean), loss_policy_std=sg(loss_policy_std),
-                             **kl_fields)
+    return loss, DecoupledExtras(mean=mean_extras, std=std_extras, loss_policy_mean=sg(loss_policy_mean),
+                                 loss_policy_std=sg(loss_policy_std))

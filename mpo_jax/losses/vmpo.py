@@ -58,9 +58,14 @@ Shape legend:
   ``D``  action dimensions (diagonal Gaussian)
   ``K``  number of discrete actions (categorical)
 
+Constraints. Each KL bound of (V7)/(V8) is passed as a
+:class:`~mpo_jax.losses.constraints.LagrangePenalty` (multiplier, bound, per-dimension
+or not), after the online and the old (target) policy, in the order MPO's M-step
+takes them; the Lagrangian itself is :mod:`mpo_jax.losses.constraints`.
+
 Sign conventions: every returned ``loss`` is MINIMISED jointly over the network
-parameters and the duals that are passed in. Duals (``temperature``, ``alpha*``)
-must already be positive (e.g. :func:`mpo_jax.duals.project` of a raw parameter);
+parameters and the duals that are passed in. Duals (``temperature``, the ``alpha``
+of each penalty) must already be positive (e.g. :func:`mpo_jax.duals.project` of a raw parameter);
 these functions do not project.
 
 Stop-gradients (all explicit, inside the functions):
@@ -105,8 +110,16 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from mpo_jax.losses.kl import categorical_kl, gaussian_kl
-from mpo_jax.losses.mpo import AxisName, _check_alpha, _decoupled_kl_constraints, _kl_constraint, _mean_b
+from mpo_jax.losses.kl import categorical_kl
+from mpo_jax.losses.constraints import (
+    AxisName,
+    ConstraintExtras,
+    DecoupledExtras,
+    LagrangePenalty,
+    decoupled_gaussian_kl_constraint,
+    kl_constraint,
+    mean_over_states,
+)
 
 Array = chex.Array
 Numeric = chex.Numeric
@@ -166,55 +179,6 @@ class WeightedLogLikelihoodExtras(NamedTuple):
     mean_log_prob: Array
 
 
-class KLConstraintExtras(NamedTuple):
-    """Auxiliary outputs of :func:`gaussian_kl_constraint` (all stop-gradiented).
-
-    Reduced as in :class:`mpo_jax.losses.mpo.MStepExtras`, so that each scalar can
-    be compared directly with its epsilon: with ``per_dimension=False`` ``kl_*`` is
-    the full KL (summed over ``D``); with ``per_dimension=True`` it is the mean over
-    ``D`` of the per-dimension KLs. ``alpha_*`` are averaged over ``D``.
-
-    Attributes:
-      kl_mean: batch-mean KL of the mean part (V8), reduced as above.
-      kl_std: batch-mean KL of the std part (V8), reduced as above.
-      kl_mean_per_dim: ``[D]`` batch-mean per-dimension KL of the mean part.
-      kl_std_per_dim: ``[D]`` batch-mean per-dimension KL of the std part.
-      loss_alpha_mean: ``sum_D alpha_mean (eps_mean - KL_mean)`` (the dual side).
-      loss_alpha_std: ``sum_D alpha_std (eps_std - KL_std)``.
-      penalty_kl_mean: ``sum_D alpha_mean KL_mean`` (the policy side).
-      penalty_kl_std: ``sum_D alpha_std KL_std``.
-      alpha_mean: multiplier of the mean constraint, averaged over ``D``.
-      alpha_std: multiplier of the std constraint, averaged over ``D``.
-    """
-
-    kl_mean: Array
-    kl_std: Array
-    kl_mean_per_dim: Array
-    kl_std_per_dim: Array
-    loss_alpha_mean: Array
-    loss_alpha_std: Array
-    penalty_kl_mean: Array
-    penalty_kl_std: Array
-    alpha_mean: Array
-    alpha_std: Array
-
-
-class CategoricalKLConstraintExtras(NamedTuple):
-    """Auxiliary outputs of :func:`categorical_kl_constraint` (all stop-gradiented).
-
-    Attributes:
-      kl: scalar batch-mean ``KL(pi_old || pi)``.
-      loss_alpha: ``alpha (eps - KL)`` (the dual side).
-      penalty_kl: ``alpha KL`` (the policy side).
-      alpha: the multiplier.
-    """
-
-    kl: Array
-    loss_alpha: Array
-    penalty_kl: Array
-    alpha: Array
-
-
 def num_top_samples(num_samples: int, top_fraction: float) -> int:
     """Size ``k = ceil(top_fraction * num_samples)`` of the E-step's top-k set ``D~``.
 
@@ -260,7 +224,7 @@ def _global_mean(x: Array, axis_name: AxisName) -> Array:
     With equal per-device batches the mean of the device means is the global mean
     (the MPO losses' unmasked mean).
     """
-    return _mean_b(x, None, axis_name)
+    return mean_over_states(x, None, axis_name)
 
 
 def _global_sum(x: Array, axis_name: AxisName) -> Array:
@@ -436,112 +400,88 @@ def weighted_log_likelihood_loss(
     return loss, extras
 
 
-@functools.partial(jax.jit, static_argnames=("per_dimension", "axis_name"))
+@functools.partial(jax.jit, static_argnames="axis_name")
 def gaussian_kl_constraint(
-    old_mean: Array,
-    old_std: Array,
-    new_mean: Array,
-    new_std: Array,
-    alpha_mean: Array,
-    alpha_std: Array,
-    epsilon_mean: Numeric,
-    epsilon_std: Numeric,
-    per_dimension: bool,
+    online_mean: Array,
+    online_std: Array,
+    target_mean: Array,
+    target_std: Array,
+    mean_penalty: LagrangePenalty,
+    std_penalty: LagrangePenalty,
+    mask: Array | None = None,
     axis_name: AxisName = None,
-) -> tuple[Array, KLConstraintExtras]:
+) -> tuple[Array, DecoupledExtras]:
     """Decoupled trust region (V7, V8) for a diagonal Gaussian policy.
 
     With ``KL_mu = mean_B KL(N(old_mean, old_std) || N(new_mean, old_std))`` and
-    ``KL_Sigma = mean_B KL(N(old_mean, old_std) || N(old_mean, new_std))``:
+    ``KL_Sigma = mean_B KL(N(old_mean, old_std) || N(old_mean, new_std))`` (old =
+    target, new = online):
 
         loss = alpha_mean (eps_mean - sg(KL_mu)) + sg(alpha_mean) KL_mu
              + alpha_std  (eps_std  - sg(KL_Sigma)) + sg(alpha_std) KL_Sigma.
 
-    ``KL_mu`` depends on ``new_mean`` only and ``KL_Sigma`` on ``new_std`` only.
-    With ``per_dimension=False`` each KL is summed over ``D`` and constrained once
-    (scalar alpha); with ``per_dimension=True`` every action dimension has its own
-    KL and multiplier (``[D]`` alpha; epsilon is then a per-dimension bound and the
-    ``[D]`` terms are summed into the loss).
-
-    Note the argument order, old before new as in ``KL(old || new)``; MPO's
-    :func:`mpo_jax.losses.mpo.decoupled_gaussian_m_step` takes the online policy
-    first. Swapping them silently stops the policy's gradient (the old policy is
-    stop-gradiented), so pass them by keyword when in doubt.
+    This is :func:`mpo_jax.losses.constraints.decoupled_gaussian_kl_constraint`, the
+    trust region of MPO's :func:`mpo_jax.losses.mpo.decoupled_gaussian_m_step`, with
+    the same arguments in the same order: online policy, target (old) policy, the
+    two penalties. ``KL_mu`` depends on ``online_mean`` only and ``KL_Sigma`` on
+    ``online_std`` only. With ``per_dimension=False`` in a penalty its KL is summed
+    over ``D`` and constrained once (scalar alpha); with ``per_dimension=True``
+    every action dimension has its own KL and multiplier (``[D]`` alpha; epsilon is
+    then a per-dimension bound and the ``[D]`` terms are summed into the loss).
 
     Args:
-      old_mean: ``[B, D]`` mean of the old (target / behaviour) policy.
+      online_mean: ``[B, D]`` mean of the online policy.
+      online_std: ``[B, D]`` std of the online policy (> 0).
+      target_mean: ``[B, D]`` mean of the old (target / behaviour) policy.
         Stop-gradiented.
-      old_std: ``[B, D]`` std of the old policy (> 0). Stop-gradiented.
-      new_mean: ``[B, D]`` mean of the online policy.
-      new_std: ``[B, D]`` std of the online policy (> 0).
-      alpha_mean: positive multiplier of the mean constraint: scalar, or ``[D]``
-        when ``per_dimension``.
-      alpha_std: positive multiplier of the std constraint, same shape rule.
-      epsilon_mean: scalar bound on ``KL_mu``.
-      epsilon_std: scalar bound on ``KL_Sigma``.
-      per_dimension: Python bool (static), one constraint per action dimension.
+      target_std: ``[B, D]`` std of the old policy (> 0). Stop-gradiented.
+      mean_penalty: :class:`~mpo_jax.losses.constraints.LagrangePenalty` of the
+        mean constraint (``alpha_mean``, ``epsilon_alpha_mean``).
+      std_penalty: the same for the std constraint.
+      mask: optional ``[B]`` sample weights of the batch means (V-MPO uses none).
       axis_name: optional name of a mapped device axis; the batch means are then
         over the global batch (``pmean``).
 
     Returns:
-      ``(loss, extras)``: scalar loss and :class:`KLConstraintExtras`.
+      ``(loss, extras)``: scalar loss and
+      :class:`~mpo_jax.losses.constraints.DecoupledExtras` (its policy terms None).
     """
-    chex.assert_rank(old_mean, 2)
-    chex.assert_equal_shape([old_mean, old_std, new_mean, new_std])
-    chex.assert_rank([epsilon_mean, epsilon_std], 0)
-    num_dims = old_mean.shape[-1]
-    _check_alpha(alpha_mean, per_dimension, num_dims, "alpha_mean")
-    _check_alpha(alpha_std, per_dimension, num_dims, "alpha_std")
-    old_mean = sg(old_mean)
-    old_std = sg(old_std)
-
-    # (V8) the two halves of KL(pi_old || pi), per state and dimension: [B, D].
-    kl_mean_bd = gaussian_kl(old_mean, old_std, new_mean, old_std, per_dimension=True)
-    kl_std_bd = gaussian_kl(old_mean, old_std, old_mean, new_std, per_dimension=True)
-    # (V7) E_s over the global batch, as a one-row [1, D] "batch" for the shared
-    # Lagrangian function of the MPO M-step (its own batch mean is then the identity).
-    kl_mean_1d = _global_mean(kl_mean_bd, axis_name)[None]
-    kl_std_1d = _global_mean(kl_std_bd, axis_name)[None]
-    loss, kl_fields = _decoupled_kl_constraints(
-        kl_mean_1d, kl_std_1d, alpha_mean, alpha_std, epsilon_mean, epsilon_std, per_dimension)
-    extras = KLConstraintExtras(**kl_fields)
-    return loss, extras
+    return decoupled_gaussian_kl_constraint(online_mean, online_std, target_mean, target_std, mean_penalty,
+                                            std_penalty, mask, axis_name=axis_name)
 
 
 @functools.partial(jax.jit, static_argnames="axis_name")
 def categorical_kl_constraint(
-    old_logits: Array,
-    new_logits: Array,
-    alpha: Numeric,
-    epsilon: Numeric,
+    online_logits: Array,
+    target_logits: Array,
+    penalty: LagrangePenalty,
+    mask: Array | None = None,
     axis_name: AxisName = None,
-) -> tuple[Array, CategoricalKLConstraintExtras]:
+) -> tuple[Array, ConstraintExtras]:
     """Trust region (V7) for a categorical policy (the paper's discrete control).
 
         loss = alpha (eps - sg(KL)) + sg(alpha) KL,  KL = mean_B KL(pi_old || pi).
 
+    One constraint on a single "dimension": :func:`mpo_jax.losses.constraints.kl_constraint`
+    of the ``[B, 1]`` KLs.
+
     Args:
-      old_logits: ``[B, K]`` logits of the old policy. Stop-gradiented.
-      new_logits: ``[B, K]`` logits of the online policy.
-      alpha: positive scalar multiplier.
-      epsilon: scalar bound on the mean KL.
+      online_logits: ``[B, K]`` logits of the online policy.
+      target_logits: ``[B, K]`` logits of the old policy. Stop-gradiented.
+      penalty: :class:`~mpo_jax.losses.constraints.LagrangePenalty` with a scalar
+        ``alpha`` and ``per_dimension=False``.
+      mask: optional ``[B]`` sample weights of the batch mean (V-MPO uses none).
       axis_name: optional name of a mapped device axis; the batch mean is then over
         the global batch (``pmean``).
 
     Returns:
-      ``(loss, extras)``: scalar loss and :class:`CategoricalKLConstraintExtras`.
+      ``(loss, extras)``: scalar loss and
+      :class:`~mpo_jax.losses.constraints.ConstraintExtras`.
     """
-    chex.assert_rank([old_logits, alpha, epsilon], [2, 0, 0])
-    chex.assert_equal_shape([old_logits, new_logits])
-    kl_b = categorical_kl(sg(old_logits), new_logits)  # [B]
-    # One constraint on a single "dimension": the [1, 1] per-dimension KL.
-    kl_11 = _global_mean(kl_b, axis_name).reshape(1, 1)
-    loss_alpha, penalty, kl, _ = _kl_constraint(kl_11, alpha, epsilon, per_dimension=False)
-    loss = loss_alpha + penalty
-    extras = CategoricalKLConstraintExtras(
-        kl=sg(kl),
-        loss_alpha=sg(loss_alpha),
-        penalty_kl=sg(penalty),
-        alpha=sg(jnp.asarray(alpha)),
-    )
-    return loss, extras
+    chex.assert_rank(online_logits, 2)
+    chex.assert_equal_shape([online_logits, target_logits])
+    if penalty.per_dimension:
+        raise ValueError("categorical_kl_constraint: a categorical policy has one constraint "
+                         "(penalty.per_dimension must be False)")
+    kl_b1 = categorical_kl(sg(target_logits), online_logits)[:, None]  # [B, 1]
+    return kl_constraint(kl_b1, penalty, mask, axis_name=axis_name)

@@ -11,6 +11,7 @@ from scipy import optimize
 
 from mpo_jax import duals
 from mpo_jax.losses import mpo
+from mpo_jax.losses.constraints import LagrangePenalty as LP
 
 
 def _np_dual(q, eta, eps):
@@ -174,6 +175,19 @@ def _np_m_step(w, a, om, os_, tm, ts, alpha_m, alpha_s, eps_m, eps_s, per_dim):
                 penalty_kl_mean=pen_m, penalty_kl_std=pen_s)
 
 
+def _decoupled_field(extras, name):
+    """A diagnostic of :class:`DecoupledExtras` by the flat name of the numpy reference:
+    ``loss_policy_mean`` as is, ``kl_mean_per_dim`` as ``extras.mean.kl_per_dim``, ..."""
+    if name.startswith("loss_policy"):
+        return getattr(extras, name)
+    for half in ("mean", "std"):
+        for suffix in ("_per_dim", ""):
+            stem = f"_{half}{suffix}"
+            if name.endswith(stem):
+                return getattr(getattr(extras, half), name[:-len(stem)] + suffix)
+    raise KeyError(name)
+
+
 def _m_step_inputs(seed=0, n=6, b=5, d=3):
     rng = np.random.default_rng(seed)
     logits = rng.normal(size=(n, b))
@@ -195,21 +209,21 @@ def test_decoupled_m_step_matches_numpy(per_dim):
     eps_m, eps_s = 0.05, 0.001
     ref = _np_m_step(w, a, om, os_, tm, ts, alpha_m, alpha_s, eps_m, eps_s, per_dim)
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    loss, extras = mpo.decoupled_gaussian_m_step(
-        f32(w), f32(a), f32(om), f32(os_), f32(tm), f32(ts), f32(alpha_m), f32(alpha_s),
-        eps_m, eps_s, per_dimension=per_dim)
+    loss, extras = mpo.decoupled_gaussian_m_step(f32(w), f32(a), f32(om), f32(os_), f32(tm), f32(ts),
+                                                 LP(f32(alpha_m), eps_m, per_dim),
+                                                 LP(f32(alpha_s), eps_s, per_dim))
     np.testing.assert_allclose(loss, ref["loss"], rtol=1e-5, atol=1e-5)
     for name, value in ref.items():
         if name == "loss":
             continue
-        got = getattr(extras, name)
+        got = _decoupled_field(extras, name)
         np.testing.assert_allclose(got, value, rtol=1e-5, atol=1e-6, err_msg=name)
-    assert extras.kl_mean_per_dim.shape == (d,)
-    assert extras.kl_mean.shape == ()
-    assert extras.alpha_mean.shape == () and extras.alpha_std.shape == ()
-    np.testing.assert_allclose(extras.alpha_mean, np.mean(alpha_m), rtol=1e-6)
+    assert extras.mean.kl_per_dim.shape == (d,)
+    assert extras.mean.kl.shape == ()
+    assert extras.mean.alpha.shape == () and extras.std.alpha.shape == ()
+    np.testing.assert_allclose(extras.mean.alpha, np.mean(alpha_m), rtol=1e-6)
     if not per_dim:
-        np.testing.assert_allclose(extras.kl_mean, extras.kl_mean_per_dim.sum(), rtol=1e-6)
+        np.testing.assert_allclose(extras.mean.kl, extras.mean.kl_per_dim.sum(), rtol=1e-6)
 
 
 def _jnp_inputs(seed=0):
@@ -222,8 +236,8 @@ def test_decoupled_gradients_match_closed_form():
     alpha_m, alpha_s = jnp.float32(2.0), jnp.float32(3.0)
 
     def loss_fn(om, os_):
-        return mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, alpha_m, alpha_s,
-                                             0.1, 0.01, per_dimension=False)[0]
+        return mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, LP(alpha_m, 0.1, False),
+                                             LP(alpha_s, 0.01, False))[0]
 
     g_mean, g_std = jax.jit(jax.grad(loss_fn, argnums=(0, 1)))(om, os_)
     w_, a_, om_, os__, tm_, ts_ = (np.asarray(x, np.float64) for x in (w, a, om, os_, tm, ts))
@@ -245,8 +259,8 @@ def test_decoupling_mean_and_std_paths(per_dim):
     alpha = jnp.full((d,), 1.3) if per_dim else jnp.float32(1.3)
 
     def loss_fn(om, os_):
-        return mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, alpha, alpha, 0.1, 0.01,
-                                             per_dimension=per_dim)[0]
+        return mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, LP(alpha, 0.1, per_dim),
+                                             LP(alpha, 0.01, per_dim))[0]
 
     grad_mean = jax.jit(jax.grad(loss_fn, argnums=0))
     grad_std = jax.jit(jax.grad(loss_fn, argnums=1))
@@ -263,8 +277,8 @@ def test_no_gradient_to_weights_actions_or_target():
     w, a, om, os_, tm, ts = _jnp_inputs(3)
 
     def loss_fn(w, a, tm, ts):
-        return mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, jnp.float32(1.0),
-                                             jnp.float32(1.0), 0.1, 0.01, per_dimension=False)[0]
+        return mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, LP(jnp.float32(1.0), 0.1, False),
+                                             LP(jnp.float32(1.0), 0.01, False))[0]
 
     for g in jax.jit(jax.grad(loss_fn, argnums=(0, 1, 2, 3)))(w, a, tm, ts):
         np.testing.assert_array_equal(g, np.zeros_like(g))
@@ -278,8 +292,8 @@ def test_alpha_gradient_sign_and_isolation(per_dim):
     eps_m, eps_s = 1e-3, 1e-3
 
     def loss_fn(alpha_m, alpha_s, om, os_):
-        return mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, alpha_m, alpha_s, eps_m,
-                                             eps_s, per_dimension=per_dim)
+        return mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, LP(alpha_m, eps_m, per_dim),
+                                             LP(alpha_s, eps_s, per_dim))
 
     alphas = (jnp.ones(shape), jnp.ones(shape))
     # Online far from target: KL > eps, so descent must INCREASE alpha.
@@ -288,7 +302,7 @@ def test_alpha_gradient_sign_and_isolation(per_dim):
         lambda am, as_: loss_fn(am, as_, far_m, far_s), argnums=(0, 1), has_aux=True)(*alphas)
     assert np.all(g_am < 0) and np.all(g_as < 0)
     # The alpha gradient is exactly eps - KL: the policy-side penalty sends none to alpha.
-    expected_m = eps_m - (extras.kl_mean_per_dim if per_dim else extras.kl_mean)
+    expected_m = eps_m - (extras.mean.kl_per_dim if per_dim else extras.mean.kl)
     np.testing.assert_allclose(g_am, expected_m, rtol=1e-6)
     # Through the softplus parametrisation a descent step on the raw dual grows alpha.
     raw = duals.init_dual(1.0, shape)
@@ -304,32 +318,36 @@ def test_per_dimension_equals_full_with_matching_bounds():
     """With equal per-dimension multipliers and eps_full = D * eps_dim the losses agree."""
     w, a, om, os_, tm, ts = _jnp_inputs(5)
     d = om.shape[-1]
-    full, fx = mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, jnp.float32(0.7),
-                                             jnp.float32(1.1), d * 0.02, d * 0.003, False)
-    per, px = mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, jnp.full((d,), 0.7),
-                                            jnp.full((d,), 1.1), 0.02, 0.003, True)
+    full, fx = mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, LP(jnp.float32(0.7), d * 0.02, False),
+                                             LP(jnp.float32(1.1), d * 0.003, False))
+    per, px = mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, LP(jnp.full((d,), 0.7), 0.02, True),
+                                            LP(jnp.full((d,), 1.1), 0.003, True))
     np.testing.assert_allclose(per, full, rtol=1e-5)
-    np.testing.assert_allclose(px.kl_mean * d, fx.kl_mean, rtol=1e-5)
-    np.testing.assert_allclose(px.kl_mean_per_dim, fx.kl_mean_per_dim, rtol=1e-6)
+    np.testing.assert_allclose(px.mean.kl * d, fx.mean.kl, rtol=1e-5)
+    np.testing.assert_allclose(px.mean.kl_per_dim, fx.mean.kl_per_dim, rtol=1e-6)
 
 
 def test_m_step_shape_errors():
     w, a, om, os_, tm, ts = _jnp_inputs(6)
     d = om.shape[-1]
     one = jnp.float32(1.0)
-    ok = dict(alpha_mean=one, alpha_std=one, epsilon_mean=0.1, epsilon_std=0.1,
-              per_dimension=False)
-    mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, **ok)
+    ok = (LP(one, 0.1), LP(one, 0.1))
+    mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, *ok)
     with pytest.raises(AssertionError):  # weights [B, N] instead of [N, B]
-        mpo.decoupled_gaussian_m_step(w.T, a, om, os_, tm, ts, **ok)
+        mpo.decoupled_gaussian_m_step(w.T, a, om, os_, tm, ts, *ok)
     with pytest.raises(AssertionError):  # actions without the sample axis
-        mpo.decoupled_gaussian_m_step(w, a[0], om, os_, tm, ts, **ok)
+        mpo.decoupled_gaussian_m_step(w, a[0], om, os_, tm, ts, *ok)
     with pytest.raises(AssertionError):  # mismatched action dims
-        mpo.decoupled_gaussian_m_step(w, a, om[:, :2], os_[:, :2], tm[:, :2], ts[:, :2], **ok)
+        mpo.decoupled_gaussian_m_step(w, a, om[:, :2], os_[:, :2], tm[:, :2], ts[:, :2], *ok)
     with pytest.raises(AssertionError):  # [D] alpha in full mode
-        mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, **{**ok, "alpha_mean": jnp.ones(d)})
+        mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, LP(jnp.ones(d), 0.1), ok[1])
     with pytest.raises(AssertionError):  # scalar alpha in per-dimension mode
-        mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, **{**ok, "per_dimension": True})
+        mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, LP(one, 0.1, True), LP(one, 0.1, True))
+    with pytest.raises(AssertionError):  # a [D] bound: epsilon is a scalar (per dimension or not)
+        mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, LP(jnp.ones(d), jnp.full(d, 0.1), True),
+                                      LP(jnp.ones(d), 0.1, True))
+    with pytest.raises(TypeError):  # a bare multiplier instead of a LagrangePenalty
+        mpo.decoupled_gaussian_m_step(w, a, om, os_, tm, ts, one, one)
     with pytest.raises(AssertionError):
         mpo.temperature_loss(jnp.zeros((4,)), one, 0.1)
     with pytest.raises(AssertionError):
@@ -346,20 +364,20 @@ def test_coupled_gaussian_m_step_matches_numpy():
                       for k in range(d)])
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     loss, extras = mpo.gaussian_m_step(f32(w), f32(a), f32(om), f32(os_), f32(tm), f32(ts),
-                                       jnp.float32(alpha), eps, per_dimension=False)
+                                       LP(jnp.float32(alpha), eps, False))
     np.testing.assert_allclose(loss, nll + alpha * kl_pd.sum() + alpha * (eps - kl_pd.sum()),
                                rtol=1e-5)
     np.testing.assert_allclose(extras.loss_policy, nll, rtol=1e-5)
-    np.testing.assert_allclose(extras.kl, kl_pd.sum(), rtol=1e-5)
-    np.testing.assert_allclose(extras.kl_per_dim, kl_pd, rtol=1e-5)
+    np.testing.assert_allclose(extras.constraint.kl, kl_pd.sum(), rtol=1e-5)
+    np.testing.assert_allclose(extras.constraint.kl_per_dim, kl_pd, rtol=1e-5)
     alpha_v = jnp.array([0.5, 1.0, 2.0])
     loss_pd, extras_pd = mpo.gaussian_m_step(f32(w), f32(a), f32(om), f32(os_), f32(tm), f32(ts),
-                                             alpha_v, eps, per_dimension=True)
+                                             LP(alpha_v, eps, True))
     np.testing.assert_allclose(loss_pd, nll + float(np.sum(np.asarray(alpha_v) * eps)), rtol=1e-5)
-    np.testing.assert_allclose(extras_pd.kl, kl_pd.mean(), rtol=1e-5)
+    np.testing.assert_allclose(extras_pd.constraint.kl, kl_pd.mean(), rtol=1e-5)
     # Mean and std are coupled here: the cross second derivative is not zero.
-    grad_mean = jax.grad(lambda m, s: mpo.gaussian_m_step(
-        f32(w), f32(a), m, s, f32(tm), f32(ts), jnp.float32(alpha), eps, False)[0])
+    grad_mean = jax.grad(lambda m, s: mpo.gaussian_m_step(f32(w), f32(a), m, s, f32(tm), f32(ts),
+                                                          LP(jnp.float32(alpha), eps, False))[0])
     cross = jax.jit(jax.jacfwd(grad_mean, argnums=1))(f32(om), f32(os_))
     assert np.any(np.abs(cross) > 1e-3)
 
@@ -381,21 +399,20 @@ def test_jit_and_vmap(q_values):
     inputs = _jnp_inputs(8)
     d = inputs[2].shape[-1]
     alpha_d = jnp.ones((d,))
-    direct = mpo.decoupled_gaussian_m_step(*inputs, alpha_d, alpha_d, 0.1, 0.01, True)
-    jitted = jax.jit(mpo.decoupled_gaussian_m_step, static_argnames="per_dimension")(
-        *inputs, alpha_d, alpha_d, 0.1, 0.01, per_dimension=True)
+    direct = mpo.decoupled_gaussian_m_step(*inputs, LP(alpha_d, 0.1, True), LP(alpha_d, 0.01, True))
+    jitted = jax.jit(mpo.decoupled_gaussian_m_step)(*inputs, LP(alpha_d, 0.1, True), LP(alpha_d, 0.01, True))
     chex.assert_trees_all_close(jitted, direct, rtol=1e-5, atol=1e-6)
     # vmap over a batch of problems (e.g. agents), full-KL mode.
     alpha = jnp.float32(1.0)
-    direct = mpo.decoupled_gaussian_m_step(*inputs, alpha, alpha, 0.1, 0.01, False)
+    direct = mpo.decoupled_gaussian_m_step(*inputs, LP(alpha, 0.1), LP(alpha, 0.01))
     batched = jax.tree.map(lambda x: jnp.stack([x, x]), inputs)
     vmapped = jax.jit(jax.vmap(
-        lambda *xs: mpo.decoupled_gaussian_m_step(*xs, alpha, alpha, 0.1, 0.01, False)))(*batched)
+        lambda *xs: mpo.decoupled_gaussian_m_step(*xs, LP(alpha, 0.1), LP(alpha, 0.01))))(*batched)
     chex.assert_trees_all_close(jax.tree.map(lambda x: x[1], vmapped), direct,
                                 rtol=1e-5, atol=1e-6)
-    coupled = jax.jit(jax.vmap(lambda *xs: mpo.gaussian_m_step(*xs, alpha, 0.1, False)))(*batched)
+    coupled = jax.jit(jax.vmap(lambda *xs: mpo.gaussian_m_step(*xs, LP(alpha, 0.1))))(*batched)
     chex.assert_trees_all_close(jax.tree.map(lambda x: x[0], coupled),
-                                mpo.gaussian_m_step(*inputs, alpha, 0.1, False),
+                                mpo.gaussian_m_step(*inputs, LP(alpha, 0.1)),
                                 rtol=1e-5, atol=1e-6)
 
 
@@ -427,23 +444,23 @@ def test_masked_m_steps_are_the_m_steps_of_the_kept_states(per_dim):
     ref = _np_m_step(w[:, keep], a[:, keep], om[keep], os_[keep], tm[keep], ts[keep],
                      alpha_m, alpha_s, 0.05, 0.001, per_dim)
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    loss, extras = mpo.decoupled_gaussian_m_step(
-        f32(w), f32(a), f32(om), f32(os_), f32(tm), f32(ts), f32(alpha_m), f32(alpha_s),
-        0.05, 0.001, per_dimension=per_dim, mask=f32(keep))
+    loss, extras = mpo.decoupled_gaussian_m_step(f32(w), f32(a), f32(om), f32(os_), f32(tm), f32(ts),
+                                                 LP(f32(alpha_m), 0.05, per_dim),
+                                                 LP(f32(alpha_s), 0.001, per_dim), mask=f32(keep))
     np.testing.assert_allclose(loss, ref["loss"], rtol=1e-5, atol=1e-5)
     for name in ("loss_policy_mean", "loss_policy_std", "kl_mean_per_dim", "kl_std_per_dim"):
-        np.testing.assert_allclose(getattr(extras, name), ref[name], rtol=1e-5, atol=1e-6, err_msg=name)
+        np.testing.assert_allclose(_decoupled_field(extras, name), ref[name], rtol=1e-5, atol=1e-6, err_msg=name)
     # The coupled M-step: masked == computed on the kept states only.
     alpha = f32(alpha_m)
-    masked = mpo.gaussian_m_step(f32(w), f32(a), f32(om), f32(os_), f32(tm), f32(ts), alpha, 0.05,
-                                 per_dimension=per_dim, mask=f32(keep))
+    masked = mpo.gaussian_m_step(f32(w), f32(a), f32(om), f32(os_), f32(tm), f32(ts), LP(alpha, 0.05, per_dim),
+                                 mask=f32(keep))
     subset = mpo.gaussian_m_step(f32(w[:, keep]), f32(a[:, keep]), f32(om[keep]), f32(os_[keep]),
-                                 f32(tm[keep]), f32(ts[keep]), alpha, 0.05, per_dimension=per_dim)
+                                 f32(tm[keep]), f32(ts[keep]), LP(alpha, 0.05, per_dim))
     np.testing.assert_allclose(masked[0], subset[0], rtol=1e-5, atol=1e-6)
     # Gradients reach only the kept states' policy outputs.
     g = jax.grad(lambda m: mpo.decoupled_gaussian_m_step(
-        f32(w), f32(a), m, f32(os_), f32(tm), f32(ts), f32(alpha_m), f32(alpha_s), 0.05, 0.001,
-        per_dimension=per_dim, mask=f32(keep))[0])(f32(om))
+        f32(w), f32(a), m, f32(os_), f32(tm), f32(ts), LP(f32(alpha_m), 0.05, per_dim),
+        LP(f32(alpha_s), 0.001, per_dim), mask=f32(keep))[0])(f32(om))
     assert np.all(np.asarray(g)[~keep] == 0) and np.all(np.any(np.asarray(g)[keep] != 0, axis=-1))
 
 
@@ -456,7 +473,7 @@ def test_an_all_masked_batch_leaves_every_dual_without_gradient(q_values):
     assert float(g_eta) == 0.0
     w, a, om, os_, tm, ts = (jnp.asarray(x, jnp.float32) for x in _m_step_inputs())
     loss, grads = jax.value_and_grad(lambda am, as_: mpo.decoupled_gaussian_m_step(
-        w, a, om, os_, tm, ts, am, as_, 0.05, 0.001, per_dimension=False, mask=jnp.zeros(a.shape[1]))[0],
+        w, a, om, os_, tm, ts, LP(am, 0.05), LP(as_, 0.001), mask=jnp.zeros(a.shape[1]))[0],
         argnums=(0, 1))(jnp.float32(1.0), jnp.float32(1.0))
     assert np.isfinite(float(loss)) and float(grads[0]) == 0.0 and float(grads[1]) == 0.0
     # One kept state is enough for the usual dual gradient eps - KL.
@@ -491,8 +508,8 @@ def test_masked_losses_over_a_sharded_batch_equal_the_unsharded_losses(q_values)
     w, a, om, os_, tm, ts = (jnp.asarray(x, jnp.float32) for x in _m_step_inputs(n=6, b=8))
 
     def m_step(om_, am, as_, w_, a_, os__, tm_, ts_, m, axis_name=None):
-        return mpo.decoupled_gaussian_m_step(w_, a_, om_, os__, tm_, ts_, am, as_, 0.05, 0.001,
-                                             per_dimension=False, mask=m, axis_name=axis_name)[0]
+        return mpo.decoupled_gaussian_m_step(w_, a_, om_, os__, tm_, ts_, LP(am, 0.05, False),
+                                             LP(as_, 0.001, False), mask=m, axis_name=axis_name)[0]
 
     one = jnp.float32(1.0)
     args = (w, a, os_, tm, ts, keep)

@@ -11,6 +11,7 @@ import pytest
 from scipy import optimize
 
 from mpo_jax.losses import mpo
+from mpo_jax.losses.constraints import LagrangePenalty as LP
 
 
 def _standard_noise(key, n, b, d):
@@ -49,10 +50,9 @@ def test_the_constrained_optimum_of_a_quadratic_q_is_reached():
     def loss_fn(params):
         mean, std = params["mean"], jnp.exp(params["log_std"])
         a_mean, a_std = mpo.decoupled_reparameterized_actions(noise, mean, std, target_mean, target_std)
-        loss, extras = mpo.parametric_e_step(
-            q(a_mean), q(a_std), mean, std, target_mean, target_std,
-            jnp.exp(params["log_alpha_mean"]), jnp.exp(params["log_alpha_std"]),
-            jnp.float32(eps_mean), jnp.float32(eps_std), per_dimension=True)
+        loss, extras = mpo.parametric_e_step(q(a_mean), q(a_std), mean, std, target_mean, target_std,
+                                             LP(jnp.exp(params["log_alpha_mean"]), jnp.float32(eps_mean), True),
+                                             LP(jnp.exp(params["log_alpha_std"]), jnp.float32(eps_std), True))
         return loss, extras
 
     params = {"mean": target_mean, "log_std": jnp.log(target_std),
@@ -70,8 +70,8 @@ def test_the_constrained_optimum_of_a_quadratic_q_is_reached():
     np.testing.assert_allclose(np.asarray(params["mean"][0]), want_mu, atol=0.01)
     np.testing.assert_allclose(np.exp(np.asarray(params["log_std"][0])), want_sigma, rtol=0.02)
     # The bounds bind where the unconstrained optimum lies outside them (mean dims 0 and 2, every std dim).
-    np.testing.assert_allclose(np.asarray(extras.kl_mean_per_dim)[[0, 2]], eps_mean, rtol=0.05)
-    np.testing.assert_allclose(np.asarray(extras.kl_std_per_dim), eps_std, rtol=0.05)
+    np.testing.assert_allclose(np.asarray(extras.mean.kl_per_dim)[[0, 2]], eps_mean, rtol=0.05)
+    np.testing.assert_allclose(np.asarray(extras.std.kl_per_dim), eps_std, rtol=0.05)
     assert float(np.exp(params["log_alpha_mean"][1])) < 0.05  # the slack constraint's multiplier falls
 
 
@@ -88,8 +88,9 @@ def test_each_half_moves_only_its_own_parameter_and_masked_states_do_not_count()
     def loss(mean, std, half, mask=None):
         a_mean, a_std = mpo.decoupled_reparameterized_actions(noise, mean, std, target_mean, target_std)
         q_mean, q_std = (q(a_mean), jnp.zeros_like(q(a_std))) if half == "mean" else (jnp.zeros_like(q(a_mean)), q(a_std))
-        out, _ = mpo.parametric_e_step(q_mean, q_std, mean, std, target_mean, target_std, jnp.zeros(d), jnp.zeros(d),
-                                       jnp.float32(0.1), jnp.float32(0.1), per_dimension=True, mask=mask)
+        out, _ = mpo.parametric_e_step(q_mean, q_std, mean, std, target_mean, target_std,
+                                       LP(jnp.zeros(d), jnp.float32(0.1), True),
+                                       LP(jnp.zeros(d), jnp.float32(0.1), True), mask=mask)
         return out
 
     g_mean = jax.grad(loss, argnums=(0, 1))(mean, std, "mean")
@@ -106,4 +107,4 @@ def test_each_half_moves_only_its_own_parameter_and_masked_states_do_not_count()
 def test_shapes_are_checked():
     with pytest.raises(AssertionError):
         mpo.parametric_e_step(jnp.zeros((4, 3)), jnp.zeros((4, 2)), *(jnp.zeros((3, 2)),) * 4,
-                              jnp.zeros(2), jnp.zeros(2), 0.1, 0.1, per_dimension=True)
+                              LP(jnp.zeros(2), 0.1, True), LP(jnp.zeros(2), 0.1, True))

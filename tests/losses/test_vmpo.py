@@ -19,6 +19,7 @@ from scipy import optimize
 from mpo_jax import duals
 from mpo_jax.distributions import gaussian_log_prob
 from mpo_jax.losses import returns, vmpo
+from mpo_jax.losses.constraints import LagrangePenalty as LP
 
 NUM_DEVICES = 4
 f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
@@ -260,6 +261,21 @@ def _np_gauss_constraint(om, os_, nm, ns, am, as_, em, es, per_dim):
                 alpha_mean=np.mean(am), alpha_std=np.mean(as_), c_m=c_m, c_s=c_s)
 
 
+#: The per-constraint diagnostics of a DecoupledExtras, by the flat names of the numpy reference.
+_DECOUPLED_FIELDS = tuple(f"{q}_{half}{suffix}" for half in ("mean", "std")
+                          for q, suffix in (("kl", ""), ("kl", "_per_dim"), ("loss_alpha", ""),
+                                            ("penalty_kl", ""), ("alpha", "")))
+
+
+def _decoupled_field(extras, name):
+    """``kl_mean_per_dim`` -> ``extras.mean.kl_per_dim``, ``loss_alpha_std`` -> ``extras.std.loss_alpha``."""
+    for half in ("mean", "std"):
+        for suffix in ("_per_dim", ""):
+            stem = f"_{half}{suffix}"
+            if name.endswith(stem):
+                return getattr(getattr(extras, half), name[:-len(stem)] + suffix)
+    raise KeyError(name)
+
 def _alphas(per_dim):
     if per_dim:
         return np.array([0.5, 2.0, 1.0]), np.array([3.0, 0.1, 0.7])
@@ -272,11 +288,12 @@ def test_gaussian_kl_constraint_matches_numpy(per_dim):
     am, as_ = _alphas(per_dim)
     em, es = 0.05, 0.001
     ref = _np_gauss_constraint(om, os_, nm, ns, am, as_, em, es, per_dim)
-    loss, extras = vmpo.gaussian_kl_constraint(
-        f32(om), f32(os_), f32(nm), f32(ns), f32(am), f32(as_), em, es, per_dimension=per_dim)
+    loss, extras = vmpo.gaussian_kl_constraint(f32(nm), f32(ns), f32(om), f32(os_), LP(f32(am), em, per_dim),
+                                               LP(f32(as_), es, per_dim))
     np.testing.assert_allclose(loss, ref["loss"], rtol=1e-5, atol=1e-6)
-    for name in extras._fields:
-        np.testing.assert_allclose(getattr(extras, name), ref[name], rtol=1e-5, atol=1e-6,
+    assert extras.loss_policy_mean is None and extras.loss_policy_std is None
+    for name in _DECOUPLED_FIELDS:
+        np.testing.assert_allclose(_decoupled_field(extras, name), ref[name], rtol=1e-5, atol=1e-6,
                                    err_msg=name)
 
 
@@ -289,8 +306,7 @@ def test_gaussian_kl_constraint_gradients(per_dim):
     ref = _np_gauss_constraint(om, os_, nm, ns, am, as_, em, es, per_dim)
 
     def loss_fn(om_, os__, nm_, ns_, am_, as__):
-        return vmpo.gaussian_kl_constraint(om_, os__, nm_, ns_, am_, as__, em, es,
-                                           per_dimension=per_dim)[0]
+        return vmpo.gaussian_kl_constraint(nm_, ns_, om_, os__, LP(am_, em, per_dim), LP(as__, es, per_dim))[0]
 
     grads = jax.grad(loss_fn, argnums=range(6))(f32(om), f32(os_), f32(nm), f32(ns),
                                                 f32(am), f32(as_))
@@ -314,8 +330,9 @@ def test_gaussian_kl_constraint_gradients(per_dim):
     def loss_part(which):
         zero = np.zeros_like(am)
         a_m, a_s = (am, zero) if which == "mean" else (zero, as_)
-        return lambda nm_, ns_: vmpo.gaussian_kl_constraint(
-            f32(om), f32(os_), nm_, ns_, f32(a_m), f32(a_s), em, es, per_dimension=per_dim)[0]
+        return lambda nm_, ns_: vmpo.gaussian_kl_constraint(nm_, ns_, f32(om), f32(os_),
+                                                            LP(f32(a_m), em, per_dim),
+                                                            LP(f32(a_s), es, per_dim))[0]
 
     gm_nm, gm_ns = jax.grad(loss_part("mean"), argnums=(0, 1))(f32(nm), f32(ns))
     gs_nm, gs_ns = jax.grad(loss_part("std"), argnums=(0, 1))(f32(nm), f32(ns))
@@ -325,9 +342,9 @@ def test_gaussian_kl_constraint_gradients(per_dim):
 
     # The extras carry no gradient.
     def kl_extras(nm_, ns_):
-        _, e = vmpo.gaussian_kl_constraint(f32(om), f32(os_), nm_, ns_, f32(am), f32(as_),
-                                           em, es, per_dimension=per_dim)
-        return e.kl_mean + e.kl_std + e.penalty_kl_mean
+        _, e = vmpo.gaussian_kl_constraint(nm_, ns_, f32(om), f32(os_), LP(f32(am), em, per_dim),
+                                           LP(f32(as_), es, per_dim))
+        return e.mean.kl + e.std.kl + e.mean.penalty_kl
 
     for g in jax.grad(kl_extras, argnums=(0, 1))(f32(nm), f32(ns)):
         np.testing.assert_array_equal(g, np.zeros_like(nm))
@@ -344,13 +361,13 @@ def test_categorical_kl_constraint_matches_numpy():
         return float(np.sum(p * np.log(p / q)))
 
     kl = np.mean([np_kl(old[i], new[i]) for i in range(10)])
-    loss, extras = vmpo.categorical_kl_constraint(f32(old), f32(new), f32(alpha), eps)
+    loss, extras = vmpo.categorical_kl_constraint(f32(new), f32(old), LP(f32(alpha), eps))
     np.testing.assert_allclose(loss, alpha * (eps - kl) + alpha * kl, rtol=1e-5)
     np.testing.assert_allclose(extras.kl, kl, rtol=1e-5)
     np.testing.assert_allclose(extras.loss_alpha, alpha * (eps - kl), rtol=1e-5)
     np.testing.assert_allclose(extras.penalty_kl, alpha * kl, rtol=1e-5)
     g_old, g_new, g_alpha = jax.grad(
-        lambda o, n, a: vmpo.categorical_kl_constraint(o, n, a, eps)[0],
+        lambda o, n, a: vmpo.categorical_kl_constraint(n, o, LP(a, eps))[0],
         argnums=(0, 1, 2))(f32(old), f32(new), f32(alpha))
     np.testing.assert_allclose(g_alpha, eps - kl, rtol=1e-4)
     np.testing.assert_array_equal(g_old, np.zeros_like(old))
@@ -448,8 +465,8 @@ def test_kl_constraints_sharded_equal_unsharded(per_dim):
 
     def loss_fn(params, om_, os__, nm_, ns_, axis_name=None):
         sh, sc, a_m, a_s = params
-        return vmpo.gaussian_kl_constraint(om_, os__, nm_ + sh, ns_ * jnp.exp(sc), a_m, a_s,
-                                           em, es, per_dimension=per_dim, axis_name=axis_name)
+        return vmpo.gaussian_kl_constraint(nm_ + sh, ns_ * jnp.exp(sc), om_, os__, LP(a_m, em, per_dim),
+                                           LP(a_s, es, per_dim), axis_name=axis_name)
 
     params = (shift, scale, am, as_)
     loss, extras = loss_fn(params, om, os_, nm, ns)
@@ -463,17 +480,17 @@ def test_kl_constraints_sharded_equal_unsharded(per_dim):
     (s_loss, s_extras), s_grads = jax.vmap(device, axis_name="d")(
         _shard(om), _shard(os_), _shard(nm), _shard(ns))
     np.testing.assert_allclose(_replicated(s_loss), loss, rtol=1e-5)
-    for name in extras._fields:
-        np.testing.assert_allclose(_replicated(getattr(s_extras, name)), getattr(extras, name),
+    for name in _DECOUPLED_FIELDS:
+        np.testing.assert_allclose(_replicated(_decoupled_field(s_extras, name)), _decoupled_field(extras, name),
                                    rtol=1e-5, atol=1e-7, err_msg=name)
     for g, s_g in zip(grads, s_grads):
         np.testing.assert_allclose(_replicated(s_g), g, rtol=1e-4, atol=1e-7)
 
     old, new = (f32(np.random.default_rng(7).normal(size=(16, 4))) for _ in range(2))
     new = new + 0.5 * old
-    c_loss, c_extras = vmpo.categorical_kl_constraint(old, new, f32(0.8), 0.02)
+    c_loss, c_extras = vmpo.categorical_kl_constraint(new, old, LP(f32(0.8), 0.02))
     s_c_loss, s_c_extras = jax.vmap(
-        lambda o, n: vmpo.categorical_kl_constraint(o, n, f32(0.8), 0.02, axis_name="d"),
+        lambda o, n: vmpo.categorical_kl_constraint(n, o, LP(f32(0.8), 0.02), axis_name="d"),
         axis_name="d")(_shard(old), _shard(new))
     np.testing.assert_allclose(_replicated(s_c_loss), c_loss, rtol=1e-5)
     np.testing.assert_allclose(_replicated(s_c_extras.kl), c_extras.kl, rtol=1e-5)
@@ -502,8 +519,8 @@ def test_jit_and_vmap_over_independent_problems():
                                    rtol=1e-5)
 
     om, os_, nm, ns = (f32(np.stack([x, x * 1.1])) for x in _gauss_inputs(3))
-    vm = jax.vmap(lambda *x: vmpo.gaussian_kl_constraint(*x, f32(1.0), f32(1.0), 0.1, 0.01,
-                                                         per_dimension=False))
+    vm = jax.vmap(lambda o, os__, n, ns_: vmpo.gaussian_kl_constraint(n, ns_, o, os__, LP(f32(1.0), 0.1),
+                                                                     LP(f32(1.0), 0.01)))
     out, _ = vm(om, os_, nm, ns)
     assert out.shape == (2,)
 
@@ -522,18 +539,17 @@ def test_shape_errors():
         returns.advantages(a, f32(np.zeros(7)))
     g = f32(np.ones((4, 3)))
     with pytest.raises(AssertionError):
-        vmpo.gaussian_kl_constraint(g, g, g, f32(np.ones((4, 2))), f32(1.0), f32(1.0), 0.1,
-                                    0.1, per_dimension=False)
+        vmpo.gaussian_kl_constraint(g, f32(np.ones((4, 2))), g, g, LP(f32(1.0), 0.1, False),
+                                    LP(f32(1.0), 0.1, False))
     with pytest.raises(AssertionError, match="per_dimension"):
-        vmpo.gaussian_kl_constraint(g, g, g, g, f32(1.0), f32(1.0), 0.1, 0.1,
-                                    per_dimension=True)
+        vmpo.gaussian_kl_constraint(g, g, g, g, LP(f32(1.0), 0.1, True), LP(f32(1.0), 0.1, True))
     with pytest.raises(AssertionError, match="per_dimension"):
-        vmpo.gaussian_kl_constraint(g, g, g, g, f32(np.ones(3)), f32(np.ones(3)), 0.1, 0.1,
-                                    per_dimension=False)
+        vmpo.gaussian_kl_constraint(g, g, g, g, LP(f32(np.ones(3)), 0.1, False),
+                                    LP(f32(np.ones(3)), 0.1, False))
     with pytest.raises(AssertionError):
-        vmpo.categorical_kl_constraint(g, f32(np.ones((4, 2))), f32(1.0), 0.1)
+        vmpo.categorical_kl_constraint(f32(np.ones((4, 2))), g, LP(f32(1.0), 0.1))
     with pytest.raises(AssertionError):
-        vmpo.categorical_kl_constraint(g, g, f32(np.ones(3)), 0.1)
+        vmpo.categorical_kl_constraint(g, g, LP(f32(np.ones(3)), 0.1))
     chex.assert_shape(vmpo.temperature_loss(a, 1.0, 0.1)[1].weights, (8,))
 
 
@@ -542,6 +558,7 @@ import jax, jax.numpy as jnp, numpy as np
 from jax import shard_map
 from jax.sharding import NamedSharding, PartitionSpec as P
 from mpo_jax.losses import vmpo
+from mpo_jax.losses.constraints import LagrangePenalty as LP
 
 assert jax.device_count() == 4
 mesh = jax.make_mesh((4,), ("d",))
@@ -558,9 +575,9 @@ def total(eta, theta, a, om, os_, nm, ns, axis_name=None):
     loss_t, ext = vmpo.temperature_loss(a, eta, 0.1, 0.3, axis_name=axis_name)
     log_probs = -jnp.sum(jnp.square(om - theta), axis=-1)
     loss_p, _ = vmpo.weighted_log_likelihood_loss(ext.weights, log_probs, axis_name=axis_name)
-    loss_k, ext_k = vmpo.gaussian_kl_constraint(om, os_, nm + theta, ns, f32(1.0), f32(2.0),
-                                                0.01, 0.01, False, axis_name=axis_name)
-    return loss_t + loss_p + loss_k, (ext.threshold, ext.kl_psi, ext_k.kl_mean, ext.weights)
+    loss_k, ext_k = vmpo.gaussian_kl_constraint(nm + theta, ns, om, os_, LP(f32(1.0), 0.01, False),
+                                                LP(f32(2.0), 0.01, False), axis_name=axis_name)
+    return loss_t + loss_p + loss_k, (ext.threshold, ext.kl_psi, ext_k.mean.kl, ext.weights)
 
 
 args = (f32(adv), f32(om), f32(os_), f32(nm), f32(ns))

@@ -66,6 +66,7 @@ from mpo_jax.agents.mpo.config import MPOConfig
 from mpo_jax.distributions import gaussian_log_prob, gaussian_sample
 from mpo_jax.envs import VecEnv, evaluate_episodes
 from mpo_jax.losses import mpo as mpo_losses
+from mpo_jax.losses.constraints import LagrangePenalty
 from mpo_jax.losses import returns as returns_lib
 from mpo_jax.losses import categorical
 from mpo_jax.networks import CategoricalQCritic, GaussianPolicy, QCritic, QEnsemble
@@ -236,6 +237,12 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         )
         return env_state, rows, stats
 
+    def trust_region(raw_duals: DualParams) -> tuple[LagrangePenalty, LagrangePenalty]:
+        """The decoupled KL(pi_old || pi) bounds of the M-step (and of the parametric E-step)."""
+        per_dim = config.per_dim_constraining
+        return (LagrangePenalty(project(raw_duals.alpha_mean), config.epsilon_mean, per_dim),
+                LagrangePenalty(project(raw_duals.alpha_std), config.epsilon_std, per_dim))
+
     def nonparametric_e_and_m_step(raw_duals, q_sampled, sampled, online_mean, online_std,
                                    target_mean, target_std, live, flat):
         """The non-parametric E-step (temperature dual, weights) and the weighted-likelihood M-step."""
@@ -267,9 +274,7 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             sampled_nbd,
             flat(online_mean), flat(online_std),
             jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_std)),
-            project(raw_duals.alpha_mean), project(raw_duals.alpha_std),
-            config.epsilon_mean, config.epsilon_std, config.per_dim_constraining, live,
-            axis_name=dp.axis_name,
+            *trust_region(raw_duals), live, axis_name=dp.axis_name,
         )
         return m_loss, m_extras, temperature_loss, e_metrics
 
@@ -349,9 +354,7 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
                 q_reparam[:num_samples], q_reparam[num_samples:],
                 flat(online_mean), flat(online_std),
                 jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_std)),
-                project(raw_duals.alpha_mean), project(raw_duals.alpha_std),
-                config.epsilon_mean, config.epsilon_std, config.per_dim_constraining, live,
-                axis_name=dp.axis_name,
+                *trust_region(raw_duals), live, axis_name=dp.axis_name,
             )
         else:
             m_loss, m_extras, temperature_loss, e_metrics = nonparametric_e_and_m_step(
@@ -362,12 +365,12 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             "loss/temperature": jnp.asarray(temperature_loss, jnp.float32),
             "loss/policy_mean": m_extras.loss_policy_mean,
             "loss/policy_std": m_extras.loss_policy_std,
-            "loss/alpha_mean": m_extras.loss_alpha_mean,
-            "loss/alpha_std": m_extras.loss_alpha_std,
+            "loss/alpha_mean": m_extras.mean.loss_alpha,
+            "loss/alpha_std": m_extras.std.loss_alpha,
             "dual/alpha_mean": jnp.mean(project(raw_duals.alpha_mean)),
             "dual/alpha_std": jnp.mean(project(raw_duals.alpha_std)),
-            "kl/mean": m_extras.kl_mean,
-            "kl/std": m_extras.kl_std,
+            "kl/mean": m_extras.mean.kl,
+            "kl/std": m_extras.std.kl,
             "critic/q_mean": jnp.mean(q_online),
             "critic/target_mean": jnp.mean(targets),
             "policy/std_mean": jnp.mean(online_std),

@@ -41,9 +41,10 @@ over all tasks, the one-hot task id appended to the (per-task normalised, zero-p
 observation, padded action dimensions / discrete actions masked (see
 :mod:`mpo_jax.envs.multitask`). The value head has one output per task, each sample
 reads its task's; with ``popart`` every task has its own statistics
-(:class:`~mpo_jax.agents.vmpo.popart.PopArtStats` leaves of shape ``[n]``), the value loss regresses each task's normalised targets, and
-the advantages are divided by their task's std, so that the top-k selection and the
-temperature compare tasks in the same units. Metrics gain per-task keys
+(:class:`~mpo_jax.agents.vmpo.popart.PopArtStats` leaves of shape ``[n]``), the value
+loss regresses each task's normalised targets, and the advantages are divided by their
+task's std, so that the top-k selection and the temperature compare tasks in the same
+units. Metrics gain per-task keys
 (``eval/<task>/return_mean``, ``train/<task>/episode_return``, ``popart/<task>/mean``
 and ``/std``); ``eval/return_mean`` is the mean over tasks.
 
@@ -79,6 +80,7 @@ from mpo_jax.envs import MultiTaskVecEnv, VecEnv, evaluate_episodes
 from mpo_jax.losses import kl as kl_lib
 from mpo_jax.losses import returns as returns_lib
 from mpo_jax.losses import vmpo as vmpo_losses
+from mpo_jax.losses.constraints import LagrangePenalty
 from mpo_jax.running_stats import normalize
 
 
@@ -338,19 +340,22 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         metrics = {}
         if discrete:
             kl_loss, k = vmpo_losses.categorical_kl_constraint(
-                old_out, policy_out, project(raw_duals["alpha"]), config.epsilon_alpha, axis_name=axis
+                policy_out, old_out, LagrangePenalty(project(raw_duals["alpha"]), config.epsilon_alpha),
+                axis_name=axis,
             )
             metrics.update({"kl/policy": k.kl, "dual/alpha": k.alpha, "loss/alpha": k.loss_alpha})
         else:
             (old_mean, old_std), (mean, std) = old_out, policy_out
+            per_dim = config.per_dim_constraining
             kl_loss, k = vmpo_losses.gaussian_kl_constraint(
-                old_mean, old_std, mean, std, project(raw_duals["alpha_mean"]), project(raw_duals["alpha_std"]),
-                config.epsilon_alpha_mean, config.epsilon_alpha_std, config.per_dim_constraining,
+                mean, std, old_mean, old_std,
+                LagrangePenalty(project(raw_duals["alpha_mean"]), config.epsilon_alpha_mean, per_dim),
+                LagrangePenalty(project(raw_duals["alpha_std"]), config.epsilon_alpha_std, per_dim),
                 axis_name=axis,
             )
             metrics.update({
-                "kl/mean": k.kl_mean, "kl/std": k.kl_std, "dual/alpha_mean": k.alpha_mean,
-                "dual/alpha_std": k.alpha_std, "policy/std_mean": dp.pmean(valid_mean(std, ids)),
+                "kl/mean": k.mean.kl, "kl/std": k.std.kl, "dual/alpha_mean": k.mean.alpha,
+                "dual/alpha_std": k.std.alpha, "policy/std_mean": dp.pmean(valid_mean(std, ids)),
                 # Mean components at the box's edge (tanh-squashed: almost no gradient left there).
                 "policy/mean_saturated": dp.pmean(
                     saturated_fraction(mean) if ids is None else valid_mean((jnp.abs(mean) >= 0.99) * 1.0, ids)),
