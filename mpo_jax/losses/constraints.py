@@ -61,13 +61,14 @@ sg = jax.lax.stop_gradient
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["alpha", "epsilon"],
                    meta_fields=["per_dimension"])
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class LagrangePenalty:
     """One KL bound and its Lagrange multiplier.
 
     A pytree: ``alpha`` and ``epsilon`` are leaves (so they may be traced, vmapped
     over a sweep, or differentiated), ``per_dimension`` is static (part of the tree
-    structure), so that a jitted loss compiles once per choice of it.
+    structure), so that a jitted loss compiles once per choice of it. Compared by
+    identity (``eq=False``): its leaves are arrays, whose ``==`` is elementwise.
 
     Attributes:
       alpha: the multiplier, already positive (e.g. :func:`mpo_jax.duals.project`
