@@ -436,9 +436,9 @@ def claim_out(p, path: str, overwrite: bool = False, inputs=(), resume: bool | N
 
 
 def write_json(path: str, obj: Any) -> None:
-    """Writes ``obj`` to ``path`` atomically (:func:`mpo_jax.cli.run_dir.atomic_write_text`),
+    """Writes ``obj`` to ``path`` atomically (:func:`mpo_jax.runs.run_dir.atomic_write_text`),
     so a kill during the write never leaves a torn file in place of the earlier rows."""
-    from mpo_jax.cli.run_dir import atomic_write_text
+    from mpo_jax.runs.run_dir import atomic_write_text
 
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     atomic_write_text(path, json.dumps(obj, indent=1, default=str))

@@ -127,7 +127,7 @@ def vmpo_equivalence():
     out = run_pair(vmpo, vmpo_config(popart=True), "builtin:pendulum", 8)
     result = compare(out)
     # Checkpoint round trip into the sharded layout, then one more chunk on it.
-    from mpo_jax.cli.checkpoint import CheckpointStore, abstract_state
+    from mpo_jax.runs.checkpoint import CheckpointStore, abstract_state
 
     state, _, trainer = out[4]
     before = jax.device_get(state)
@@ -250,8 +250,8 @@ def obs_stats_merge_devices():
 @check
 def errors():
     from mpo_jax.agents import mpo, vmpo
-    from mpo_jax.cli import driver
-    from mpo_jax.cli.errors import UsageError
+    from mpo_jax.runs import prepare
+    from mpo_jax.runs.errors import UsageError
 
     messages = {}
 
@@ -274,16 +274,16 @@ def errors():
         vmpo_config(unroll_length=3, num_minibatches=4), make_env("builtin:pendulum", 4),
         make_env("builtin:pendulum", 2), devices=4))
     capture("too_many", lambda: parallel.DataParallel(8))
-    capture("trpo", lambda: driver.prepare_new_run(
+    capture("trpo", lambda: prepare.prepare_new_run(
         algo="trpo", env="builtin:pendulum", num_envs=8, devices=2, out=tempfile.mkdtemp()))
-    capture("auto_split", lambda: driver.prepare_new_run(
+    capture("auto_split", lambda: prepare.prepare_new_run(
         algo="vmpo", env="builtin:pendulum", num_envs=6, devices=0, out=tempfile.mkdtemp()))
-    capture("run_too_many", lambda: driver.prepare_new_run(
+    capture("run_too_many", lambda: prepare.prepare_new_run(
         algo="vmpo", env="builtin:pendulum", num_envs=8, devices=5, out=tempfile.mkdtemp()))
     # devices=0 resolves to all 4 for vmpo, and to 1 for trpo (no data-parallel trainer).
-    vmpo_run = driver.prepare_new_run(algo="vmpo", env="builtin:pendulum", num_envs=8, devices=0,
+    vmpo_run = prepare.prepare_new_run(algo="vmpo", env="builtin:pendulum", num_envs=8, devices=0,
                                       out=tempfile.mkdtemp(), preset="cpu")
-    trpo_run = driver.prepare_new_run(algo="trpo", env="builtin:pendulum", num_envs=8, devices=0,
+    trpo_run = prepare.prepare_new_run(algo="trpo", env="builtin:pendulum", num_envs=8, devices=0,
                                       out=tempfile.mkdtemp())
     messages["auto_vmpo_sharded"] = vmpo_run.trainer.state_sharding is not None
     messages["auto_trpo_sharded"] = getattr(trpo_run.trainer, "state_sharding", None) is not None

@@ -20,7 +20,7 @@ import pytest
 import mpo_jax
 from mpo_jax import parallel
 from mpo_jax.cli import main as cli_main
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.runs.errors import UsageError
 from mpo_jax.configs import RunConfig
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -39,9 +39,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mpo_jax.cli.errors import EXIT_NAN, EXIT_OK, UsageError
-from mpo_jax.cli.metrics import MetricsWriter, first_non_finite
-from mpo_jax.cli.run_dir import RunPaths, check_new_run_dir, claim_run_dir, default_run_dir, versions, write_json
+from mpo_jax.runs.errors import EXIT_NAN, EXIT_OK, UsageError
+from mpo_jax.runs.metrics import MetricsWriter, first_non_finite
+from mpo_jax.runs.run_dir import RunPaths, check_new_run_dir, claim_run_dir, default_run_dir, versions, write_json
 
 METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato", "mpc", "mppi", "mbmpc")
 SAMPLED = ("lqr-flm", "gps")  # methods that fit dynamics to rollouts
@@ -441,7 +441,7 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
                                       if k.startswith("control/") and k != "control/cost")
                     print(f"iteration {record['iteration']:>4}  cost {record['control/cost']:.6g}  {extra}", flush=True)
         except BaseException as e:  # the run directory says how it ended, then the error goes on up
-            from mpo_jax.cli.driver import one_line
+            from mpo_jax.runs.errors import one_line
 
             interrupted = isinstance(e, KeyboardInterrupt)
             summary.update(status="interrupted" if interrupted else "error",

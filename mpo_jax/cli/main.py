@@ -23,9 +23,10 @@ import sys
 from typing import Sequence
 
 from mpo_jax import compile_cache
-from mpo_jax.cli import errors
-from mpo_jax.cli.errors import RunWriteError, UsageError
-from mpo_jax.cli.stop_signals import catch_stop_signals
+from mpo_jax.runs import errors
+from mpo_jax.runs.errors import RunWriteError, UsageError
+from mpo_jax.runs.progress import quiet_third_party_logs
+from mpo_jax.runs.stop_signals import catch_stop_signals
 
 PROG = "mpo-jax"
 
@@ -209,13 +210,13 @@ def _initialize_distributed(args: argparse.Namespace) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from mpo_jax.cli import driver
-    from mpo_jax.cli.progress import make_progress
+    from mpo_jax.runs import loop, prepare
+    from mpo_jax.runs.progress import make_progress
 
     _initialize_distributed(args)
     video = {"every_env_steps": args.video_every_env_steps, **_video_options(args)}
     if args.resume or any(v is not None for v in video.values()):
-        from mpo_jax.cli.video import choose_gl_backend
+        from mpo_jax.runs.video import choose_gl_backend
 
         choose_gl_backend()  # before mujoco is imported (by a brax: or dmc: env)
     if args.resume:
@@ -229,37 +230,37 @@ def _train(args: argparse.Namespace) -> int:
                 f"{conflicting[0]} cannot be combined with --resume: a resumed run keeps its saved "
                 "config (only --steps and --devices may change)"
             )
-        prepared = driver.prepare_resume(args.resume, steps=args.steps, devices=args.devices, loggers=args.logger,
+        prepared = prepare.prepare_resume(args.resume, steps=args.steps, devices=args.devices, loggers=args.logger,
                                          video=video)
     else:
-        prepared = driver.prepare_new_run(
+        prepared = prepare.prepare_new_run(
             algo=args.algo, env=args.env, steps=args.steps, seed=args.seed,
             num_envs=args.num_envs, out=args.out, overrides=args.overrides, preset=args.preset or "auto",
             devices=args.devices, loggers=args.logger, video=video,
         )
-    result = driver.train(prepared, progress=make_progress(enabled=not args.no_progress))
+    result = loop.train(prepared, progress=make_progress(enabled=not args.no_progress))
     if result.exit_code != errors.EXIT_OK:
         print(f"{PROG}: {result.message}", file=sys.stderr)
     return result.exit_code
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from mpo_jax.cli import driver
+    from mpo_jax.runs import evaluate
 
-    from mpo_jax.cli.metrics import first_non_finite
+    from mpo_jax.runs.metrics import first_non_finite
 
     video = None
     if args.video is not None:
-        from mpo_jax.cli.video import choose_gl_backend
+        from mpo_jax.runs.video import choose_gl_backend
 
         choose_gl_backend()  # before mujoco is imported (by a brax: or dmc: env)
         video = {"path": args.video or None, **_video_options(args)}
     elif args.video_episodes is not None or args.video_size is not None:
         raise UsageError("--video-episodes and --video-size go with --video")
-    result = driver.evaluate_run(args.run_dir, num_envs=args.episodes_envs, step=args.step, video=video)
+    result = evaluate.evaluate_run(args.run_dir, num_envs=args.episodes_envs, step=args.step, video=video)
     if "note" in result:
         print(f"{PROG}: {result['note']}", file=sys.stderr)
-    print(driver.format_eval_json(result) if args.json else driver.format_eval(result))
+    print(evaluate.format_eval_json(result) if args.json else evaluate.format_eval(result))
     bad = first_non_finite({k: v for k, v in result.items() if k.startswith("eval/")})
     if bad is not None:
         kind = "NaN" if bad[1] != bad[1] else "Inf"
@@ -273,7 +274,8 @@ def _sweep(args: argparse.Namespace) -> int:
     import dataclasses
 
     from mpo_jax.sweep import expand, load_sweep, run_sweep
-    from mpo_jax.sweep.runner import _check_dir, _prepare, check_launcher, check_sweep_out, plan_units, run_dir_of
+    from mpo_jax.sweep.runner import (check_launcher, check_sweep_out, plan_units, prepare_spec, run_dir_of,
+                                      validation_dir)
 
     sweep = load_sweep(args.file)
     if args.max_batch is not None:
@@ -287,7 +289,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
         runs = expand(sweep)
         check_sweep_out(sweep, Path(out))  # each run is validated below
-        prepared = [(r, _prepare(r, _check_dir(run_dir_of(Path(out), r)))) for r in runs]
+        prepared = [(r, prepare_spec(r, validation_dir(run_dir_of(Path(out), r)))) for r in runs]
         units = plan_units(prepared, sweep.vmap and not args.no_vmap, sweep.max_batch)
         print(f"{len(runs)} run{'s' * (len(runs) != 1)} in {len(units)} program{'s' * (len(units) != 1)} -> {out}")
         for i, unit in enumerate(units):
@@ -298,7 +300,7 @@ def _sweep(args: argparse.Namespace) -> int:
     result = run_sweep(sweep, out, vmap=False if args.no_vmap else None, launcher=args.launcher,
                        address=args.address, retry_failed=args.retry_failed, gpus_per_trial=args.gpus_per_trial)
     if result.stopped_by is not None:
-        from mpo_jax.cli.stop_signals import exit_code, signal_name
+        from mpo_jax.runs.stop_signals import exit_code, signal_name
 
         left = [r["run"] for r in result.rows if r["status"] not in ("completed", "nan", "error", "invalid")]
         print(f"{PROG}: sweep stopped by {signal_name(result.stopped_by)}: {len(left)} run(s) not finished (each "
@@ -348,20 +350,6 @@ def _list_algos() -> int:
     return errors.EXIT_OK
 
 
-def _quiet_third_party_logs() -> None:
-    import logging
-
-    try:
-        from absl import logging as absl_logging
-
-        absl_logging.set_verbosity(absl_logging.ERROR)
-    except ImportError:  # pragma: no cover
-        pass
-    # orbax logs each failed background write as an ERROR with a traceback; the failure
-    # itself reaches the driver, which reports it in one line.
-    logging.getLogger("absl").setLevel(logging.CRITICAL)
-
-
 def _ignore_sigxfsz() -> None:
     """A write past the file-size limit (``ulimit -f``) then fails with ``OSError(EFBIG)``,
     which is reported, instead of killing the process (SIGXFSZ's default action). CPython
@@ -380,7 +368,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Bad input is reported on stderr as one line, ``mpo-jax: error: ...``, with exit code 2.
     ``train`` and ``sweep`` turn SIGTERM and SIGINT into a stop at the end of the current
-    chunk, with a checkpoint (:mod:`mpo_jax.cli.stop_signals`).
+    chunk, with a checkpoint (:mod:`mpo_jax.runs.stop_signals`).
     """
     parser = build_parser()
     try:
@@ -390,7 +378,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return errors.EXIT_OK
-    _quiet_third_party_logs()
+    quiet_third_party_logs()
     _ignore_sigxfsz()
     if args.command in ("train", "eval", "control", "sweep"):
         compile_cache.enable(disabled=args.no_compile_cache)

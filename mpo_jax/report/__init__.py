@@ -16,8 +16,8 @@ import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from mpo_jax.cli.errors import RunWriteError, UsageError
-from mpo_jax.cli.run_dir import atomic_write_bytes
+from mpo_jax.runs.errors import RunWriteError, UsageError
+from mpo_jax.runs.run_dir import atomic_write_bytes
 from mpo_jax.report import stats
 from mpo_jax.report.runs import ReportRun, collect_runs, config_differences
 

@@ -14,9 +14,9 @@ import math
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
-from mpo_jax.cli.errors import UsageError
-from mpo_jax.cli.metrics import STEP_KEY, read_metrics
-from mpo_jax.cli.run_dir import RunPaths
+from mpo_jax.runs.errors import UsageError
+from mpo_jax.runs.metrics import STEP_KEY, read_metrics
+from mpo_jax.runs.run_dir import RunPaths
 
 __all__ = ["BOOKKEEPING_FIELDS", "ReportRun", "assign_groups", "collect_runs", "config_differences", "read_run"]
 

@@ -9,11 +9,11 @@ functions with those fields as traced scalars::
     evalu = jit(vmap(lambda hp, state, key: build(hp).evaluate(state, key)))
 
 so one compile serves every agent. The host loop mirrors
-:func:`mpo_jax.cli.driver.train` (same intervals, metrics records, eval keys,
+:func:`mpo_jax.runs.loop.train` (same intervals, metrics records, eval keys,
 checkpoints and ``summary.json``), once per member: each member writes its own
 run directory (holding its lock), and a member whose metrics turn NaN/inf is marked
 ``nan`` and ignored from then on while the others keep training. A stop signal
-(:mod:`mpo_jax.cli.stop_signals`) ends the batch after the current chunk with a
+(:mod:`mpo_jax.runs.stop_signals`) ends the batch after the current chunk with a
 checkpoint of every running member; a failed write ends it with each member's
 newest checkpoint named.
 """
@@ -26,12 +26,14 @@ from typing import Any, Callable, Sequence
 import jax
 import jax.numpy as jnp
 
-from mpo_jax.cli import driver, errors, run_lock, stop_signals
-from mpo_jax.cli.checkpoint import CheckpointStore
-from mpo_jax.cli.driver import PreparedRun, TrainResult
-from mpo_jax.cli.errors import RunWriteError
-from mpo_jax.cli.metrics import MetricsWriter, first_non_finite, truncate_metrics
-from mpo_jax.cli.progress import PlainProgress
+from mpo_jax.runs import errors, loop, prepare, run_lock, stop_signals
+from mpo_jax.runs.checkpoint import CheckpointStore
+from mpo_jax.runs.errors import one_line
+from mpo_jax.runs.loop import TrainResult
+from mpo_jax.runs.prepare import PreparedRun
+from mpo_jax.runs.errors import RunWriteError
+from mpo_jax.runs.metrics import MetricsWriter, first_non_finite, float_dict, truncate_metrics
+from mpo_jax.runs.progress import PlainProgress
 from mpo_jax.sweep.vmappable import replace_unchecked, vmappable_fields
 
 __all__ = ["BatchedTrainer", "make_batched_trainer", "train_batch"]
@@ -72,18 +74,18 @@ class BatchedTrainer:
 
     def compile_chunk(self, state: Any) -> float:
         """Seconds to compile ``train_chunk`` for ``state`` (lands in jit's cache)."""
-        return driver.aot_compile(self._chunk, self.hparams, state)
+        return loop.aot_compile(self._chunk, self.hparams, state)
 
     def compile_evaluate(self, state: Any, keys: jax.Array) -> float:
-        return driver.aot_compile(self._evaluate, self.hparams, state, keys)
+        return loop.aot_compile(self._evaluate, self.hparams, state, keys)
 
 
 def make_batched_trainer(members: Sequence[PreparedRun]) -> BatchedTrainer:
     """The :class:`BatchedTrainer` of prepared runs that share one batch key."""
     run = members[0].run_config
-    kwargs = driver.env_kwargs(run)
-    env = driver.env_factory(run.env, run.num_envs, **kwargs)
-    eval_env = driver.env_factory(run.env, run.eval_num_envs, **kwargs)
+    kwargs = prepare.env_kwargs(run)
+    env = prepare.env_factory(run.env, run.num_envs, **kwargs)
+    eval_env = prepare.env_factory(run.env, run.eval_num_envs, **kwargs)
     return BatchedTrainer(members[0].algorithm, [m.algo_config for m in members], env, eval_env)
 
 
@@ -94,7 +96,7 @@ def _member(tree: Any, i: int) -> Any:
 def train_batch(members: Sequence[PreparedRun], log: Callable[[str], None] | None = None) -> list[TrainResult]:
     """Trains prepared runs (one batch key, same ``total_env_steps``) as one program.
 
-    Each member's run directory gets what :func:`mpo_jax.cli.driver.train` writes
+    Each member's run directory gets what :func:`mpo_jax.runs.loop.train` writes
     (config.json, metrics.jsonl, tb/, checkpoints/, learning_curve.png,
     summary.json). Returns one :class:`TrainResult` per member, in order.
 
@@ -126,8 +128,8 @@ def _train_batch_locked(members: list[PreparedRun], log: Callable[[str], None]) 
     per_chunk = int(members[0].trainer.env_steps_per_chunk)
     trainer = make_batched_trainer(members)
     for m in members:
-        driver.write_config_doc(m)
-        driver.move_corrupt(m.paths, m.corrupt_checkpoints)
+        loop.write_config_doc(m)
+        loop.move_corrupt(m.paths, m.corrupt_checkpoints)
 
     t_process = time.perf_counter()
     resumed = members[0].resumed
@@ -155,12 +157,12 @@ def _train_batch_locked(members: list[PreparedRun], log: Callable[[str], None]) 
     else:
         keys = jnp.stack([jax.random.PRNGKey(m.run_config.seed) for m in members])
         state = trainer.init(keys)
-        env_steps = driver.read_counter(_member(state, 0), "env_steps") or 0
-        iteration = driver.read_counter(_member(state, 0), "iteration")
+        env_steps = loop.read_counter(_member(state, 0), "env_steps") or 0
+        iteration = loop.read_counter(_member(state, 0), "iteration")
         hosts = [{} for _ in members]
         last_ckpt = [None] * k
     for h, m in zip(hosts, members):
-        h["config"] = driver.trained_config(m.run_config, m.algo_config)
+        h["config"] = prepare.trained_config(m.run_config, m.algo_config)
         for name, default in (("eval_counter", 0), ("wall_s", 0.0), ("last_logged_env_steps", None),
                               ("best_eval_return", None), ("last_eval", None)):
             h.setdefault(name, default)
@@ -173,7 +175,7 @@ def _train_batch_locked(members: list[PreparedRun], log: Callable[[str], None]) 
         return wall_base[i] + (time.perf_counter() - t_process)
 
     def finish(i: int) -> RunWriteError | None:
-        return driver.finish_run(members[i].paths, run, writers[i], stores[i], PlainProgress(), summaries[i],
+        return loop.finish_run(members[i].paths, run, writers[i], stores[i], PlainProgress(), summaries[i],
                                  hosts[i])
 
     saved_at: list[int | None] = [env_steps if resumed else None] * k
@@ -187,9 +189,9 @@ def _train_batch_locked(members: list[PreparedRun], log: Callable[[str], None]) 
                 continue
             if saved_at[i] != env_steps:
                 member_state = _member(state, i)
-                bad = driver.first_non_finite_leaf(member_state)
+                bad = loop.first_non_finite_leaf(member_state)
                 if bad is not None:
-                    status[i], codes[i], messages[i] = driver.nan_report(bad, (iteration, iteration), env_steps,
+                    status[i], codes[i], messages[i] = loop.nan_report(bad, (iteration, iteration), env_steps,
                                                                           last_ckpt[i], summaries[i],
                                                                           where="training state")
                     stopped_at[i] = (env_steps, iteration)
@@ -221,28 +223,28 @@ def _train_batch_locked(members: list[PreparedRun], log: Callable[[str], None]) 
             jax.block_until_ready((state, metrics))
             chunk_s = time.perf_counter() - t0
             metrics = jax.device_get(metrics)
-            counted = driver.read_counter(_member(state, 0), "env_steps")
+            counted = loop.read_counter(_member(state, 0), "env_steps")
             env_steps = before + per_chunk if counted is None else counted
-            counted_it = driver.read_counter(_member(state, 0), "iteration")
+            counted_it = loop.read_counter(_member(state, 0), "iteration")
             iteration_before = iteration
             iteration = counted_it if counted_it is not None else iteration
             iterations = (iteration_before, iteration)
             sps = per_chunk / chunk_s if (warm and chunk_s > 0) else None
             warm = True
             final = env_steps >= run.total_env_steps
-            do_log = final or driver.crossed(before, env_steps, run.log_every_env_steps)
-            do_eval = final or driver.crossed(before, env_steps, run.eval_every_env_steps)
-            do_ckpt = final or driver.crossed(before, env_steps, run.checkpoint_every_env_steps)
+            do_log = final or loop.crossed(before, env_steps, run.log_every_env_steps)
+            do_eval = final or loop.crossed(before, env_steps, run.eval_every_env_steps)
+            do_ckpt = final or loop.crossed(before, env_steps, run.checkpoint_every_env_steps)
             member_metrics = [{name: v[i] for name, v in metrics.items()} for i in range(k)]
             for i in range(k):
                 bad = first_non_finite(member_metrics[i]) if status[i] == "running" else None
                 if bad is not None:
-                    status[i], _, messages[i] = driver.nan_report(bad, iterations, env_steps, last_ckpt[i], summaries[i])
+                    status[i], _, messages[i] = loop.nan_report(bad, iterations, env_steps, last_ckpt[i], summaries[i])
                     stopped_at[i] = (env_steps, iteration)
                     log(f"{members[i].paths.root.name}: {messages[i]}")
             eval_metrics: list[dict[str, float]] = [{} for _ in range(k)]
             if do_eval:
-                eval_keys = jnp.stack([driver.eval_key(m.run_config.seed, int(h["eval_counter"]))
+                eval_keys = jnp.stack([loop.eval_key(m.run_config.seed, int(h["eval_counter"]))
                                        for m, h in zip(members, hosts)])
                 if eval_compile_s is None:
                     eval_compile_s = trainer.compile_evaluate(state, eval_keys)
@@ -252,11 +254,11 @@ def _train_batch_locked(members: list[PreparedRun], log: Callable[[str], None]) 
                 for i in range(k):
                     if status[i] != "running":
                         continue
-                    em = driver.float_dict({name: v[i] for name, v in out.items()})
+                    em = float_dict({name: v[i] for name, v in out.items()})
                     hosts[i]["eval_counter"] = int(hosts[i]["eval_counter"]) + 1
                     bad = first_non_finite(em)
                     if bad is not None:
-                        status[i], _, messages[i] = driver.nan_report(bad, iterations, env_steps, last_ckpt[i],
+                        status[i], _, messages[i] = loop.nan_report(bad, iterations, env_steps, last_ckpt[i],
                                                                        summaries[i])
                         stopped_at[i] = (env_steps, iteration)
                         log(f"{members[i].paths.root.name}: {messages[i]}")
@@ -281,16 +283,16 @@ def _train_batch_locked(members: list[PreparedRun], log: Callable[[str], None]) 
                     record["train/wall_s"] = wall_now(i)
                     record["train/batch_agents"] = k
                     record.update(pending_first)
-                    record.update(driver.float_dict(member_metrics[i]))
+                    record.update(float_dict(member_metrics[i]))
                     record.update(eval_metrics[i])
                     writers[i].write(record)
                     hosts[i]["last_logged_env_steps"] = env_steps
                 if do_ckpt:
                     member_state = _member(state, i)
-                    # As in the driver: a state left non-finite by the chunk's last update is never saved.
-                    bad = driver.first_non_finite_leaf(member_state)
+                    # As in a single run: a state left non-finite by the chunk's last update is never saved.
+                    bad = loop.first_non_finite_leaf(member_state)
                     if bad is not None:
-                        status[i], _, messages[i] = driver.nan_report(bad, iterations, env_steps, last_ckpt[i],
+                        status[i], _, messages[i] = loop.nan_report(bad, iterations, env_steps, last_ckpt[i],
                                                                        summaries[i], where="training state")
                         stopped_at[i] = (env_steps, iteration)
                         log(f"{members[i].paths.root.name}: {messages[i]}")
@@ -311,9 +313,9 @@ def _train_batch_locked(members: list[PreparedRun], log: Callable[[str], None]) 
     except RunWriteError as e:  # a full disk or a limit: every member stops; each names its newest checkpoint
         for i in range(k):
             if status[i] == "running":
-                last = driver.newest_checkpoint(members[i].paths)
+                last = loop.newest_checkpoint(members[i].paths)
                 status[i], codes[i] = "error", errors.EXIT_IO
-                messages[i] = driver.write_error_message(e, env_steps, last, members[i].paths.root)
+                messages[i] = loop.write_error_message(e, env_steps, last, members[i].paths.root)
                 summaries[i]["write_error"] = {"path": e.path, "reason": e.reason}
                 last_ckpt[i] = last
     except KeyboardInterrupt:
@@ -323,7 +325,7 @@ def _train_batch_locked(members: list[PreparedRun], log: Callable[[str], None]) 
                 messages[i] = f"interrupted at env step {env_steps}; last checkpoint: {last_ckpt[i] or 'none'}"
     except BaseException as e:
         for i in range(k):
-            summaries[i].update(status="error", message=f"{type(e).__name__}: {driver.one_line(e)}",
+            summaries[i].update(status="error", message=f"{type(e).__name__}: {one_line(e)}",
                                 env_steps=env_steps)
             finish(i)
         raise

@@ -8,7 +8,7 @@ summary to include their metrics. A task that dies is reported through ``on_cras
 (the sweep runner marks its unfinished runs ``interrupted``, to continue from their
 checkpoints at the next start); the others go on.
 
-A stop signal to this process (SIGTERM, SIGINT: :mod:`mpo_jax.cli.stop_signals`) cancels
+A stop signal to this process (SIGTERM, SIGINT: :mod:`mpo_jax.runs.stop_signals`) cancels
 the tasks: one not started is dropped (its runs are ``interrupted``), a running one gets
 Ray's interrupt, which the worker's own stop handler turns into a stop after the current
 chunk with a checkpoint. A worker that receives SIGTERM itself does the same.
@@ -19,8 +19,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Sequence
 
-from mpo_jax.cli import stop_signals
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.runs import stop_signals
+from mpo_jax.runs.errors import UsageError
 from mpo_jax.sweep.spec import RunSpec
 
 __all__ = ["run_units_on_ray"]
@@ -40,11 +40,11 @@ def _wait_or_cancel(ray, refs: list, log: Callable[[str], None], poll_s: float =
 
 
 def _trial(specs: Sequence[RunSpec], out: str, vmap: bool) -> dict[str, str]:
-    from mpo_jax.cli.main import _quiet_third_party_logs
-    from mpo_jax.cli.stop_signals import catch_stop_signals
+    from mpo_jax.runs.progress import quiet_third_party_logs
+    from mpo_jax.runs.stop_signals import catch_stop_signals
     from mpo_jax.sweep.runner import execute_unit
 
-    _quiet_third_party_logs()
+    quiet_third_party_logs()
     # ray.cancel() interrupts a running task through SIGINT's handler: a stop after the chunk.
     with catch_stop_signals(what="the current chunk of its runs"):
         return execute_unit(specs, out, vmap)

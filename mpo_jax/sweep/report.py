@@ -8,8 +8,8 @@ import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from mpo_jax.cli.metrics import eval_points, read_metrics
-from mpo_jax.cli.run_dir import RunPaths
+from mpo_jax.runs.metrics import eval_points, read_metrics
+from mpo_jax.runs.run_dir import RunPaths
 from mpo_jax.sweep.spec import RunSpec
 
 __all__ = ["collect_rows", "variant_table", "write_report"]

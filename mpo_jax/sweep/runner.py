@@ -23,7 +23,7 @@ starts a ``nan`` run afresh, after moving its old directory to ``OUT/retried/``.
 A run directory holding checkpoints is never deleted: when its config differs from the
 sweep's (other than in ``steps``), or its newest checkpoint cannot be read, the run is
 reported ``invalid`` with the reason and its files stay as they are.
-The sweep holds the lock of ``OUT`` (:mod:`mpo_jax.cli.run_lock`) while it runs, and each
+The sweep holds the lock of ``OUT`` (:mod:`mpo_jax.runs.run_lock`) while it runs, and each
 run the lock of its own directory while it trains. SIGTERM or SIGINT ends the runs in
 progress after their current chunk, each with a checkpoint, and trains nothing more;
 starting the sweep again continues them.
@@ -42,10 +42,11 @@ import shutil
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from mpo_jax.cli import driver, run_lock, stop_signals
-from mpo_jax.cli.errors import UsageError
-from mpo_jax.cli.progress import PlainProgress, Progress
-from mpo_jax.cli.run_dir import RunPaths, entries, read_config, write_json
+from mpo_jax.runs import loop, prepare, run_lock, stop_signals
+from mpo_jax.runs.errors import one_line
+from mpo_jax.runs.errors import UsageError
+from mpo_jax.runs.progress import PlainProgress, Progress
+from mpo_jax.runs.run_dir import RunPaths, entries, read_config, write_json
 from mpo_jax.configs import config_diff, config_to_dict, saved_defaults
 from mpo_jax.sweep.spec import RunSpec, Sweep, expand
 from mpo_jax.sweep.vmappable import batch_key
@@ -107,8 +108,9 @@ def _write_failure(run_dir: Path, spec: RunSpec, status: str, message: str) -> N
                                            "status": status, "message": message})
 
 
-def _prepare(spec: RunSpec, run_dir: Path) -> driver.PreparedRun:
-    return driver.prepare_new_run(algo=spec.algo, env=spec.task, steps=spec.steps, seed=spec.seed, out=run_dir,
+def prepare_spec(spec: RunSpec, run_dir: Path) -> prepare.PreparedRun:
+    """The prepared new run of one run of a sweep, written to ``run_dir`` (nothing compiles)."""
+    return prepare.prepare_new_run(algo=spec.algo, env=spec.task, steps=spec.steps, seed=spec.seed, out=run_dir,
                                   overrides=spec.overrides, preset=spec.preset)
 
 
@@ -161,7 +163,7 @@ def _refuse_if_no_run_is_valid(sweep: Sweep, out: Path, runs: Sequence[RunSpec])
     first: tuple[RunSpec, UsageError] | None = None
     for spec in runs:
         try:
-            _prepare(spec, _check_dir(run_dir_of(out, spec)))  # validates; creates nothing
+            prepare_spec(spec, validation_dir(run_dir_of(out, spec)))  # validates; creates nothing
             return
         except UsageError as e:
             first = first or (spec, e)
@@ -170,7 +172,7 @@ def _refuse_if_no_run_is_valid(sweep: Sweep, out: Path, runs: Sequence[RunSpec])
                          f"{first[0].name}: {first[1]}")
 
 
-def _check_dir(run_dir: Path) -> Path:
+def validation_dir(run_dir: Path) -> Path:
     """A directory name that never exists, for validating a run without creating anything."""
     return run_dir.with_name(f".{run_dir.name}.check")
 
@@ -194,7 +196,7 @@ def _set_aside(run_dir: Path) -> Path:
     return target
 
 
-def _config_diff(want: driver.PreparedRun, have: driver.PreparedRun) -> list[str]:
+def _config_diff(want: prepare.PreparedRun, have: prepare.PreparedRun) -> list[str]:
     """``key: have -> want`` for every run or algorithm config field that differs."""
     return (config_diff(config_to_dict(have.run_config), config_to_dict(want.run_config), "run.")
             + config_diff(config_to_dict(have.algo_config), config_to_dict(want.algo_config)))
@@ -210,7 +212,7 @@ def _finished_mismatch(spec: RunSpec, run_dir: Path) -> str | None:
     than ``total_env_steps``. None when it is that run (or, for a failure before
     training began, there is no ``config.json`` to compare). Creates nothing."""
     try:
-        wanted = _prepare(spec, _check_dir(run_dir))
+        wanted = prepare_spec(spec, validation_dir(run_dir))
     except UsageError as e:
         return f"{e} ({run_dir} holds a finished run; {_KEEP})"
     paths = RunPaths(run_dir)
@@ -232,7 +234,7 @@ def _finished_mismatch(spec: RunSpec, run_dir: Path) -> str | None:
     return None
 
 
-def _prepare_or_resume(spec: RunSpec, run_dir: Path) -> driver.PreparedRun:
+def _prepare_or_resume(spec: RunSpec, run_dir: Path) -> prepare.PreparedRun:
     """The run ``spec`` asks for, prepared in ``run_dir``:
 
     - a ``nan`` run (only reached with ``retry_failed``): started afresh, its old
@@ -258,7 +260,7 @@ def _prepare_or_resume(spec: RunSpec, run_dir: Path) -> driver.PreparedRun:
         raise KeptRunError(str(e)) from None
     status = read_status(run_dir)
     try:
-        wanted = _prepare(spec, _check_dir(run_dir))  # validates; creates nothing
+        wanted = prepare_spec(spec, validation_dir(run_dir))  # validates; creates nothing
     except UsageError as e:
         holds_files = run_dir.is_dir() and bool(entries(run_dir)) and status != "invalid"
         if holds_files:
@@ -272,7 +274,7 @@ def _prepare_or_resume(spec: RunSpec, run_dir: Path) -> driver.PreparedRun:
         _fresh_dir(run_dir)
         return fresh
     try:
-        resumed = driver.prepare_resume(run_dir)
+        resumed = prepare.prepare_resume(run_dir)
     except UsageError as e:
         raise KeptRunError(f"cannot continue {run_dir}: {e}; {_KEEP}") from None
     done = _start_step(resumed)
@@ -332,12 +334,12 @@ def _mark_crashed(run_dir: Path, spec: RunSpec, message: str, before: bytes | No
     return "interrupted"
 
 
-def _single_device(p: driver.PreparedRun) -> bool:
+def _single_device(p: prepare.PreparedRun) -> bool:
     """Whether a prepared run trains on one device: a vmapped batch builds its trainers
     without ``devices``, so runs on several (``devices`` 0 or > 1 on a multi-device
     host, for an algorithm with a data-parallel trainer) train one by one."""
     try:
-        return driver.resolve_devices(p.algorithm, p.run_config) == 1
+        return prepare.resolve_devices(p.algorithm, p.run_config) == 1
     except UsageError:
         return False
 
@@ -350,20 +352,20 @@ def _report_invalid(run_dir: Path, spec: RunSpec, e: UsageError, log: Callable[[
         _write_failure(run_dir, spec, "invalid", str(e))
 
 
-def _start_step(p: driver.PreparedRun) -> int:
+def _start_step(p: prepare.PreparedRun) -> int:
     return int((p.host or {}).get("env_steps", 0)) if p.resumed else 0
 
 
-def _train_sequential(spec: RunSpec, prepared: driver.PreparedRun, log: Callable[[str], None]) -> str:
+def _train_sequential(spec: RunSpec, prepared: prepare.PreparedRun, log: Callable[[str], None]) -> str:
     try:
-        result = driver.train(prepared, progress=_run_progress())
+        result = loop.train(prepared, progress=_run_progress())
     except KeyboardInterrupt:
         raise
     except run_lock.RunLockedError as e:  # its directory is another process's: write nothing into it
         log(f"{spec.name}: invalid: {e}")
         return "invalid"
     except Exception as e:  # train() has written summary.json with status "error"
-        message = f"{type(e).__name__}: {driver.one_line(e)}"
+        message = f"{type(e).__name__}: {one_line(e)}"
         log(f"{spec.name}: failed: {message}")
         if read_status(prepared.paths.root) != "error":
             _write_failure(prepared.paths.root, spec, "error", message)
@@ -374,7 +376,7 @@ def _train_sequential(spec: RunSpec, prepared: driver.PreparedRun, log: Callable
 
 
 def execute_unit(specs: Sequence[RunSpec], out: str | Path, vmap: bool = True,
-                 prepared: Sequence[driver.PreparedRun] | None = None,
+                 prepared: Sequence[prepare.PreparedRun] | None = None,
                  log: Callable[[str], None] | None = None) -> dict[str, str]:
     """Trains one unit of work (one batch): vmapped when ``vmap`` and it holds several
     runs, else one after another. Returns ``{run name: status}``.
@@ -387,7 +389,7 @@ def execute_unit(specs: Sequence[RunSpec], out: str | Path, vmap: bool = True,
     log = log or PlainProgress().message
     out = Path(out)
     statuses: dict[str, str] = {}
-    ready: list[tuple[RunSpec, driver.PreparedRun]] = []
+    ready: list[tuple[RunSpec, prepare.PreparedRun]] = []
     for i, spec in enumerate(specs):
         if prepared is not None:
             ready.append((spec, prepared[i]))
@@ -409,7 +411,7 @@ def execute_unit(specs: Sequence[RunSpec], out: str | Path, vmap: bool = True,
         except KeyboardInterrupt:
             raise
         except Exception as e:
-            log(f"batch of {len(ready)} runs failed ({type(e).__name__}: {driver.one_line(e)}); "
+            log(f"batch of {len(ready)} runs failed ({type(e).__name__}: {one_line(e)}); "
                 "training them one by one")
             retry = []
             for spec, _ in ready:
@@ -441,14 +443,14 @@ def execute_unit(specs: Sequence[RunSpec], out: str | Path, vmap: bool = True,
     return statuses
 
 
-def plan_units(pending: Sequence[tuple[RunSpec, driver.PreparedRun]], vmap: bool,
-               max_batch: int = 0) -> list[list[tuple[RunSpec, driver.PreparedRun]]]:
+def plan_units(pending: Sequence[tuple[RunSpec, prepare.PreparedRun]], vmap: bool,
+               max_batch: int = 0) -> list[list[tuple[RunSpec, prepare.PreparedRun]]]:
     """Groups prepared runs into units: one per batch key (cut to ``max_batch``) when
     ``vmap``, else one per run. A run that trains on several devices is a unit of its
     own (a vmapped program runs on one device). Order follows the first run of each unit."""
     if not vmap:
         return [[item] for item in pending]
-    groups: dict[tuple[str, int] | int, list[tuple[RunSpec, driver.PreparedRun]]] = {}
+    groups: dict[tuple[str, int] | int, list[tuple[RunSpec, prepare.PreparedRun]]] = {}
     for i, (spec, p) in enumerate(pending):  # resumed runs share a batch with runs resumed at the same step
         key = (batch_key(p.algorithm.name, p.run_config, p.algo_config), _start_step(p)) if _single_device(p) else i
         groups.setdefault(key, []).append((spec, p))
@@ -480,7 +482,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, vmap: bool | None = None, launch
         reported in the summary.
       RunWriteError: a file of the sweep itself (``sweep.json``, the tables) cannot be written.
 
-    A stop signal (:mod:`mpo_jax.cli.stop_signals`) ends the runs in progress with a
+    A stop signal (:mod:`mpo_jax.runs.stop_signals`) ends the runs in progress with a
     checkpoint, trains nothing more and returns with ``stopped_by`` set.
       KeyboardInterrupt: after the interrupted run has written its summary.
     """

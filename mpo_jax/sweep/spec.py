@@ -59,7 +59,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.runs.errors import UsageError
 from mpo_jax.configs import unknown_key_message
 
 __all__ = ["RunSpec", "Sweep", "expand", "load_sweep", "parse_sweep", "value_to_text"]
@@ -188,7 +188,7 @@ def canonical_key(key: str, where: str = "key", algo_keys: Any = None, algo_name
 def _algo_keys(algo: str, where: str) -> list[str]:
     """Field names of ``algo``'s config, so that a sweep file's keys are checked
     where they are written (an unknown algorithm is refused here too)."""
-    from mpo_jax.cli.driver import get_algorithm
+    from mpo_jax.runs.prepare import get_algorithm
     from mpo_jax.configs import field_names
 
     try:

@@ -261,12 +261,12 @@ def test_vmap_over_seeds_matches_separate_runs():
 
 
 def test_a_step_budget_the_replay_prefill_uses_up_is_refused(tmp_path):
-    from mpo_jax.cli.driver import prepare_new_run
-    from mpo_jax.cli.errors import UsageError
+    from mpo_jax.runs.prepare import prepare_new_run
+    from mpo_jax.runs.errors import UsageError
 
     trainer = _trainer(MPOConfig(**TINY))
     state = trainer.init(jax.random.PRNGKey(0))
-    assert trainer.init_env_steps == int(state.env_steps) > 0  # what the driver checks is what init collects
+    assert trainer.init_env_steps == int(state.env_steps) > 0  # what preparing a run checks is what init collects
     out = tmp_path / "run"
     with pytest.raises(UsageError, match=r"total_env_steps=3000 leaves nothing to train: mpo collects 4000 env "
                                          r"steps \(min_replay_size=4000 .*allowed: total_env_steps > 4000"):

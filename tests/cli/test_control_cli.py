@@ -130,7 +130,7 @@ def test_model_based_mpc_through_the_cli(tmp_path, capsys):
 
 def test_receding_horizon_options_are_checked_before_compiling():
     from mpo_jax.cli.control import ControlRunConfig
-    from mpo_jax.cli.errors import UsageError
+    from mpo_jax.runs.errors import UsageError
 
     with pytest.raises(UsageError, match=r"^MPPIConfig.num_samples=1 is invalid; allowed: an integer >= 2$"):
         ControlRunConfig(method="mppi", num_samples=1)

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from mpo_jax.agents import registry
-from mpo_jax.cli.checkpoint import CheckpointStore, abstract_state, describe_mismatch
-from mpo_jax.cli.errors import UsageError
-from mpo_jax.cli.metrics import MetricsFileError, MetricsWriter, first_non_finite, read_metrics, truncate_metrics
-from mpo_jax.cli.plots import plot_learning_curve, return_band
-from mpo_jax.cli.progress import PlainProgress, RichProgress, format_log_line, make_progress
+from mpo_jax.runs.checkpoint import CheckpointStore, abstract_state, describe_mismatch
+from mpo_jax.runs.errors import UsageError
+from mpo_jax.runs.metrics import MetricsFileError, MetricsWriter, first_non_finite, read_metrics, truncate_metrics
+from mpo_jax.runs.plots import plot_learning_curve, return_band
+from mpo_jax.runs.progress import PlainProgress, RichProgress, format_log_line, make_progress
 
 
 def test_unknown_algorithm_lists_available():
@@ -170,7 +170,7 @@ def test_opening_for_writing_removes_torn_saves_and_exits_quietly(tmp_path):
     (ck / "notes").mkdir()  # not orbax's: left alone
     CheckpointStore(ck).close()
     assert sorted(p.name for p in ck.iterdir()) == ["notes"]
-    code = "import sys; from mpo_jax.cli.checkpoint import CheckpointStore; CheckpointStore(sys.argv[1]).close()"
+    code = "import sys; from mpo_jax.runs.checkpoint import CheckpointStore; CheckpointStore(sys.argv[1]).close()"
     for _ in range(2):
         done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "empty")], capture_output=True, text=True,
                               timeout=120)
@@ -184,7 +184,7 @@ def test_typed_keys_are_refused():
 
 def test_summary_is_json(tmp_path):
     # write_json is atomic and leaves no temp file behind.
-    from mpo_jax.cli.run_dir import write_json
+    from mpo_jax.runs.run_dir import write_json
 
     write_json(tmp_path / "s.json", {"a": 1, "p": tmp_path})
     assert json.loads((tmp_path / "s.json").read_text())["a"] == 1

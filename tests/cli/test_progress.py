@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from mpo_jax.cli.main import main
-from mpo_jax.cli.progress import (
+from mpo_jax.runs.progress import (
     EtaClock,
     PlainProgress,
     RichProgress,

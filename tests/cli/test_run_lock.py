@@ -1,4 +1,4 @@
-"""One writer per run directory (``mpo_jax.cli.run_lock``), with real processes where it matters.
+"""One writer per run directory (``mpo_jax.runs.run_lock``), with real processes where it matters.
 
 The subprocesses run ``tests/cli/fake_cli.py`` (the CLI with the tests' ``fake`` algorithm).
 """
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from mpo_jax.cli import run_lock
+from mpo_jax.runs import run_lock
 from mpo_jax.cli.main import main
 
 FAKE_CLI = str(Path(__file__).with_name("fake_cli.py"))
@@ -101,7 +101,7 @@ def test_the_lock_of_a_killed_process_does_not_block_the_next_run(tmp_path, caps
     run = tmp_path / "run"
     assert main(["train", "--algo", "fake", "--steps", "48", "--out", str(run), "--no-progress"]) == 0
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from mpo_jax.cli.run_lock import acquire; "
+        [sys.executable, "-c", "import sys, time; from mpo_jax.runs.run_lock import acquire; "
          "acquire(sys.argv[1]); print('locked', flush=True); time.sleep(600)", str(run)],
         stdout=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
     try:

@@ -1,4 +1,4 @@
-"""SIGTERM / SIGINT stop a run after its current chunk with a checkpoint (``mpo_jax.cli.stop_signals``).
+"""SIGTERM / SIGINT stop a run after its current chunk with a checkpoint (``mpo_jax.runs.stop_signals``).
 
 The runs are real subprocesses of ``tests/cli/fake_cli.py`` (the CLI with the tests' ``fake``
 algorithm), signalled once their first log point is in ``metrics.jsonl``.
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from mpo_jax.cli import stop_signals
-from mpo_jax.cli.checkpoint import verify_manifest
+from mpo_jax.runs import stop_signals
+from mpo_jax.runs.checkpoint import verify_manifest
 from mpo_jax.cli.main import main
 
 FAKE_CLI = str(Path(__file__).with_name("fake_cli.py"))

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from mpo_jax.cli.main import main
-from mpo_jax.cli.metrics import MetricsWriter, read_metrics
+from mpo_jax.runs.metrics import MetricsWriter, read_metrics
 
 def _import_logfiles():
     """tests/cli/logfiles.py (the test folder is not a package)."""

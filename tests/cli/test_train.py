@@ -1,4 +1,4 @@
-"""End-to-end driver tests through ``main([...])`` with the fake algorithm (see conftest.py).
+"""End-to-end run tests through ``main([...])`` with the fake algorithm (see conftest.py).
 
 The fake run: 4 envs x 2 unroll x 3 iterations = 24 env steps per chunk.
 """
@@ -17,7 +17,7 @@ import jax
 import numpy as np
 import pytest
 
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.runs.errors import UsageError
 from mpo_jax.cli.main import main
 
 PER_CHUNK = 24
@@ -156,7 +156,7 @@ def test_a_chunk_far_beyond_the_step_budget_is_refused_before_compilation(tmp_pa
     assert main(argv[:-1] + ["unroll_length=100", "--set", "iterations_per_chunk=10"]) == 2
     err = capsys.readouterr().err
     assert "lower iterations_per_chunk (>= 1; 5 fits)" in err, err
-    from mpo_jax.cli.driver import prepare_new_run
+    from mpo_jax.runs.prepare import prepare_new_run
 
     prepared = prepare_new_run(algo="vmpo", env="builtin:pendulum", steps=2000, num_envs=8, out=out,
                                overrides=["unroll_length=100", "iterations_per_chunk=5"])
@@ -247,17 +247,17 @@ def test_existing_run_dir_is_refused(finished_run, capsys, trace_count):
 
 
 def test_a_run_whose_init_fails_says_so_and_is_not_mistaken_for_a_resumable_one(tmp_path, capsys):
-    from mpo_jax.cli import driver
+    from mpo_jax.runs import loop, prepare
 
     out = tmp_path / "broken"
-    prepared = driver.prepare_new_run(algo="fake", out=out, overrides=INTERVALS)
+    prepared = prepare.prepare_new_run(algo="fake", out=out, overrides=INTERVALS)
 
     def failing_init(key):
         raise RuntimeError("env reset failed")
 
     prepared.trainer = prepared.trainer._replace(init=failing_init)
     with pytest.raises(RuntimeError, match="env reset failed"):
-        driver.train(prepared)
+        loop.train(prepared)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "error" and summary["message"] == "init failed: RuntimeError: env reset failed"
     assert train(out, 48) == 2
@@ -440,10 +440,10 @@ def test_hand_edited_config_is_refused_on_resume(finished_run, tmp_path, capsys,
 
 
 def test_a_checkpoint_of_another_algorithm_is_refused_by_its_algo_first(finished_run):
-    from mpo_jax.cli.driver import _load_run, check_trained_config
-    from mpo_jax.cli.run_dir import RunPaths
+    from mpo_jax.runs.prepare import check_trained_config, load_run
+    from mpo_jax.runs.run_dir import RunPaths
 
-    paths, run, _, algo_config, _ = _load_run(finished_run)
+    paths, run, _, algo_config, _ = load_run(finished_run)
     where = finished_run / "checkpoints" / "240"
     host = {"config": {"run": {**dataclasses.asdict(run), "algo": "vmpo"}, "algo_config": {"num_minibatches": 8}}}
     with pytest.raises(UsageError) as e:
@@ -472,15 +472,15 @@ def test_preset_cannot_be_combined_with_resume(finished_run, capsys):
 def test_eval_of_a_non_finite_policy_exits_3_with_strict_json(tmp_path, capsys):
     run = tmp_path / "nan_eval"
     assert train(run, 2 * PER_CHUNK) == 0
-    # Poison the saved parameters as a diverged update would have (the driver refuses to save
+    # Poison the saved parameters as a diverged update would have (the run loop refuses to save
     # such a state itself, so the checkpoint is rewritten here through the store).
-    from mpo_jax.cli import driver
+    from mpo_jax.runs import loop, prepare
 
-    prepared = driver.prepare_resume(run, steps=None)
+    prepared = prepare.prepare_resume(run, steps=None)
     state = prepared.state._replace(params=jax.tree.map(lambda p: p * np.nan, prepared.state.params))
     (step,) = checkpoint_steps(run)
     shutil.rmtree(run / "checkpoints" / str(step))
-    store = driver.CheckpointStore(run / "checkpoints", keep=2)
+    store = prepare.CheckpointStore(run / "checkpoints", keep=2)
     store.save(step, state, prepared.host)
     store.close()
     capsys.readouterr()
@@ -496,12 +496,12 @@ def test_parallel_default_run_dirs_do_not_collide(tmp_path, monkeypatch, capsys)
     the same name taken twice gets a suffix instead of a refusal."""
     import datetime
 
-    from mpo_jax.cli import run_dir
+    from mpo_jax.runs import run_dir
 
     frozen = datetime.datetime(2026, 1, 2, 3, 4, 5)
     monkeypatch.chdir(tmp_path)
     real = run_dir.default_run_dir
-    monkeypatch.setattr("mpo_jax.cli.driver.default_run_dir", lambda *a, **k: real(*a, now=frozen, **k))
+    monkeypatch.setattr("mpo_jax.runs.prepare.default_run_dir", lambda *a, **k: real(*a, now=frozen, **k))
     for seed in ("1", "2", "2"):
         assert main(["train", "--algo", "fake", "--steps", "24", "--seed", seed, "--no-progress"]) == 0
     names = sorted(p.name for p in (tmp_path / "runs").iterdir())
@@ -520,9 +520,9 @@ def test_a_step_budget_past_the_int32_counter_is_refused(tmp_path, capsys, trace
     assert f"is more than fake's int32 env-step counter can count in chunks of {PER_CHUNK}; allowed: <= {limit}" \
         in capsys.readouterr().err
     assert not (tmp_path / "big").exists() and trace_count["n"] == n
-    from mpo_jax.cli import driver
+    from mpo_jax.runs import loop, prepare
 
-    driver.prepare_new_run(algo="fake", steps=limit, out=tmp_path / "ok")  # the largest budget is accepted
+    prepare.prepare_new_run(algo="fake", steps=limit, out=tmp_path / "ok")  # the largest budget is accepted
 
 
 def test_out_under_a_file_is_a_usage_error(tmp_path, capsys):
@@ -586,7 +586,7 @@ def test_bad_input_exits_2_with_one_line(argv, message, tmp_path, capsys, trace_
 
 
 def test_ambiguous_key_resolved_with_prefix(tmp_path):
-    from mpo_jax.cli.driver import prepare_new_run
+    from mpo_jax.runs.prepare import prepare_new_run
 
     prepared = prepare_new_run(algo="fake", out=tmp_path / "pref", overrides=["run.seed=5", "algo.seed=7"])
     assert prepared.run_config.seed == 5 and prepared.algo_config.seed == 7
@@ -617,7 +617,7 @@ def test_bare_train_defaults_to_mpo_on_inverted_pendulum(monkeypatch):
     and on this CPU-only machine the ``cpu`` preset's small networks.
     Stops at the env factory so nothing heavy is imported or compiled."""
     from mpo_jax.agents import registry
-    from mpo_jax.cli import driver
+    from mpo_jax.runs import loop, prepare
 
     mpo = registry.get_algorithm("mpo")
     seen = []
@@ -626,17 +626,17 @@ def test_bare_train_defaults_to_mpo_on_inverted_pendulum(monkeypatch):
         seen.append((task, num_envs, kwargs))
         raise ValueError("stop here")
 
-    monkeypatch.setattr(driver, "env_factory", stop)
+    monkeypatch.setattr(prepare, "env_factory", stop)
     with pytest.raises(UsageError, match="stop here"):
-        driver.prepare_new_run(preset="auto")
+        prepare.prepare_new_run(preset="auto")
     task, num_envs, kwargs = seen[0]
     assert task == "brax:inverted_pendulum"
     assert num_envs == dict(mpo.default_run_overrides).get("num_envs", 256)
     assert kwargs["impl"] == "jax" and kwargs["episode_length"] is None
-    name, preset = driver.resolve_preset(mpo, "auto")
+    name, preset = prepare.resolve_preset(mpo, "auto")
     assert name == "cpu" and preset["algo"]["policy_hidden_sizes"] == (64, 64)
     with pytest.raises(UsageError, match="unknown preset 'tpu'"):
-        driver.resolve_preset(mpo, "tpu")
+        prepare.resolve_preset(mpo, "tpu")
 
 
 def test_list_envs_calls_env_registry(monkeypatch, capsys):
@@ -684,7 +684,7 @@ def test_a_field_added_after_the_checkpoint_is_accepted_at_its_default(finished_
 def test_a_vmpo_run_saved_before_dual_parametrization_existed_resumes_with_softplus(tmp_path, capsys):
     # V-MPO's duals became log-parametrised; a run directory from before has no such key and
     # raw duals that mean softplus(raw). It must resume (and evaluate) as it was trained.
-    from mpo_jax.cli import driver
+    from mpo_jax.runs import loop, prepare
 
     run = tmp_path / "old_vmpo"
     tiny = ["policy_hidden_sizes=[8]", "value_hidden_sizes=[8]", "unroll_length=4", "num_epochs=1",
@@ -701,7 +701,7 @@ def test_a_vmpo_run_saved_before_dual_parametrization_existed_resumes_with_softp
         del host["config"]["algo_config"]["dual_parametrization"]
         host_file.write_text(json.dumps(host))
     capsys.readouterr()
-    prepared = driver.prepare_resume(run, steps=128)
+    prepared = prepare.prepare_resume(run, steps=128)
     assert prepared.algo_config.dual_parametrization == "softplus"
     # The restored raw duals, projected as the run trained them, are the duals it logged.
     logged = records(run)[-1]["dual/temperature"]

@@ -142,11 +142,11 @@ def test_training_videos_go_to_the_run_dir_tensorboard_and_wandb(tmp_path, capsy
     # A resume keeps recording at the run's interval; --video-every-env-steps 0 would turn it off.
     assert main(["train", "--resume", str(out), "--steps", "72", "--no-progress"]) == 0
     assert (out / "videos" / "train-72.gif").exists()
-    from mpo_jax.cli.driver import _video_settings
+    from mpo_jax.runs.prepare import resolve_video_settings
 
     saved = json.loads((out / "config.json").read_text())["video"]
-    assert _video_settings(saved, {"every_env_steps": 0}) is None
-    assert _video_settings(saved, {"width": 32}).to_dict() == {**saved, "width": 32}
+    assert resolve_video_settings(saved, {"every_env_steps": 0}) is None
+    assert resolve_video_settings(saved, {"width": 32}).to_dict() == {**saved, "width": 32}
     import wandb
 
     wandb.teardown()
@@ -158,8 +158,8 @@ _MUJOCO_SCRIPT = textwrap.dedent('''
     from typing import NamedTuple
 
     import jax, jax.numpy as jnp, numpy as np
-    from mpo_jax.cli import video
-    from mpo_jax.cli.errors import UsageError
+    from mpo_jax.runs import video
+    from mpo_jax.runs.errors import UsageError
 
     video.choose_gl_backend()  # as mpo-jax does, before anything imports mujoco
     import mujoco

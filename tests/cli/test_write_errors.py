@@ -21,9 +21,9 @@ from pathlib import Path
 
 import pytest
 
-from mpo_jax.cli import run_lock
-from mpo_jax.cli.checkpoint import verify_manifest, write_failure
-from mpo_jax.cli.errors import RunWriteError
+from mpo_jax.runs import run_lock
+from mpo_jax.runs.checkpoint import verify_manifest, write_failure
+from mpo_jax.runs.errors import RunWriteError
 from mpo_jax.cli.main import main
 
 FAKE_CLI = str(Path(__file__).with_name("fake_cli.py"))

@@ -6,8 +6,8 @@ import jax
 import numpy as np
 import pytest
 
-from mpo_jax.cli import driver
-from mpo_jax.cli.metrics import read_metrics
+from mpo_jax.runs import prepare
+from mpo_jax.runs.metrics import read_metrics
 from mpo_jax.sweep import runner
 from mpo_jax.sweep.spec import RunSpec
 
@@ -40,8 +40,8 @@ def _assert_same_runs(dir_a, dir_b, names, rtol, atol):
             for key in keys:
                 np.testing.assert_allclose(ra[key], rb[key], rtol=rtol, atol=atol, err_msg=f"{name} {key}")
         # Final parameters, restored from each run's last checkpoint.
-        sa = driver.prepare_resume(dir_a / "runs" / name).state
-        sb = driver.prepare_resume(dir_b / "runs" / name).state
+        sa = prepare.prepare_resume(dir_a / "runs" / name).state
+        sb = prepare.prepare_resume(dir_b / "runs" / name).state
         for la, lb in zip(jax.tree.leaves(sa.params), jax.tree.leaves(sb.params)):
             np.testing.assert_allclose(la, lb, rtol=rtol, atol=atol)
 

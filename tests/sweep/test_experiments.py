@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from mpo_jax.sweep import expand, load_sweep
-from mpo_jax.sweep.runner import _prepare, plan_units
+from mpo_jax.sweep.runner import prepare_spec, plan_units
 
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 
@@ -22,7 +22,7 @@ def test_shipped_sweeps_expand(name, runs):
 
 def test_cpu_example_validates_and_is_one_vmapped_program(tmp_path):
     specs = expand(load_sweep(EXPERIMENTS / "example_cpu.toml"))
-    prepared = [(s, _prepare(s, tmp_path / s.name)) for s in specs]
+    prepared = [(s, prepare_spec(s, tmp_path / s.name)) for s in specs]
     units = plan_units(prepared, vmap=True)
     assert [len(u) for u in units] == [8]
 
@@ -31,7 +31,7 @@ def test_trpo_comparison_batches_seeds_not_the_boolean_axis(tmp_path):
     # A bool changes the traced program (a Python branch), so each variant is its own
     # program of 3 vmapped seeds, as the file's comment and docs/notes/2026-12-14-cpu-runs.md say.
     specs = expand(load_sweep(EXPERIMENTS / "trpo_cartpole_balance_cpu.toml"))
-    prepared = [(s, _prepare(s, tmp_path / s.name)) for s in specs]
+    prepared = [(s, prepare_spec(s, tmp_path / s.name)) for s in specs]
     units = plan_units(prepared, vmap=True)
     assert sorted(len(u) for u in units) == [3, 3]
     for unit in units:
@@ -57,4 +57,4 @@ def test_every_shipped_sweep_file_expands_and_validates(path, tmp_path):
     assert sweep.name == path.stem
     specs = expand(sweep)
     assert specs
-    _prepare(specs[0], tmp_path / specs[0].name)
+    prepare_spec(specs[0], tmp_path / specs[0].name)

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from mpo_jax.cli.metrics import read_metrics
+from mpo_jax.runs.metrics import read_metrics
 from mpo_jax.sweep import parse_sweep, run_sweep
 
 ray = pytest.importorskip("ray")
@@ -54,7 +54,7 @@ def test_a_stop_request_cancels_the_trials_not_done_and_waits_for_the_running_on
     that into a stop with a checkpoint), and the loop waits until all have returned."""
     import signal
 
-    from mpo_jax.cli import stop_signals
+    from mpo_jax.runs import stop_signals
     from mpo_jax.sweep.ray_launcher import _wait_or_cancel
 
     class FakeRay:

@@ -8,11 +8,11 @@ import signal
 
 import pytest
 
-from mpo_jax.cli import driver, errors, stop_signals
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.runs import errors, loop, prepare, stop_signals
+from mpo_jax.runs.errors import UsageError
 from mpo_jax.cli.main import main
-from mpo_jax.cli.metrics import read_metrics
-from mpo_jax.cli.progress import PlainProgress
+from mpo_jax.runs.metrics import read_metrics
+from mpo_jax.runs.progress import PlainProgress
 from mpo_jax.sweep import parse_sweep, run_sweep
 from mpo_jax.sweep import batched, runner
 
@@ -108,9 +108,9 @@ def test_interrupted_sweep_resumes_and_skips_finished_runs(tmp_path, monkeypatch
     assert len(interrupted) == (2 if vmap else 1)
 
     calls = []
-    real_train, real = driver.train, batched.train_batch
+    real_train, real = loop.train, batched.train_batch
     monkeypatch.setattr(runner, "_run_progress", PlainProgress)
-    monkeypatch.setattr(driver, "train", lambda p, progress=None: calls.append(p.paths.root.name) or real_train(p, progress))
+    monkeypatch.setattr(loop, "train", lambda p, progress=None: calls.append(p.paths.root.name) or real_train(p, progress))
     monkeypatch.setattr(batched, "train_batch", lambda ms, log=None: calls.extend(m.paths.root.name for m in ms) or real(ms, log))
     resumed = run_sweep(sweep, out, vmap=vmap, log=lambda _: None)
     assert sorted(calls) == sorted(unfinished)
@@ -366,10 +366,10 @@ def test_runs_on_several_devices_are_not_vmapped(tmp_path, monkeypatch):
 
     sweep = _sweep(seeds=2, steps=32, run={"devices": 0})
     specs = expand(sweep)
-    prepared = [(s, runner._prepare(s, tmp_path / "runs" / s.name)) for s in specs]
-    one = [(s, runner._prepare(s, tmp_path / "one" / s.name)) for s in expand(_sweep(seeds=2, steps=32, run={"devices": 1}))]
+    prepared = [(s, runner.prepare_spec(s, tmp_path / "runs" / s.name)) for s in specs]
+    one = [(s, runner.prepare_spec(s, tmp_path / "one" / s.name)) for s in expand(_sweep(seeds=2, steps=32, run={"devices": 1}))]
     assert [len(u) for u in runner.plan_units(prepared, vmap=True)] == [2]
-    monkeypatch.setattr(driver, "resolve_devices", lambda algorithm, run: 2 if run.devices == 0 else 1)
+    monkeypatch.setattr(prepare, "resolve_devices", lambda algorithm, run: 2 if run.devices == 0 else 1)
     assert [len(u) for u in runner.plan_units(prepared, vmap=True)] == [1, 1]
     assert [len(u) for u in runner.plan_units(one, vmap=True)] == [2]  # devices=1: still one program
     # A unit planned elsewhere (a Ray worker sees its own devices) is checked again.
@@ -434,7 +434,7 @@ def test_a_crashed_ray_trial_leaves_its_runs_to_continue_and_is_not_hidden(tmp_p
 def test_a_finished_run_saved_before_a_field_existed_compares_at_its_legacy_value(tmp_path, monkeypatch):
     # As V-MPO's dual_parametrization: a field added later whose old behaviour is declared in
     # LEGACY_DEFAULTS. A finished run without the key was trained with the legacy value.
-    config_cls = driver.get_algorithm("sweepfake").config_cls
+    config_cls = prepare.get_algorithm("sweepfake").config_cls
     quiet = lambda _: None
     out = tmp_path / "legacy"
     assert run_sweep(_sweep(seeds=1, steps=32), out, log=quiet).counts == {"completed": 1}

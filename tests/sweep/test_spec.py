@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.runs.errors import UsageError
 from mpo_jax.sweep import expand, load_sweep, parse_sweep
 from mpo_jax.sweep.spec import draw_random
 

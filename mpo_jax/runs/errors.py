@@ -5,6 +5,12 @@ from __future__ import annotations
 import os
 
 
+def one_line(e: BaseException) -> str:
+    """The message of ``e`` on one line (its type name when it has none)."""
+    text = " ".join(str(e).split())
+    return text or type(e).__name__
+
+
 class UsageError(Exception):
     """Bad input detected before training starts: unknown name, bad value, impossible
     config, a run directory that would be overwritten, a missing or corrupt checkpoint.

@@ -1,5 +1,5 @@
 """Metrics sinks: ``metrics.jsonl`` (one JSON object per log point), TensorBoard (``tb/``) and,
-optionally, Weights & Biases (:mod:`mpo_jax.cli.tracking`)."""
+optionally, Weights & Biases (:mod:`mpo_jax.runs.tracking`)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from mpo_jax.cli.errors import RunWriteError
+from mpo_jax.runs.errors import RunWriteError
 
 STEP_KEY = "env_steps"
 
@@ -22,6 +22,11 @@ def to_float(value: Any) -> float:
     if arr.size == 1:
         return float(arr.reshape(()))
     return float(np.mean(arr))
+
+
+def float_dict(metrics: Mapping[str, Any]) -> dict[str, float]:
+    """``metrics`` with every value a Python float (see :func:`to_float`)."""
+    return {k: to_float(v) for k, v in metrics.items()}
 
 
 def first_non_finite(metrics: Mapping[str, Any]) -> tuple[str, float] | None:
@@ -110,7 +115,7 @@ def truncate_metrics(path: Path, max_env_steps: int) -> int:
     dropped = len(records) - len(kept) + int(torn_last)
     if not dropped:
         return 0
-    from mpo_jax.cli.run_dir import atomic_write_text
+    from mpo_jax.runs.run_dir import atomic_write_text
 
     atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in kept))
     return dropped
@@ -173,7 +178,7 @@ class MetricsWriter:
     and W&B (same names; ``env_steps`` is the step).
 
     Every log point is on disk when :meth:`write` returns; a failed write raises
-    :class:`~mpo_jax.cli.errors.RunWriteError` naming the file (after which the writer
+    :class:`~mpo_jax.runs.errors.RunWriteError` naming the file (after which the writer
     only closes). W&B is a mirror: a call to it that fails is reported once through
     ``note`` and W&B is left out from then on, while the run goes on.
 
@@ -182,7 +187,7 @@ class MetricsWriter:
       tensorboard_dir: directory for TensorBoard event files, or None for none.
       purge_after_step: on resume, the env step of the restored checkpoint; TensorBoard
         hides older events logged after it, as ``truncate_metrics`` does for the jsonl.
-      wandb: a started :class:`~mpo_jax.cli.tracking.WandbRun` (this writer finishes it), or None.
+      wandb: a started :class:`~mpo_jax.runs.tracking.WandbRun` (this writer finishes it), or None.
       note: prints a one-line note (default: stderr).
     """
 

@@ -268,3 +268,17 @@ def make_progress(enabled: bool = True, stream: TextIO | None = None) -> Progres
     if enabled and is_terminal(target):
         return RichProgress(stream)
     return PlainProgress(stream)
+
+
+def quiet_third_party_logs() -> None:
+    """Silences absl's and orbax's logging below errors: a failed background write is
+    logged by orbax with a traceback, and the run loop reports it in one line instead."""
+    import logging
+
+    try:
+        from absl import logging as absl_logging
+
+        absl_logging.set_verbosity(absl_logging.ERROR)
+    except ImportError:  # pragma: no cover
+        pass
+    logging.getLogger("absl").setLevel(logging.CRITICAL)

@@ -23,7 +23,7 @@ Checkpoints without one (written before this existed, or by a process killed bet
 the commit and the manifest) load unchecked.
 
 A save that fails on a write (a full disk, a file-size limit, a read-only directory)
-raises :class:`~mpo_jax.cli.errors.RunWriteError` naming the checkpoint; orbax commits
+raises :class:`~mpo_jax.runs.errors.RunWriteError` naming the checkpoint; orbax commits
 a checkpoint only once all its files are written and deletes old ones only after a
 newer one committed, so the checkpoints already on disk stay as they were.
 """
@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpo_jax.cli.errors import RunWriteError, UsageError
+from mpo_jax.runs.errors import RunWriteError, UsageError
 
 HOST_FORMAT_VERSION = 1
 MANIFEST_NAME = "mpo_jax_checksums.json"
@@ -207,7 +207,7 @@ def _checkpoint_files(step_dir: Path) -> list[Path]:
 def write_manifest(step_dir: Path) -> Path:
     """Writes ``step_dir/mpo_jax_checksums.json`` (size and sha256 of every file of the
     committed checkpoint ``step_dir``), atomically. Returns its path."""
-    from mpo_jax.cli.run_dir import atomic_write_text
+    from mpo_jax.runs.run_dir import atomic_write_text
 
     files = {p.relative_to(step_dir).as_posix(): {"size": p.stat().st_size, "sha256": _sha256(p)}
              for p in _checkpoint_files(step_dir)}

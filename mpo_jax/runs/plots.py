@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
-from mpo_jax.cli.metrics import STEP_KEY, eval_points
+from mpo_jax.runs.metrics import STEP_KEY, eval_points
 
 
 def return_band(records: Sequence[Mapping[str, Any]]) -> tuple[list[int], list[float], list[float]] | None:

@@ -12,7 +12,7 @@
       videos/             train-<env_steps>.gif (--video-every-env-steps), eval-<env_steps>.gif (eval --video)
       wandb/              W&B's own files (--logger wandb)
       corrupt_checkpoints/<env_steps>/   checkpoints a resume found damaged (moved, not deleted)
-      .mpo-jax.lock       held (flock) by the process writing the run (mpo_jax.cli.run_lock)
+      .mpo-jax.lock       held (flock) by the process writing the run (mpo_jax.runs.run_lock)
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ import re
 from pathlib import Path
 from typing import Any
 
-from mpo_jax.cli import run_lock
-from mpo_jax.cli.errors import RunWriteError, UsageError
+from mpo_jax.runs import run_lock
+from mpo_jax.runs.errors import RunWriteError, UsageError
 from mpo_jax.configs import ConfigError, RunConfig, config_from_saved_dict, config_to_dict
 
 CONFIG_FORMAT_VERSION = 1

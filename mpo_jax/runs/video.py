@@ -31,7 +31,7 @@ from typing import Any, Callable, Sequence
 import jax
 import numpy as np
 
-from mpo_jax.cli.errors import RunWriteError, UsageError
+from mpo_jax.runs.errors import RunWriteError, UsageError
 from mpo_jax.envs.wrappers import VecEnv
 
 __all__ = ["FORMATS", "FrameRenderer", "RecordingEnv", "VideoSettings", "choose_gl_backend", "encode_gif",

@@ -17,7 +17,7 @@ import secrets
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from mpo_jax.cli.errors import UsageError
+from mpo_jax.runs.errors import UsageError
 
 __all__ = ["DEFAULT_LOGGERS", "LOGGERS", "WandbRun", "check_loggers", "new_wandb_id", "parse_loggers"]
 

@@ -21,7 +21,7 @@ import socket
 from pathlib import Path
 from typing import Any
 
-from mpo_jax.cli.errors import RunWriteError, UsageError
+from mpo_jax.runs.errors import RunWriteError, UsageError
 
 LOCK_NAME = ".mpo-jax.lock"
 
