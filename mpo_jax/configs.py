@@ -484,7 +484,7 @@ _IMPLS = ("jax", "warp")
 class RunConfig:
     """Everything about one training run that is not the algorithm's own config.
 
-    Intervals are in environment steps (agent steps summed over envs). The driver acts
+    Intervals are in environment steps (agent steps summed over envs). The run loop acts
     at chunk boundaries: an interval is due at the first chunk end that crosses a
     multiple of it, and logging, evaluation and checkpointing always happen at the
     end. An algorithm may change the defaults via ``default_run_overrides()``.

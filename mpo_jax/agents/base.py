@@ -1,9 +1,9 @@
-"""The contract between an algorithm and the host-side driver (CLI, benchmarks, sweeps).
+"""The contract between an algorithm and the host side that trains it (:mod:`mpo_jax.runs`).
 
 An algorithm module exposes a frozen config dataclass and
 ``make_trainer(config, env, eval_env)``
 returning a :class:`Trainer`: a bundle of pure functions. Everything jitted lives
-inside those functions; the driver only loops over chunks, logs, evaluates and
+inside those functions; the run loop only loops over chunks, logs, evaluates and
 checkpoints between them.
 """
 

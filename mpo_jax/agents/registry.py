@@ -6,7 +6,7 @@ An algorithm module ``mpo_jax.agents.<name>`` exposes:
   itself in ``__post_init__``; ``Config()`` must be a working default.
 * ``make_trainer(config, env, eval_env) -> mpo_jax.agents.base.Trainer``: builds
   the pure functions of a run. It must not compile anything, and it raises
-  ``ValueError`` for a config that cannot work with these envs (so the driver can
+  ``ValueError`` for a config that cannot work with these envs (so preparing the run can
   report it before compilation).
 * optionally ``default_run_overrides() -> dict``: :class:`mpo_jax.configs.RunConfig`
   fields (``total_env_steps``, ``num_envs``, intervals, ...) for a bare
@@ -30,7 +30,7 @@ _EMPTY: Mapping[str, Any] = MappingProxyType({})
 
 
 class Algorithm(NamedTuple):
-    """An algorithm the driver can train.
+    """An algorithm the run loop can train.
 
     Attributes:
       name: the ``--algo`` name.

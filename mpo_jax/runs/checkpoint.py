@@ -288,7 +288,7 @@ class CheckpointStore:
 
     Args:
       directory: ``RUN_DIR/checkpoints``.
-      keep: how many of the newest checkpoints to keep. The driver never saves a state
+      keep: how many of the newest checkpoints to keep. The run loop never saves a state
         that holds a NaN/inf or whose metrics did, so the newest checkpoint is a good one
         and ``keep >= 1`` never deletes the last good checkpoint.
       read_only: open for restoring only (``mpo-jax eval``).

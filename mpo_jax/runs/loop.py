@@ -1,12 +1,21 @@
 """The host loop between jitted training chunks, and what a run writes.
 
-``train`` takes a :class:`~mpo_jax.runs.prepare.PreparedRun`, holds its directory's
-lock (:mod:`mpo_jax.runs.run_lock`) and loops
-``state, metrics = trainer.train_chunk(state)`` until
-``run_config.total_env_steps``; between chunks it checks the metrics for NaN/inf,
-logs, evaluates and checkpoints at their intervals (and always at the end), and it
-writes ``config.json``, ``metrics.jsonl``, ``tb/``, ``checkpoints/``,
-``learning_curve.png`` and ``summary.json``.
+:func:`train_members` is the one loop: it drives a *program* of K >= 1 members that
+advance together, ``state, metrics = program.train_chunk(state)``, until
+``total_env_steps``; between chunks it checks each member's metrics for NaN/inf, logs,
+evaluates and checkpoints at the run's intervals (and always at the end), and writes
+each member's ``config.json``, ``metrics.jsonl``, ``tb/``, ``checkpoints/``,
+``learning_curve.png`` and ``summary.json``. Its programs:
+
+* :class:`OneRun`: one run's trainer as it is (any number of devices), K = 1. That is
+  :func:`train`, which claims and locks the run directory first (``mpo-jax train``, a
+  sweep that trains its runs one by one, a library caller).
+* :class:`mpo_jax.sweep.batched.BatchedTrainer`: K runs vmapped into one XLA program
+  (a sweep's batch, :func:`mpo_jax.sweep.batched.train_batch`).
+
+What is shown differs (:class:`RunDisplay`: a run's progress bar or lines;
+:class:`BatchDisplay`: one line for the batch); what is computed and written does not,
+so a run's curve is the same whichever way it was trained.
 """
 
 from __future__ import annotations
@@ -20,7 +29,7 @@ import shutil
 import threading
 import time
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -44,18 +53,21 @@ from mpo_jax.runs.progress import PlainProgress, Progress
 from mpo_jax.runs.run_dir import RunPaths, claim_run_dir, versions, write_config, write_json
 
 __all__ = [
+    "BatchDisplay",
+    "OneRun",
+    "RunDisplay",
     "TrainResult",
     "aot_compile",
     "close_sinks",
     "crossed",
     "eval_key",
-    "finish_run",
     "first_non_finite_leaf",
     "move_corrupt",
     "nan_report",
     "newest_checkpoint",
     "read_counter",
     "train",
+    "train_members",
     "write_config_doc",
     "write_error_message",
     "write_outputs",
@@ -133,8 +145,8 @@ def aot_compile(fn: Any, *args: Any) -> float | None:
 
 
 class _CompileAhead:
-    """:func:`aot_compile` of ``fn(*args)`` in a daemon thread; :meth:`result` waits for it and
-    returns its seconds (None for a function that is not jitted) or raises what it raised."""
+    """``compile_fn(*args)`` (seconds to compile, or None) in a daemon thread; :meth:`result`
+    waits for it and returns what it returned or raises what it raised."""
 
     def __init__(self, fn: Any, *args: Any):
         self._out: list[Any] = []
@@ -143,7 +155,7 @@ class _CompileAhead:
 
     def _run(self, fn: Any, args: tuple) -> None:
         try:
-            self._out.append((aot_compile(fn, *args), None))
+            self._out.append((fn(*args), None))
         except BaseException as e:  # handed to the caller by result()
             self._out.append((None, e))
 
@@ -302,183 +314,398 @@ def _start_wandb(prepared: PreparedRun) -> tuple[tracking.WandbRun | None, Train
     return wandb_run, None
 
 
-def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
-    paths, run, trainer = prepared.paths, prepared.run_config, prepared.trainer
-    per_chunk = int(trainer.env_steps_per_chunk)
-    wandb_run, refused = _start_wandb(prepared)
-    if refused is not None:
-        return refused
-    if wandb_run is not None:
-        progress.message(f"logging to {wandb_run.where}")
+class OneRun:
+    """One run's :class:`~mpo_jax.agents.base.Trainer` as the loop's program of one member.
 
-    def drop_wandb() -> None:  # the run did not get to its metrics writer, which finishes it
-        if wandb_run is not None:
+    The loop drives a *program* of K >= 1 members that advance together, one
+    ``train_chunk`` call for all of them. A program has:
+
+    * ``size`` (K), ``env_steps_per_chunk`` (per member), ``summary_fields`` (added to each
+      member's ``summary.json``) and ``record_fields`` (added to each metrics record);
+    * ``init(keys)``, ``train_chunk(state)``, ``evaluate(state, keys)`` with one key per member;
+    * ``member(tree, i)``: member ``i``'s part of a state, and ``stack(trees)`` its inverse;
+      ``split(metrics)``: one metrics dict per member;
+    * ``compile_chunk(state)`` / ``compile_evaluate(state, keys)``: seconds to compile
+      ahead of the first call (None when the function is not jitted).
+
+    Here K = 1 and the state is the trainer's own (no member axis); the vmapped program
+    of several runs is :class:`mpo_jax.sweep.batched.BatchedTrainer`.
+    """
+
+    size = 1
+    summary_fields: Mapping[str, Any] = {}
+    record_fields: Mapping[str, Any] = {}
+
+    def __init__(self, trainer: Any):
+        self.trainer = trainer
+        self.env_steps_per_chunk = int(trainer.env_steps_per_chunk)
+
+    def init(self, keys: Sequence[jax.Array]) -> Any:
+        return self.trainer.init(keys[0])
+
+    def train_chunk(self, state: Any) -> tuple[Any, Any]:
+        return self.trainer.train_chunk(state)
+
+    def evaluate(self, state: Any, keys: Sequence[jax.Array]) -> Any:
+        return self.trainer.evaluate(state, keys[0])
+
+    def member(self, tree: Any, i: int) -> Any:
+        return tree
+
+    def stack(self, trees: Sequence[Any]) -> Any:
+        return trees[0]
+
+    def split(self, metrics: Mapping[str, Any]) -> list[Mapping[str, Any]]:
+        return [metrics]
+
+    def compile_chunk(self, state: Any) -> float | None:
+        return aot_compile(self.trainer.train_chunk, state)
+
+    def compile_evaluate(self, state: Any, keys: Sequence[jax.Array]) -> float | None:
+        return aot_compile(self.trainer.evaluate, state, keys[0])
+
+
+class RunDisplay:
+    """What the loop shows of one run: its :class:`~mpo_jax.runs.progress.Progress`
+    (a bar or plain lines), every log point, and the run's own messages."""
+
+    def __init__(self, progress: Progress):
+        self.progress = progress
+
+    def message(self, text: str) -> None:
+        self.progress.message(text)
+
+    def start(self, total: int, env_steps: int, last_evals: Sequence[Any]) -> None:
+        self.progress.start(total, env_steps, last_eval=last_evals[0])
+
+    def member_stopped(self, name: str, message: str) -> None:
+        pass  # the caller shows the run's result message
+
+    def log_point(self, i: int, record: Mapping[str, Any]) -> None:
+        self.progress.log_point(record)
+
+    def chunk_done(self, env_steps: int, total: int, sps: float | None, returns: Sequence[float | None],
+                   logged: bool, evaluated: bool) -> None:
+        self.progress.update(env_steps, sps, returns[0])
+
+    def close(self) -> None:
+        self.progress.close()
+
+
+class BatchDisplay(RunDisplay):
+    """What the loop shows of several runs trained as one program: one line per log
+    point for all of them (``log``), and each member's stop as it happens."""
+
+    def __init__(self, log: Callable[[str], None], env: str):
+        super().__init__(PlainProgress())
+        self.log, self.env = log, env
+
+    def message(self, text: str) -> None:
+        self.log(text)
+
+    def start(self, total: int, env_steps: int, last_evals: Sequence[Any]) -> None:
+        pass
+
+    def member_stopped(self, name: str, message: str) -> None:
+        self.log(f"{name}: {message}")
+
+    def log_point(self, i: int, record: Mapping[str, Any]) -> None:
+        pass
+
+    def chunk_done(self, env_steps: int, total: int, sps: float | None, returns: Sequence[float | None],
+                   logged: bool, evaluated: bool) -> None:
+        if not (logged or evaluated):
+            return
+        shown = ", ".join("-" if r is None else f"{r:.1f}" for r in returns)
+        self.log(f"{self.env} x{len(returns)}: {env_steps}/{total} env steps"
+                 + (f", {sps:.0f} sps per agent" if sps else "") + (f"; eval returns [{shown}]" if evaluated else ""))
+
+    def close(self) -> None:
+        pass
+
+
+def resume_with_cli(prepared: PreparedRun) -> str:
+    """How a stopped run continues, said in its stop message."""
+    return f"continue with: mpo-jax train --resume {prepared.paths.root}"
+
+
+def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
+    return train_members([prepared], OneRun(prepared.trainer), RunDisplay(progress))[0]
+
+
+@dataclasses.dataclass
+class _Member:
+    """The host side of one member of the loop: its files, host state and outcome."""
+
+    prepared: PreparedRun
+    wandb: Any = None
+    writer: MetricsWriter | None = None
+    store: CheckpointStore | None = None
+    host: dict[str, Any] = dataclasses.field(default_factory=dict)
+    summary: dict[str, Any] = dataclasses.field(default_factory=dict)
+    status: str = "running"
+    code: int = errors.EXIT_OK
+    message: str = ""
+    last_checkpoint: Path | None = None
+    saved_at: int | None = None
+    stopped_at: tuple[int, int | None] | None = None  # (env_steps, iteration) where it stopped early
+    write_error: RunWriteError | None = None
+    result: TrainResult | None = None  # set when the member never started
+
+    @property
+    def running(self) -> bool:
+        return self.status == "running"
+
+    def drop_wandb(self) -> None:
+        """Ends the W&B run of a member that never got to its metrics writer (which finishes it)."""
+        if self.wandb is not None:
             try:
-                wandb_run.finish(failed=True)
+                self.wandb.finish(failed=True)
             except Exception:
                 pass
+            self.wandb = None
 
-    try:
-        write_config_doc(prepared)
-        move_corrupt(paths, prepared.corrupt_checkpoints)
-        if prepared.resumed:
-            truncate_metrics(paths.metrics, int((prepared.host or {}).get("env_steps", 0)))
-    except RunWriteError as e:
-        drop_wandb()
-        return _not_started(prepared, e)
+    def not_started(self, e: RunWriteError) -> None:
+        self.status = "not started"
+        self.result = _not_started(self.prepared, e)
+
+
+def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDisplay,
+                  resume_hint: Callable[[PreparedRun], str] = resume_with_cli) -> list[TrainResult]:
+    """The host loop: trains the K members of ``program`` to their ``total_env_steps``.
+
+    Every member is a prepared run (all new, or all resumed at the same env step; the
+    same intervals and ``total_env_steps``) whose directory the caller has claimed and
+    locked. One ``program.train_chunk`` advances them all; between chunks each member's
+    metrics are checked for NaN/inf, logged, evaluated (its own key stream,
+    :func:`eval_key`) and checkpointed at the run's intervals and always at the end.
+    A member whose metrics, evaluation or state turn non-finite stops there (status
+    ``nan``, that state never saved) while the others go on; a stop signal checkpoints
+    every running member and ends the loop; a failed write ends it with each member's
+    newest checkpoint named. Returns one :class:`TrainResult` per member, in order.
+    """
+    members = [_Member(p) for p in prepared]
+    k = len(members)
+    if k != program.size:
+        raise ValueError(f"{k} prepared runs for a program of {program.size} members")
+    run = prepared[0].run_config
+    resumed = prepared[0].resumed
+    if any(p.resumed != resumed for p in prepared):
+        raise ValueError("one program cannot mix new runs and resumed runs")
+    per_chunk = int(program.env_steps_per_chunk)
+    for m in members:
+        m.wandb, refused = _start_wandb(m.prepared)
+        if refused is not None:
+            m.status, m.result = "not started", refused
+            continue
+        if m.wandb is not None:
+            display.message(f"logging to {m.wandb.where}")
+        try:
+            write_config_doc(m.prepared)
+            move_corrupt(m.prepared.paths, m.prepared.corrupt_checkpoints)
+            if resumed:
+                truncate_metrics(m.prepared.paths.metrics, int((m.prepared.host or {}).get("env_steps", 0)))
+        except RunWriteError as e:
+            m.drop_wandb()
+            m.not_started(e)
+    if not any(m.running for m in members):
+        return [m.result for m in members]
 
     t_process = time.perf_counter()
-    if prepared.resumed:
-        state, host = prepared.state, dict(prepared.host or {})
-        prepared.state = None  # do not keep a second reference to (possibly donated) buffers
-        env_steps = int(host.get("env_steps", read_counter(state, "env_steps") or 0))
-        last_checkpoint: Path | None = prepared.resume_checkpoint
-        saved_at: int | None = env_steps
+    if resumed:
+        hosts = [dict(m.prepared.host or {}) for m in members]
+        starts = {int(h.get("env_steps", read_counter(m.prepared.state, "env_steps") or 0))
+                  for h, m in zip(hosts, members)}
+        if len(starts) != 1:
+            raise ValueError(f"resumed members of one program are at different env steps: {sorted(starts)}")
+        env_steps = starts.pop()
+        state = program.stack([m.prepared.state for m in members])
+        for m, h in zip(members, hosts):
+            m.prepared.state = None  # no second reference to (possibly donated) buffers
+            m.host, m.last_checkpoint, m.saved_at = h, m.prepared.resume_checkpoint, env_steps
     else:
         try:
-            progress.message("initialising (env reset, parameters, replay prefill where the algorithm has one) ...")
-            state = trainer.init(jax.random.PRNGKey(run.seed))
+            display.message("initialising (env reset, parameters, replay prefill where the algorithm has one) ...")
+            state = program.init([jax.random.PRNGKey(m.prepared.run_config.seed) for m in members])
         except BaseException as e:  # e.g. the first env reset or replay prefill fails: say so in the run dir
-            drop_wandb()
             stopped = isinstance(e, KeyboardInterrupt)
-            write_json(paths.summary, {"run_dir": str(paths.root), "algo": run.algo, "env": run.env,
-                                       "status": "interrupted" if stopped else "error", "env_steps": 0,
-                                       "message": "interrupted in init" if stopped
-                                       else f"init failed: {type(e).__name__}: {one_line(e)}"})
+            for m in members:
+                if not m.running:
+                    continue
+                m.drop_wandb()
+                p = m.prepared
+                write_json(p.paths.summary, {"run_dir": str(p.paths.root), "algo": run.algo, "env": run.env,
+                                             "status": "interrupted" if stopped else "error", "env_steps": 0,
+                                             "message": "interrupted in init" if stopped
+                                             else f"init failed: {type(e).__name__}: {one_line(e)}"})
             raise
-        host = {}
-        env_steps = read_counter(state, "env_steps") or 0
-        last_checkpoint = None
-        saved_at = None
-    host["config"] = trained_config(run, prepared.algo_config)
-    host.setdefault("eval_counter", 0)
-    host.setdefault("wall_s", 0.0)
-    host.setdefault("last_logged_env_steps", None)
-    host.setdefault("best_eval_return", None)
-    host.setdefault("last_eval", None)
-    iteration = read_counter(state, "iteration")
-    wall_base = float(host["wall_s"])
+        env_steps = read_counter(program.member(state, 0), "env_steps") or 0
+    iteration = read_counter(program.member(state, 0), "iteration")
+    for m in members:
+        m.host["config"] = trained_config(m.prepared.run_config, m.prepared.algo_config)
+        for name, default in (("eval_counter", 0), ("wall_s", 0.0), ("last_logged_env_steps", None),
+                              ("best_eval_return", None), ("last_eval", None)):
+            m.host.setdefault(name, default)
+        m.summary = {"run_dir": str(m.prepared.paths.root), "algo": run.algo, "env": run.env,
+                     "total_env_steps": run.total_env_steps, "env_steps_per_chunk": per_chunk,
+                     **program.summary_fields}
+    wall_base = [float(m.host["wall_s"]) for m in members]
 
-    def wall_now() -> float:
-        return wall_base + (time.perf_counter() - t_process)
+    def wall_now(i: int) -> float:
+        return wall_base[i] + (time.perf_counter() - t_process)
 
-    summary: dict[str, Any] = {"run_dir": str(paths.root), "algo": run.algo, "env": run.env,
-                               "total_env_steps": run.total_env_steps, "env_steps_per_chunk": per_chunk}
-    try:
-        writer = MetricsWriter(paths.metrics, paths.tensorboard if "tensorboard" in prepared.loggers else None,
-                               purge_after_step=env_steps if prepared.resumed else None, wandb=wandb_run,
-                               note=progress.message)
-    except RunWriteError as e:
-        return _not_started(prepared, e)
-    if not prepared.resumed:
+    for m in members:
+        if not m.running:
+            continue
+        p = m.prepared
         try:
-            writer.write_config(env_steps, {"algo": run.algo, "run": config_to_dict(run),
-                                            "algo_config": config_to_dict(prepared.algo_config)})
+            m.writer = MetricsWriter(p.paths.metrics, p.paths.tensorboard if "tensorboard" in p.loggers else None,
+                                     purge_after_step=env_steps if resumed else None, wandb=m.wandb,
+                                     note=display.message)
         except RunWriteError as e:
-            writer.mark_failed()
+            m.not_started(e)
+            continue
+        if not resumed:
             try:
-                writer.close()
-            except RunWriteError:
-                pass
-            return _not_started(prepared, e)
-    try:
-        store = CheckpointStore(paths.checkpoints, keep=run.keep_checkpoints)
-    except RunWriteError as e:
-        writer.mark_failed()
-        writer.close()
-        return _not_started(prepared, e)
-    shown_eval = None
-    if prepared.resumed:  # the last evaluation before this process, shown until the next one
-        points = eval_points(read_metrics(paths.metrics))
-        shown_eval = (points[-1][0], points[-1][1]) if points else None
-    progress.start(run.total_env_steps, env_steps, last_eval=shown_eval)
-    status, exit_code, message = "completed", errors.EXIT_OK, ""
-    write_error: RunWriteError | None = None
-    compile_s: float | None = None
+                m.writer.write_config(env_steps, {"algo": run.algo, "run": config_to_dict(p.run_config),
+                                                  "algo_config": config_to_dict(p.algo_config)})
+            except RunWriteError as e:
+                m.writer.mark_failed()
+                try:
+                    m.writer.close()
+                except RunWriteError:
+                    pass
+                m.not_started(e)
+                continue
+        try:
+            m.store = CheckpointStore(p.paths.checkpoints, keep=run.keep_checkpoints)
+        except RunWriteError as e:
+            m.writer.mark_failed()
+            m.writer.close()
+            m.not_started(e)
+    if not any(m.running for m in members):
+        return [m.result for m in members]
+    shown = []
+    for m in members:
+        points = eval_points(read_metrics(m.prepared.paths.metrics)) if resumed and m.running else []
+        shown.append((points[-1][0], points[-1][1]) if points else None)  # the last evaluation before this process
+    display.start(run.total_env_steps, env_steps, shown)
 
-    recorder = prepared.video
-
-    def record_video(at: int) -> None:
-        """A video of the policy at env step ``at`` into videos/, TensorBoard and W&B."""
+    def record_video(i: int, at: int) -> None:
+        """A video of member ``i``'s policy at env step ``at`` into videos/, TensorBoard and W&B."""
         from mpo_jax.runs import video
 
-        _, frames, returns = recorder.record(state, jax.random.fold_in(eval_key(run.seed, _VIDEO_COUNTER), at))
+        m = members[i]
+        recorder, paths = m.prepared.video, m.prepared.paths
+        key = jax.random.fold_in(eval_key(m.prepared.run_config.seed, _VIDEO_COUNTER), at)
+        _, frames, returns = recorder.record(program.member(state, i), key)
         path = video.free_path(paths.videos / f"train-{at}.gif")
         gif = video.write_video(path, frames, recorder.renderer.fps)
-        writer.write_video(at, "video/eval", path, gif, frames[0].shape[:2])
-        progress.message(f"video {path} ({len(frames)} frames, return " + ", ".join(f"{r:.1f}" for r in returns) + ")")
+        m.writer.write_video(at, "video/eval", path, gif, frames[0].shape[:2])
+        display.message(f"video {path} ({len(frames)} frames, return " + ", ".join(f"{r:.1f}" for r in returns) + ")")
 
-    def stop(sig: int) -> tuple[str, int, str]:
-        """Status, exit code and message of a run stopped by ``sig``, with a checkpoint of
-        the current state (unless this step has one, or the state is not finite)."""
-        nonlocal last_checkpoint, saved_at, state
-        if saved_at != env_steps:
-            bad = first_non_finite_leaf(state)
-            if bad is not None:
-                state = None
-                return nan_report(bad, (iteration, iteration), env_steps, last_checkpoint, summary,
-                                  where="training state")
-            host.update(env_steps=env_steps, iteration=iteration, wall_s=wall_now())
-            last_checkpoint, saved_at = store.save(env_steps, state, host), env_steps
-        return ("interrupted", stop_signals.exit_code(sig),
-                f"stopped by {stop_signals.signal_name(sig)} at env step {env_steps}; checkpoint {last_checkpoint}; "
-                f"continue with: mpo-jax train --resume {paths.root}")
+    def stop_non_finite(i: int, bad: tuple[str, float], iterations: tuple[int | None, int | None],
+                        where: str = "metric") -> None:
+        m = members[i]
+        m.status, m.code, m.message = nan_report(bad, iterations, env_steps, m.last_checkpoint, m.summary,
+                                                 where=where)
+        m.stopped_at = (env_steps, iteration)
+        display.member_stopped(m.prepared.paths.root.name, m.message)
+
+    def save(i: int, iterations: tuple[int | None, int | None]) -> None:
+        """Checkpoints member ``i`` at ``env_steps``, unless its state is not finite: the
+        metrics are computed before each update, so the chunk's last update can leave NaN
+        parameters, duals or optimiser moments behind finite metrics; such a state is
+        never saved (the member stops as ``nan``)."""
+        m = members[i]
+        member_state = program.member(state, i)
+        bad = first_non_finite_leaf(member_state)
+        if bad is not None:
+            stop_non_finite(i, bad, iterations, where="training state")
+            return
+        m.host.update(env_steps=env_steps, iteration=iteration, wall_s=wall_now(i))
+        m.last_checkpoint, m.saved_at = m.store.save(env_steps, member_state, m.host), env_steps
+
+    def stop(sig: int) -> None:
+        """Every running member checkpoints its state (unless this step has one) and stops."""
+        for i, m in enumerate(members):
+            if not m.running:
+                continue
+            if m.saved_at != env_steps:
+                save(i, (iteration, iteration))
+                if not m.running:
+                    continue
+            m.status, m.code = "interrupted", stop_signals.exit_code(sig)
+            m.message = (f"stopped by {stop_signals.signal_name(sig)} at env step {env_steps}; checkpoint "
+                         f"{m.last_checkpoint}; {resume_hint(m.prepared)}")
 
     try:
         if env_steps >= run.total_env_steps:
-            message = f"run already at {env_steps} env steps >= total_env_steps {run.total_env_steps}; nothing to do"
-            progress.message(message)
+            for m in members:
+                m.message = (f"run already at {env_steps} env steps >= total_env_steps {run.total_env_steps}; "
+                             "nothing to do")
+            display.message(members[0].message)
         else:
             end = env_steps + -(-(run.total_env_steps - env_steps) // per_chunk) * per_chunk
             rounded = f"; whole chunks end at {end}" if end != run.total_env_steps else ""
-            start = f"{env_steps}" if prepared.resumed or not env_steps else f"{env_steps} (collected before learning)"
-            progress.message(
-                f"{'resuming' if prepared.resumed else 'training'} {run.algo} on {run.env} -> {paths.root} "
-                f"({per_chunk} env steps per chunk, from {start} to {run.total_env_steps}{rounded})"
-            )
-            for note in prepared.notes:
-                progress.message(note)
+            start = f"{env_steps}" if resumed or not env_steps else f"{env_steps} (collected before learning)"
+            verb = "resuming" if resumed else "training"
+            if k == 1:
+                display.message(f"{verb} {run.algo} on {run.env} -> {prepared[0].paths.root} "
+                                f"({per_chunk} env steps per chunk, from {start} to {run.total_env_steps}{rounded})")
+            else:
+                fields = ", ".join(program.summary_fields.get("batched_fields", ())) or "seed only"
+                display.message(f"{verb} {k} {run.algo} agents on {run.env} as one program (batched fields: "
+                                f"{fields}; {per_chunk} env steps per chunk each, from {start} to "
+                                f"{run.total_env_steps}{rounded})")
+            for m in members:
+                for note in m.prepared.notes:
+                    display.message(note if k == 1 else f"{m.prepared.paths.root.name}: {note}")
             # The evaluation compiles in a second thread while this one compiles the chunk (XLA
             # releases the GIL: on a multi-core host the two take about as long as the longer one);
             # it finishes before the first chunk runs, which donates the state it was lowered with.
-            progress.message("compiling train_chunk and the evaluation ...")
-            eval_compile = _CompileAhead(trainer.evaluate, state, eval_key(run.seed, int(host["eval_counter"])))
-            compile_s = aot_compile(trainer.train_chunk, state)
+            display.message("compiling train_chunk and the evaluation ...")
+            first_keys = [eval_key(m.prepared.run_config.seed, int(m.host["eval_counter"])) for m in members]
+            eval_compile = _CompileAhead(program.compile_evaluate, state, first_keys)
+            compile_s = program.compile_chunk(state)
             eval_compile_s = eval_compile.result()
             if compile_s is not None:
-                progress.message(f"compiled train_chunk in {compile_s:.1f}s"
-                                 + (f", the evaluation in {eval_compile_s:.1f}s beside it" if eval_compile_s else ""))
+                display.message(f"compiled train_chunk in {compile_s:.1f}s"
+                                + (f", the evaluation in {eval_compile_s:.1f}s beside it" if eval_compile_s else ""))
             first_chunk_is_compile = compile_s is None
-            summary["compile_s"] = compile_s
+            for m in members:
+                m.summary["compile_s"] = compile_s
             pending_first_record = {"train/compile_s": compile_s} if compile_s is not None else {}
             eval_compiled = False
             sps_steps, sps_time = 0, 0.0
             warmup: tuple[int, float] | None = None
             sig = stop_signals.requested()
             if sig is not None:  # came during init or compilation
-                status, exit_code, message = stop(sig)
-            while sig is None and env_steps < run.total_env_steps:
+                stop(sig)
+            while sig is None and env_steps < run.total_env_steps and any(m.running for m in members):
                 before = env_steps
                 t0 = time.perf_counter()
-                new_state, metrics = trainer.train_chunk(state)
+                new_state, metrics = program.train_chunk(state)
                 jax.block_until_ready((new_state, metrics))
                 chunk_s = time.perf_counter() - t0
-                metrics = jax.device_get(metrics)
-                env_steps = read_counter(new_state, "env_steps")
-                env_steps = before + per_chunk if env_steps is None else env_steps
-                counted = read_counter(new_state, "iteration")
-                iteration_before, iteration = iteration, (counted if counted is not None else iteration)
-                bad = first_non_finite(metrics)
-                if bad is not None:
-                    state = None
-                    status, exit_code, message = nan_report(bad, (iteration_before, iteration), env_steps,
-                                                            last_checkpoint, summary)
-                    break
                 state = new_state
                 del new_state
+                metrics = program.split(jax.device_get(metrics))
+                counted = read_counter(program.member(state, 0), "env_steps")
+                env_steps = before + per_chunk if counted is None else counted
+                counted = read_counter(program.member(state, 0), "iteration")
+                iteration_before, iteration = iteration, (counted if counted is not None else iteration)
+                iterations = (iteration_before, iteration)
+                for i, m in enumerate(members):
+                    bad = first_non_finite(metrics[i]) if m.running else None
+                    if bad is not None:
+                        stop_non_finite(i, bad, iterations)
+                if not any(m.running for m in members):
+                    break
                 if first_chunk_is_compile:
                     compile_s, first_chunk_is_compile = chunk_s, False
-                    summary["compile_s"] = compile_s
+                    for m in members:
+                        m.summary["compile_s"] = compile_s
                     pending_first_record = {"train/compile_s": compile_s}
                 elif warmup is None:
                     # The first execution pays one-time costs (allocation, first
@@ -497,110 +724,142 @@ def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
                     sps = warmup[0] / warmup[1]
                 else:
                     sps = None
-                eval_metrics: dict[str, float] = {}
+                eval_metrics: list[dict[str, float]] = [{} for _ in members]
                 if do_eval:
-                    key = eval_key(run.seed, int(host["eval_counter"]))
+                    keys = [eval_key(m.prepared.run_config.seed, int(m.host["eval_counter"])) for m in members]
                     record_eval_compile = None
                     if not eval_compiled:
                         record_eval_compile = eval_compile_s
                         eval_compiled = True
                     t_eval = time.perf_counter()
-                    eval_metrics = float_dict(jax.device_get(trainer.evaluate(state, key)))
-                    eval_metrics["eval/wall_s"] = time.perf_counter() - t_eval
-                    if record_eval_compile is not None:
-                        eval_metrics["eval/compile_s"] = record_eval_compile
-                    host["eval_counter"] = int(host["eval_counter"]) + 1
-                    bad = first_non_finite({k: v for k, v in eval_metrics.items() if k.startswith("eval/")})
-                    if bad is not None:
-                        state = None
-                        status, exit_code, message = nan_report(bad, (iteration_before, iteration), env_steps,
-                                                                last_checkpoint, summary)
+                    out = program.split(jax.device_get(program.evaluate(state, keys)))
+                    eval_wall = time.perf_counter() - t_eval
+                    for i, m in enumerate(members):
+                        if not m.running:
+                            continue
+                        em = float_dict(out[i])
+                        em["eval/wall_s"] = eval_wall
+                        if record_eval_compile is not None:
+                            em["eval/compile_s"] = record_eval_compile
+                        m.host["eval_counter"] = int(m.host["eval_counter"]) + 1
+                        bad = first_non_finite({key: v for key, v in em.items() if key.startswith("eval/")})
+                        if bad is not None:
+                            stop_non_finite(i, bad, iterations)
+                            continue
+                        m.host["last_eval"] = {key: v for key, v in em.items() if not key.endswith("_s")}
+                        ret = em.get("eval/return_mean")
+                        if ret is not None and (m.host["best_eval_return"] is None or ret > m.host["best_eval_return"]):
+                            m.host["best_eval_return"] = ret
+                        eval_metrics[i] = em
+                    if not any(m.running for m in members):
                         break
-                    host["last_eval"] = {k: v for k, v in eval_metrics.items() if not k.endswith(("_s",))}
-                    ret = eval_metrics.get("eval/return_mean")
-                    if ret is not None and (host["best_eval_return"] is None or ret > host["best_eval_return"]):
-                        host["best_eval_return"] = ret
+                for i, m in enumerate(members):
+                    if not m.running:
+                        continue
+                    if do_log or do_eval:
+                        record: dict[str, Any] = {"env_steps": env_steps}
+                        if iteration is not None:
+                            record["train/iteration"] = iteration
+                        record["train/sps"] = sps
+                        record["train/wall_s"] = wall_now(i)
+                        record.update(program.record_fields)
+                        record.update(pending_first_record)
+                        record.update(float_dict(metrics[i]))
+                        record.update(eval_metrics[i])
+                        m.writer.write(record)
+                        display.log_point(i, record)
+                        m.host["last_logged_env_steps"] = env_steps
+                    every = m.prepared.video.settings.every_env_steps if m.prepared.video is not None else None
+                    if every is not None and (final or crossed(before, env_steps, every)):
+                        record_video(i, env_steps)
+                    if do_ckpt:
+                        save(i, iterations)
                 if do_log or do_eval:
-                    record: dict[str, Any] = {"env_steps": env_steps}
-                    if iteration is not None:
-                        record["train/iteration"] = iteration
-                    record["train/sps"] = sps
-                    record["train/wall_s"] = wall_now()
-                    record.update(pending_first_record)
                     pending_first_record = {}
-                    record.update(float_dict(metrics))
-                    record.update(eval_metrics)
-                    writer.write(record)
-                    progress.log_point(record)
-                    host["last_logged_env_steps"] = env_steps
                     sps_steps, sps_time = 0, 0.0
-                last_eval = host["last_eval"] or {}
-                progress.update(env_steps, sps, last_eval.get("eval/return_mean"))
-                if recorder is not None and (final or crossed(before, env_steps, recorder.settings.every_env_steps)):
-                    record_video(env_steps)
-                if do_ckpt:
-                    # The metrics are computed before each update, so the chunk's last
-                    # update can leave NaN parameters, duals or optimiser moments behind
-                    # finite metrics: such a state is never saved as a checkpoint.
-                    bad = first_non_finite_leaf(state)
-                    if bad is not None:
-                        state = None
-                        status, exit_code, message = nan_report(bad, (iteration_before, iteration), env_steps,
-                                                                last_checkpoint, summary, where="training state")
-                        break
-                    host.update(env_steps=env_steps, iteration=iteration, wall_s=wall_now())
-                    last_checkpoint, saved_at = store.save(env_steps, state, host), env_steps
+                returns = [(m.host["last_eval"] or {}).get("eval/return_mean") if m.running else None
+                           for m in members]
+                display.chunk_done(env_steps, run.total_env_steps, sps, returns, do_log, do_eval)
                 sig = stop_signals.requested() if not final else None
                 if sig is not None:
-                    status, exit_code, message = stop(sig)
+                    stop(sig)
     except KeyboardInterrupt:  # no stop-signal handler installed (a library caller): no checkpoint here
-        status, exit_code = "interrupted", errors.EXIT_INTERRUPTED
-        message = f"interrupted at env step {env_steps}; last checkpoint: {last_checkpoint or 'none'}"
-    except RunWriteError as e:
-        write_error = e
+        for m in members:
+            if m.running:
+                m.status, m.code = "interrupted", errors.EXIT_INTERRUPTED
+                m.message = f"interrupted at env step {env_steps}; last checkpoint: {m.last_checkpoint or 'none'}"
+    except RunWriteError as e:  # a full disk or a limit: every running member stops
+        for m in members:
+            if m.running:
+                m.write_error = e
     except BaseException as e:
-        summary.update(status="error", message=f"{type(e).__name__}: {one_line(e)}", env_steps=env_steps)
-        writer.mark_failed()
-        finish_run(paths, run, writer, store, progress, summary, host)
-        if recorder is not None:
-            recorder.close()
+        for i, m in enumerate(members):
+            if m.result is not None:
+                continue
+            m.summary.update(status="error", message=f"{type(e).__name__}: {one_line(e)}", env_steps=env_steps)
+            m.writer.mark_failed()
+            error = close_sinks(m.writer, m.store)
+            if error is not None:
+                last = newest_checkpoint(m.prepared.paths)
+                m.summary.update(status="error", write_error={"path": error.path, "reason": error.reason},
+                                 message=write_error_message(error, env_steps, last, m.prepared.paths.root),
+                                 last_checkpoint=str(last) if last else None)
+            write_outputs(m.prepared.paths, run, m.summary)
+            if m.prepared.video is not None:
+                m.prepared.video.close()
+        display.close()
         raise
-    if status == "nan" or write_error is not None:
-        writer.mark_failed()
-    writer.summarize({"status": status if write_error is None else "error", "env_steps": env_steps,
-                      "best_eval_return": host.get("best_eval_return")})
-    closing_error = close_sinks(writer, store, progress)  # always: pending saves land (or fail) first
-    if recorder is not None:
-        recorder.close()
-    write_error = write_error or closing_error
-    if write_error is not None:
-        last_checkpoint = newest_checkpoint(paths)
-        status, exit_code = "error", errors.EXIT_IO
-        message = write_error_message(write_error, env_steps, last_checkpoint, paths.root)
-        summary["write_error"] = {"path": write_error.path, "reason": write_error.reason}
-    summary.update(
-        status=status,
-        message=message,
-        env_steps=env_steps,
-        iteration=iteration,
-        wall_s=wall_now(),
-        final_eval=host.get("last_eval"),
-        best_eval_return=host.get("best_eval_return"),
-        last_checkpoint=str(last_checkpoint) if last_checkpoint else None,
-    )
-    summary_error = write_outputs(paths, run, summary)
-    if summary_error is not None:
-        if write_error is None:
-            status, exit_code = "error", errors.EXIT_IO
-            message = (f"{summary_error} after training to env step {env_steps}; the checkpoints are saved "
-                       f"(last: {last_checkpoint or 'none'}); {summary_error.hint()}")
-        else:
-            message += f" ({paths.summary.name} could not be written either)"
-    if status == "completed" and not message:
-        ret = (host.get("last_eval") or {}).get("eval/return_mean")
-        message = f"done: {env_steps} env steps" + (f", eval return {ret:.2f}" if ret is not None else "") + f"; run dir {paths.root}"
-        progress.message(message)
-    return TrainResult(status, exit_code, paths.root, env_steps, iteration, summary, message)
+    for m in members:
+        if m.result is None:
+            if m.running:
+                m.status = "completed"
+            if m.status == "nan" or m.write_error is not None:
+                m.writer.mark_failed()
+            m.writer.summarize({"status": m.status if m.write_error is None else "error",
+                                "env_steps": (m.stopped_at or (env_steps,))[0],
+                                "best_eval_return": m.host.get("best_eval_return")})
+            closing_error = close_sinks(m.writer, m.store)  # always: pending saves land (or fail) first
+            if m.prepared.video is not None:
+                m.prepared.video.close()
+            m.write_error = m.write_error or closing_error
+    display.close()
+    for i, m in enumerate(members):
+        if m.result is not None:
+            continue
+        paths = m.prepared.paths
+        steps_m, iteration_m = m.stopped_at or (env_steps, iteration)
+        if m.write_error is not None:
+            e = m.write_error
+            m.last_checkpoint = newest_checkpoint(paths)
+            m.status, m.code = "error", errors.EXIT_IO
+            m.message = write_error_message(e, steps_m, m.last_checkpoint, paths.root)
+            m.summary["write_error"] = {"path": e.path, "reason": e.reason}
+        m.summary.update(
+            status=m.status,
+            message=m.message,
+            env_steps=steps_m,
+            iteration=iteration_m,
+            wall_s=wall_now(i),
+            final_eval=m.host.get("last_eval"),
+            best_eval_return=m.host.get("best_eval_return"),
+            last_checkpoint=str(m.last_checkpoint) if m.last_checkpoint else None,
+        )
+        summary_error = write_outputs(paths, run, m.summary)
+        if summary_error is not None:
+            if m.write_error is None:
+                m.status, m.code = "error", errors.EXIT_IO
+                m.message = (f"{summary_error} after training to env step {steps_m}; the checkpoints are saved "
+                             f"(last: {m.last_checkpoint or 'none'}); {summary_error.hint()}")
+            else:
+                m.message += f" ({paths.summary.name} could not be written either)"
+        if m.status == "completed" and not m.message:
+            ret = (m.host.get("last_eval") or {}).get("eval/return_mean")
+            m.message = (f"done: {steps_m} env steps" + (f", eval return {ret:.2f}" if ret is not None else "")
+                         + f"; run dir {paths.root}")
+            if k == 1:
+                display.message(m.message)
+        m.result = TrainResult(m.status, m.code, paths.root, steps_m, iteration_m, m.summary, m.message)
+    return [m.result for m in members]
 
 
 def nan_report(bad: tuple[str, float], iterations: tuple[int | None, int | None], env_steps: int,
@@ -629,7 +888,7 @@ def nan_report(bad: tuple[str, float], iterations: tuple[int | None, int | None]
     return "nan", errors.EXIT_NAN, message
 
 
-def close_sinks(writer: MetricsWriter, store: CheckpointStore, progress: Progress) -> RunWriteError | None:
+def close_sinks(writer: MetricsWriter, store: CheckpointStore, progress: Progress | None = None) -> RunWriteError | None:
     """Closes the checkpoint store (pending saves land, or fail, before the summary names
     them), the metrics writer and the progress display; returns the first failed write."""
     error: RunWriteError | None = None
@@ -643,7 +902,8 @@ def close_sinks(writer: MetricsWriter, store: CheckpointStore, progress: Progres
         except RunWriteError as e:
             error = error or e
         finally:
-            progress.close()
+            if progress is not None:
+                progress.close()
     return error
 
 
@@ -661,18 +921,3 @@ def write_outputs(paths: RunPaths, run: RunConfig, summary: dict[str, Any]) -> R
     except RunWriteError as e:
         return e
     return None
-
-
-def finish_run(paths: RunPaths, run: RunConfig, writer: MetricsWriter, store: CheckpointStore, progress: Progress,
-               summary: dict[str, Any], host: dict[str, Any]) -> RunWriteError | None:
-    """:func:`close_sinks` then :func:`write_outputs`; returns the first failed write
-    (the summary then names it: status ``error``, ``write_error``, the newest checkpoint
-    on disk)."""
-    error = close_sinks(writer, store, progress)
-    if error is not None:
-        last = newest_checkpoint(paths)
-        summary.update(status="error", write_error={"path": error.path, "reason": error.reason},
-                       message=write_error_message(error, int(summary.get("env_steps") or 0), last, paths.root),
-                       last_checkpoint=str(last) if last else None)
-    summary_error = write_outputs(paths, run, summary)
-    return error or summary_error

@@ -4,9 +4,9 @@ Slurm, Kubernetes and Ray send SIGTERM before they kill a job; Ctrl-C sends SIGI
 Python runs a signal handler between two bytecodes of the main thread, which may be
 inside JAX's dispatch or compilation code: raising there (``KeyboardInterrupt``, or an
 exception of our own) crashed a process once. So while :func:`catch_stop_signals` is
-active the handlers only record the signal, and the host loops (``driver.train``, the
-sweep runner, ``batched.train_batch``) ask :func:`requested` between chunks, save a
-checkpoint and stop with exit code ``128 + signal number`` (130 for SIGINT, 143 for
+active the handlers only record the signal, and the host loop (:func:`mpo_jax.runs.loop.train_members`,
+under ``mpo-jax train`` and the sweep runner) asks :func:`requested` between chunks, saves a
+checkpoint and stops with exit code ``128 + signal number`` (130 for SIGINT, 143 for
 SIGTERM, as shells report them).
 
 A second signal exits at once (``os._exit``, the same exit code), even while the main

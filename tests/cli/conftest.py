@@ -1,4 +1,4 @@
-"""A tiny, deterministic fake algorithm for driver / CLI tests.
+"""A tiny, deterministic fake algorithm for run-engine / CLI tests.
 
 ``fake`` steps a real built-in env (``builtin:point_mass``) with a linear policy and
 fits that policy by regression on the visited observations, so its TrainState has

@@ -72,7 +72,7 @@ def main() -> int:
                 hashlib.pbkdf2_hmac("sha256", b"x", b"salt", iterations)
             return out
 
-        train_chunk.lower = jitted.lower  # the driver compiles ahead of time through .lower
+        train_chunk.lower = jitted.lower  # the run loop compiles ahead of time through .lower
         return trainer._replace(train_chunk=train_chunk)
 
     registry.register_algorithm("fake", conftest.FakeConfig, make_trainer,

@@ -1,4 +1,4 @@
-"""Unit tests of the driver's parts: registry, metrics sinks, progress display, checkpoints, plots."""
+"""Unit tests of the run engine's parts: registry, metrics sinks, progress display, checkpoints, plots."""
 
 from __future__ import annotations
 
