@@ -556,11 +556,13 @@ def usage_error(p, e: Exception):
     p.error(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
 
 
-def check_config_for_env(config, num_envs: int) -> None:
-    """The config's own checks that depend on the env batch (``validate_for_env``), if it has them."""
-    check = getattr(config, "validate_for_env", None)
+def check_config_for_env(algo: str, config, num_envs: int) -> None:
+    """The algorithm's checks of ``config`` that depend on the env batch (its ``validate_for_env``)."""
+    from mpo_jax.agents.registry import get_algorithm
+
+    check = get_algorithm(algo).validate_for_env
     if check is not None:
-        check(num_envs)
+        check(config, num_envs)
 
 
 def hidden_size_fields(config) -> tuple[str, ...]:
@@ -593,14 +595,14 @@ def program_memory(compiled) -> dict | None:
     return {k: int(getattr(m, k)) for k in keys if hasattr(m, k)}
 
 
-def updates_per_iteration(config) -> int | None:
-    """Gradient steps one iteration takes (MPO: ``sgd_steps_per_iteration``; V-MPO:
-    epochs x minibatches); None for algorithms without a fixed count (TRPO's CG)."""
-    if hasattr(config, "sgd_steps_per_iteration"):
-        return int(config.sgd_steps_per_iteration)
-    if hasattr(config, "num_epochs") and hasattr(config, "num_minibatches"):
-        return int(config.num_epochs * config.num_minibatches)
-    return None
+def updates_per_iteration(algo: str, config) -> int | None:
+    """Gradient steps one iteration takes (the algorithm's ``updates_per_iteration``: MPO's
+    ``sgd_steps_per_iteration``, V-MPO's epochs x minibatches); None for algorithms without
+    a fixed count (TRPO's CG)."""
+    from mpo_jax.agents.registry import get_algorithm
+
+    count = get_algorithm(algo).updates_per_iteration
+    return None if count is None else int(count(config))
 
 
 def measure_train_rate(algo: str, task: str, num_envs: int, chunks: int, config, seed: int = 0,
@@ -639,7 +641,7 @@ def measure_train_rate(algo: str, task: str, num_envs: int, chunks: int, config,
     bad = [k for k, v in jax.device_get(metrics).items() if not np.isfinite(v)]
     if bad:
         raise FloatingPointError(f"{algo} on {task}: non-finite metrics {bad}")
-    upi = updates_per_iteration(config)
+    upi = updates_per_iteration(algo, config)
     iters = getattr(config, "iterations_per_chunk", None)
     return {
         "train_sps": chunks * trainer.env_steps_per_chunk / dt,
@@ -673,7 +675,11 @@ def parse_peer_sets(entries: list[str], peers: list[str]) -> dict[str, dict]:
     return out
 
 
-OFF_POLICY = ("mpo",)
+def off_policy(algo: str) -> bool:
+    """Whether ``algo`` learns off-policy (its Brax peer is then SAC, else PPO)."""
+    from mpo_jax.agents.registry import get_algorithm
+
+    return get_algorithm(algo).off_policy
 
 
 def matched_setup(algo: str, task: str, sets: list[str], num_envs: int | None = None) -> tuple[int, list[str]]:
@@ -690,7 +696,7 @@ def matched_setup(algo: str, task: str, sets: list[str], num_envs: int | None = 
     from mpo_jax.agents.registry import get_algorithm
     from mpo_jax.configs import field_names
 
-    peer = "sac" if algo in OFF_POLICY else "ppo"
+    peer = "sac" if off_policy(algo) else "ppo"
     sets = list(sets)
     if task.startswith("dmc:"):
         params, _ = peer_params(peer, task)

@@ -155,7 +155,7 @@ def cmd_run(args, p) -> list[dict]:
             for a in algos:
                 n, s = common.matched_setup(a, task, sets[a], num_envs[a])
                 plans[(a, task)] = (n, common.make_config(a, s, args.preset))
-                common.check_config_for_env(plans[(a, task)][1], n)
+                common.check_config_for_env(a, plans[(a, task)][1], n)
     except ValueError as e:
         p.error(str(e))
 

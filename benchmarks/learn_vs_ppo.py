@@ -41,7 +41,7 @@ def main(argv=None):
     from mpo_jax.configs import config_to_dict
 
     algos = [a for a in args.algo.split(",") if a]
-    off = [a for a in algos if a in common.OFF_POLICY]
+    off = [a for a in algos if common.off_policy(a)]
     if off:
         raise SystemExit(f"--algo {','.join(off)}: off-policy; learn_vs_ppo compares on-policy algorithms "
                          "(vmpo, trpo, npg); use benchmarks.learn_vs_sac for mpo")
@@ -54,7 +54,7 @@ def main(argv=None):
             for a in algos:
                 n, sets = common.matched_setup(a, task, per_algo[a], args.num_envs)
                 plans[(a, task)] = (n, common.make_config(a, sets))
-                common.check_config_for_env(plans[(a, task)][1], n)
+                common.check_config_for_env(a, plans[(a, task)][1], n)
             if not args.skip_peer:
                 common.check_peer_run("ppo", task, args.steps, peer_envs)
     except (ValueError, KeyError) as e:

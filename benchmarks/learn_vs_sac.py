@@ -37,7 +37,7 @@ def main(argv=None):
     common.check_steps_and_envs(p, args.steps, args.num_envs)
     try:  # the algorithm, every --set and the peer runs are checked before anything compiles
         config = common.make_config(args.algo, args.set)
-        common.check_config_for_env(config, args.num_envs)
+        common.check_config_for_env(args.algo, config, args.num_envs)
         for task in args.envs.split(","):
             if not args.skip_sac:
                 common.check_peer_run("sac", task, args.steps, {"num_envs": args.num_envs})

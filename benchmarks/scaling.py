@@ -219,7 +219,8 @@ def main(argv=None):
         sets = common.split_sets(args.set, algos)
         points = build_points(args, algos, envs, sets)
         for pt in points:  # configs validate before anything compiles
-            common.check_config_for_env(common.make_config(pt["algo"], pt["sets"], pt["preset"]), pt["num_envs"])
+            common.check_config_for_env(pt["algo"], common.make_config(pt["algo"], pt["sets"], pt["preset"]),
+                                         pt["num_envs"])
     except ValueError as e:
         p.error(str(e))
 

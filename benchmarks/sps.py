@@ -159,7 +159,7 @@ def main(argv=None):
         configs = {a: common.make_config(a, sets[a], args.preset) for a in algos}
         for a in algos:
             for n in num_envs_list:
-                common.check_config_for_env(configs[a], n)
+                common.check_config_for_env(a, configs[a], n)
         for task in envs:
             for q in peers:
                 for n in num_envs_list:

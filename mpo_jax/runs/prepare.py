@@ -12,7 +12,6 @@ is reported before the first compile. The result, a :class:`PreparedRun`, is wha
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import json
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -147,8 +146,7 @@ def resolve_devices(algorithm: registry.Algorithm, run: RunConfig) -> int:
         n = parallel.resolve_devices(run.devices)
     except ValueError as e:
         raise UsageError(one_line(e)) from None
-    supported = "devices" in inspect.signature(algorithm.make_trainer).parameters
-    if n > 1 and not supported:
+    if n > 1 and not algorithm.data_parallel:
         if run.devices == 0:
             return 1
         raise UsageError(
@@ -178,7 +176,7 @@ def build_trainer(algorithm: registry.Algorithm, algo_config: Any, run: RunConfi
     except (ValueError, KeyError) as e:
         text = str(e.args[0]) if isinstance(e, KeyError) and e.args else one_line(e)
         raise UsageError(f"env {run.env!r}: {text}") from None
-    if getattr(env, "num_tasks", 1) > 1 and not getattr(algorithm.config_cls, "MULTI_TASK", False):
+    if getattr(env, "num_tasks", 1) > 1 and not algorithm.multi_task:
         raise UsageError(f"env {run.env!r} is several tasks (a multi-task env); {algorithm.name} trains on one task, "
                          "allowed: one task string, or --algo vmpo")
     if wrap_eval_env is not None:
@@ -295,7 +293,8 @@ def prepare_new_run(
     try:
         algo_config = apply_overrides(algorithm.config_cls(**preset_values.get("algo", {})), algo_sets)
         # Checks for new runs only (a saved run that predates one still resumes and evaluates).
-        getattr(algo_config, "check_new_run", lambda: None)()
+        if algorithm.check_new_run is not None:
+            algorithm.check_new_run(algo_config)
     except (ConfigError, ValueError) as e:
         raise UsageError(f"{algorithm.name} config: {one_line(e)}") from None
     root = Path(out) if out is not None else default_run_dir(algorithm.name, run.env, seed=run.seed)
@@ -304,13 +303,7 @@ def prepare_new_run(
     trainer = build_trainer(algorithm, algo_config, run)
     before = int(getattr(trainer, "init_env_steps", 0))
     if run.total_env_steps <= before:
-        why = ""
-        if hasattr(algo_config, "min_replay_size"):
-            per_env = -(-algo_config.min_replay_size // run.num_envs)
-            seq = getattr(algo_config, "sequence_length", 0)
-            why = (f" (min_replay_size={algo_config.min_replay_size} rounded up to whole unrolls of {run.num_envs} envs)"
-                   if per_env >= seq else
-                   f" (one sequence_length={seq} per env, rounded up to whole unrolls, for {run.num_envs} envs)")
+        why = f" ({algorithm.prefill_note(algo_config, run.num_envs)})" if algorithm.prefill_note else ""
         raise UsageError(f"total_env_steps={run.total_env_steps} leaves nothing to train: {algorithm.name} collects "
                          f"{before} env steps{why} before its first update; allowed: total_env_steps > {before}")
     notes: list[str] = []

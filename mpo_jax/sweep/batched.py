@@ -29,7 +29,7 @@ from mpo_jax.runs import loop, prepare, run_lock
 from mpo_jax.runs.loop import BatchDisplay, TrainResult
 from mpo_jax.runs.prepare import PreparedRun
 from mpo_jax.runs.progress import PlainProgress
-from mpo_jax.sweep.vmappable import replace_unchecked, vmappable_fields
+from mpo_jax.sweep.vmappable import replace_unchecked
 
 __all__ = ["BatchedTrainer", "make_batched_trainer", "train_batch"]
 
@@ -49,7 +49,7 @@ class BatchedTrainer:
     def __init__(self, algorithm: Any, configs: Sequence[Any], env: Any, eval_env: Any,
                  env_steps_per_chunk: int | None = None):
         base = configs[0]
-        fields = vmappable_fields(algorithm.name, type(base))
+        fields = algorithm.vmappable_fields
         differing = sorted(f for f in fields if len({getattr(c, f) for c in configs}) > 1)
         self.hparams = {f: jnp.asarray([float(getattr(c, f)) for c in configs], jnp.float32) for f in differing}
         self.size = len(configs)

@@ -1,16 +1,11 @@
-"""Which config fields may differ between the agents of one vmapped program.
+"""Which runs of a sweep can share one vmapped program, and the config copies it traces.
 
-A field is *vmappable* when ``make_trainer`` only feeds it into arithmetic: it
-decides no shape, no Python branch and no loop length, so ``make_trainer`` can be
-called with a traced scalar in its place. The sets below were checked by reading
-each ``train.py`` (and are exercised by ``tests/sweep/test_vmappable.py``, which
-builds every algorithm with all of them traced). Excluded on purpose: network
-sizes and activations, batch shapes, integer periods, booleans, ``init_std`` /
-``min_std`` (flax module attributes), ``top_fraction`` (V-MPO: decides how many
-samples are kept, a shape) and the ``dual_floor`` (used in eager checks).
-
-An algorithm that is not listed here (a plugin, a test double) may declare its own
-set as a class attribute ``VMAPPABLE_FIELDS`` of its config class.
+A field is *vmappable* when ``make_trainer`` only feeds it into arithmetic: it decides
+no shape, no Python branch and no loop length, so ``make_trainer`` can be called with a
+traced scalar in its place. Each algorithm declares its own set
+(:attr:`mpo_jax.agents.base.Algorithm.vmappable_fields`, next to its config in
+``agents/<name>/config.py``); ``tests/sweep/test_vmappable.py`` builds every algorithm
+with all of them traced.
 """
 
 from __future__ import annotations
@@ -19,35 +14,15 @@ import copy
 import dataclasses
 from typing import Any, Mapping
 
+from mpo_jax.agents import registry
 from mpo_jax.configs import config_to_dict
 
-__all__ = ["VMAPPABLE_FIELDS", "batch_key", "replace_unchecked", "vmappable_fields"]
-
-VMAPPABLE_FIELDS: dict[str, frozenset[str]] = {
-    "mpo": frozenset({
-        "discount", "retrace_lambda", "reward_scale", "critic_learning_rate", "target_update_tau", "epsilon",
-        "init_temperature", "epsilon_mean", "epsilon_std", "init_alpha_mean", "init_alpha_std",
-        "policy_learning_rate", "dual_learning_rate", "grad_norm_clip", "epsilon_penalty",
-    }),
-    "vmpo": frozenset({
-        "discount", "reward_scale", "learning_rate", "dual_learning_rate", "grad_norm_clip", "value_loss_scale",
-        "epsilon_eta", "init_temperature", "epsilon_alpha", "epsilon_alpha_mean", "epsilon_alpha_std",
-        "init_alpha", "init_alpha_std", "popart_step_size",
-    }),
-    "trpo": frozenset({
-        "max_kl", "cg_damping", "cg_residual_tol", "backtrack_ratio", "discount", "gae_lambda", "reward_scale",
-        "value_learning_rate", "value_grad_norm_clip",
-    }),
-}
-VMAPPABLE_FIELDS["npg"] = VMAPPABLE_FIELDS["trpo"]
+__all__ = ["batch_key", "replace_unchecked", "vmappable_fields"]
 
 
-def vmappable_fields(algo_name: str, config_cls: type) -> frozenset[str]:
-    """The fields of ``config_cls`` that may be traced (see the module docstring)."""
-    declared = getattr(config_cls, "VMAPPABLE_FIELDS", None)
-    if declared is not None:
-        return frozenset(declared)
-    return VMAPPABLE_FIELDS.get(algo_name, frozenset())
+def vmappable_fields(algo_name: str) -> frozenset[str]:
+    """The fields of algorithm ``algo_name``'s config that may be traced."""
+    return registry.get_algorithm(algo_name).vmappable_fields
 
 
 def replace_unchecked(cfg: Any, changes: Mapping[str, Any]) -> Any:
@@ -73,6 +48,6 @@ def batch_key(algo_name: str, run_config: Any, algo_config: Any) -> str:
 
     run = config_to_dict(run_config)
     run.pop("seed", None)
-    fields = vmappable_fields(algo_name, type(algo_config))
+    fields = vmappable_fields(algo_name)
     algo = {k: v for k, v in config_to_dict(algo_config).items() if k not in fields}
     return json.dumps({"algo": algo_name, "run": run, "config": algo}, sort_keys=True, default=str)

@@ -11,7 +11,7 @@ impossible config); ``raise_in_train`` raises while ``train_chunk`` is traced.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -24,8 +24,6 @@ from mpo_jax.agents.base import Trainer
 
 @dataclasses.dataclass(frozen=True)
 class SweepFakeConfig:
-    VMAPPABLE_FIELDS: ClassVar[tuple[str, ...]] = ("learning_rate", "poison", "poison_params")
-
     learning_rate: float = 0.05
     poison: float = 0.0
     poison_params: float = 0.0
@@ -107,6 +105,7 @@ def make_sweep_fake_trainer(config: SweepFakeConfig, env: Any, eval_env: Any) ->
 @pytest.fixture(autouse=True, scope="session")
 def sweep_fake_algorithm():
     registry.register_algorithm("sweepfake", SweepFakeConfig, make_sweep_fake_trainer,
+                                vmappable_fields=("learning_rate", "poison", "poison_params"),
                                 default_run_overrides={"env": "builtin:point_mass", "num_envs": 4, "eval_num_envs": 2,
                                                        "episode_length": 10, "log_every_env_steps": 8,
                                                        "eval_every_env_steps": 16, "checkpoint_every_env_steps": 1000})

@@ -8,7 +8,7 @@ import pytest
 from mpo_jax.agents import registry
 from mpo_jax.configs import field_names
 from mpo_jax.envs import make_env
-from mpo_jax.sweep.vmappable import VMAPPABLE_FIELDS, batch_key, replace_unchecked, vmappable_fields
+from mpo_jax.sweep.vmappable import batch_key, replace_unchecked
 
 CONFIGS = {
     "mpo": dict(policy_hidden_sizes=(8,), critic_hidden_sizes=(8,), num_samples=2, batch_sequences=2,
@@ -20,10 +20,10 @@ CONFIGS = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(VMAPPABLE_FIELDS))
+@pytest.mark.parametrize("name", registry.KNOWN_ALGORITHMS)
 def test_declared_fields_trace_through_make_trainer(name):
     algorithm = registry.get_algorithm(name)
-    fields = sorted(vmappable_fields(name, algorithm.config_cls))
+    fields = sorted(algorithm.vmappable_fields)
     assert fields and set(fields) <= set(field_names(algorithm.config_cls))
     cfg = algorithm.config_cls(**CONFIGS[name])
     env, eval_env = make_env("builtin:point_mass", 4), make_env("builtin:point_mass", 2)

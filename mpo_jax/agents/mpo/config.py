@@ -196,6 +196,24 @@ class MPOConfig:
         return -(-steps // self.unroll_length) * self.unroll_length
 
 
+# Fields make_trainer only feeds into arithmetic, so a sweep may vmap runs that differ in them
+# (tests/sweep/test_vmappable.py traces them all at once). Not network sizes, batch shapes,
+# integer periods, booleans, init_std / min_std (flax module attributes) or dual_floor (eager checks).
+VMAPPABLE_FIELDS: frozenset[str] = frozenset({
+    "discount", "retrace_lambda", "reward_scale", "critic_learning_rate", "target_update_tau", "epsilon",
+    "init_temperature", "epsilon_mean", "epsilon_std", "init_alpha_mean", "init_alpha_std",
+    "policy_learning_rate", "dual_learning_rate", "grad_norm_clip", "epsilon_penalty",
+})
+
+
+def prefill_note(config: "MPOConfig", num_envs: int) -> str:
+    """Why ``init`` collects env steps before the first update: the replay prefill."""
+    per_env = -(-config.min_replay_size // num_envs)
+    if per_env >= config.sequence_length:
+        return f"min_replay_size={config.min_replay_size} rounded up to whole unrolls of {num_envs} envs"
+    return f"one sequence_length={config.sequence_length} per env, rounded up to whole unrolls, for {num_envs} envs"
+
+
 def default_run_overrides() -> dict[str, Any]:
     """Run settings for a bare ``mpo-jax train``: a real MJX task (Brax's inverted
     pendulum on the MJX backend) that MPO solves in minutes even on 2 CPU cores."""

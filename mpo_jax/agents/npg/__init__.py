@@ -7,7 +7,8 @@ default: every iteration takes the full step ``beta x`` of eq. (T5) in
 
 import dataclasses
 
-from mpo_jax.agents.trpo import PRESETS, TrainState, TRPOConfig, default_run_overrides, make_trainer
+from mpo_jax.agents.base import Algorithm
+from mpo_jax.agents.trpo import PRESETS, VMAPPABLE_FIELDS, TrainState, TRPOConfig, default_run_overrides, make_trainer
 from mpo_jax.configs import require
 
 
@@ -24,4 +25,15 @@ class NPGConfig(TRPOConfig):
 
 Config = NPGConfig
 
-__all__ = ["PRESETS", "Config", "NPGConfig", "TrainState", "default_run_overrides", "make_trainer"]
+ALGORITHM = Algorithm(
+    name="npg",
+    config_cls=NPGConfig,
+    make_trainer=make_trainer,
+    presets=PRESETS,
+    default_run_overrides=default_run_overrides(),
+    vmappable_fields=VMAPPABLE_FIELDS,
+    check_new_run=NPGConfig.check_new_run,
+    validate_for_env=NPGConfig.validate_for_env,
+)
+
+__all__ = ["ALGORITHM", "PRESETS", "Config", "NPGConfig", "TrainState", "default_run_overrides", "make_trainer"]

@@ -80,6 +80,14 @@ class TRPOConfig:
         check_minibatch_split(num_envs, self.unroll_length, self.value_minibatches, "value_minibatches")
 
 
+# Fields make_trainer only feeds into arithmetic, so a sweep may vmap runs that differ in them
+# (tests/sweep/test_vmappable.py traces them all at once).
+VMAPPABLE_FIELDS: frozenset[str] = frozenset({
+    "max_kl", "cg_damping", "cg_residual_tol", "backtrack_ratio", "discount", "gae_lambda", "reward_scale",
+    "value_learning_rate", "value_grad_norm_clip",
+})
+
+
 def default_run_overrides() -> dict[str, Any]:
     return {
         "env": "brax:inverted_pendulum",

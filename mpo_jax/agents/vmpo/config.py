@@ -88,8 +88,6 @@ class VMPOConfig:
     # Values for fields added after runs were saved without them (mpo_jax.configs.saved_defaults):
     # a run directory or checkpoint record without ``dual_parametrization`` was trained with softplus.
     LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {"dual_parametrization": "softplus"}
-    # make_trainer takes a multi-task env (mpo_jax.envs.MultiTaskVecEnv, task strings joined by ",").
-    MULTI_TASK: ClassVar[bool] = True
 
     def __post_init__(self):
         def need(cond: bool, field: str, allowed: str):
@@ -121,6 +119,16 @@ class VMPOConfig:
 
     def validate_for_env(self, num_envs: int) -> None:
         check_minibatch_split(num_envs, self.unroll_length, self.num_minibatches, "num_minibatches")
+
+
+# Fields make_trainer only feeds into arithmetic, so a sweep may vmap runs that differ in them
+# (tests/sweep/test_vmappable.py traces them all at once). Not top_fraction: it decides how many
+# samples are kept, a shape; nor network sizes, batch shapes, integer periods or booleans.
+VMAPPABLE_FIELDS: frozenset[str] = frozenset({
+    "discount", "reward_scale", "learning_rate", "dual_learning_rate", "grad_norm_clip", "value_loss_scale",
+    "epsilon_eta", "init_temperature", "epsilon_alpha", "epsilon_alpha_mean", "epsilon_alpha_std",
+    "init_alpha", "init_alpha_std", "popart_step_size",
+})
 
 
 def default_run_overrides() -> dict[str, Any]:
