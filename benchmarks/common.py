@@ -524,23 +524,18 @@ def split_sets(sets: list[str], algos: list[str]) -> dict[str, list[str]]:
 
 
 def make_config(algo: str, sets: list[str] = (), preset: str | None = None):
-    """The algorithm's ``Config`` with a preset's algo overrides, then ``key=value`` sets.
+    """The algorithm's config as a new run would get it (:func:`mpo_jax.configs.resolve`):
+    a preset's algo overrides, then ``key=value`` sets of algorithm config fields.
 
     Raises:
       ValueError: an unknown preset (the message lists the algorithm's presets) or a
-        bad override (:func:`mpo_jax.configs.apply_overrides`).
+        bad override.
     """
     from mpo_jax.agents.registry import get_algorithm
-    from mpo_jax.configs import apply_overrides
+    from mpo_jax.configs import resolve
 
-    alg = get_algorithm(algo)
-    config = alg.config_cls()
-    if preset:
-        if preset not in alg.presets:
-            raise ValueError(f"algorithm {algo!r} has no preset {preset!r}; "
-                             f"allowed: {', '.join(sorted(alg.presets)) or 'none'}")
-        config = dataclasses.replace(config, **dict(alg.presets[preset].get("algo", {})))
-    return apply_overrides(config, list(sets))
+    _, config = resolve(get_algorithm(algo), preset, overrides=[f"algo.{s}" for s in sets])
+    return config
 
 
 def check_steps_and_envs(p, steps: int, num_envs: int | None) -> None:

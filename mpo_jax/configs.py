@@ -25,6 +25,9 @@ from typing import Any, Iterable, Mapping, Sequence
 __all__ = [
     "ConfigError",
     "RunConfig",
+    "resolve",
+    "resolve_preset",
+    "split_overrides",
     "apply_overrides",
     "config_from_dict",
     "config_from_saved_dict",
@@ -525,3 +528,96 @@ class RunConfig:
         for name in ("log_every_env_steps", "eval_every_env_steps", "checkpoint_every_env_steps"):
             need(getattr(self, name) >= 1, name, ">= 1")
         need(self.keep_checkpoints >= 1, "keep_checkpoints", ">= 1")
+
+
+def split_overrides(overrides: Sequence[str], algo_cls: type, algo_name: str = "algorithm") -> tuple[list[str], list[str]]:
+    """Sorts ``key=value`` strings (``--set``, a sweep's overrides) into (run config,
+    algorithm config) overrides by :func:`resolve_key`.
+
+    Raises :class:`ConfigError` for a malformed, unknown or ambiguous key, or one that
+    sets ``algo`` (the algorithm is chosen on its own, never by an override).
+    """
+    run_keys = set(field_names(RunConfig)) - {"algo"}  # chosen by --algo, so not listed as settable
+    algo_keys = set(field_names(algo_cls))
+    to_run: list[str] = []
+    to_algo: list[str] = []
+    for text in overrides:
+        try:
+            key, value = parse_override(text)
+        except ConfigError as e:
+            raise ConfigError(f"--set: {e}") from None
+        if key in ("algo", "run.algo"):
+            raise ConfigError("--set algo=... is not allowed; choose the algorithm with --algo")
+        try:
+            target, key = resolve_key(key, run_keys, algo_keys, algo_name)
+        except ConfigError as e:
+            raise ConfigError(f"--set: {e}") from None
+        (to_run if target == "run" else to_algo).append(f"{key}={value}")
+    return to_run, to_algo
+
+
+def resolve_preset(algorithm: Any, preset: str | None) -> tuple[str | None, dict[str, Any]]:
+    """The preset of ``algorithm`` (an :class:`mpo_jax.agents.base.Algorithm`) to apply and its
+    ``{"run": ..., "algo": ...}`` overrides; ``(None, {})`` for None or ``"none"``.
+
+    ``"auto"`` chooses by the JAX backend, so a bare ``mpo-jax train`` on a laptop gets
+    networks sized for a CPU while the same command on a GPU machine gets the
+    paper-sized defaults. Raises :class:`ConfigError` for a preset it does not have.
+    """
+    if preset is None or preset == "none":
+        return None, {}
+    if preset == "auto":
+        import jax
+
+        preset = "cpu" if jax.default_backend() == "cpu" else "gpu"
+        if preset not in algorithm.presets:
+            return None, {}
+    if preset not in algorithm.presets:
+        allowed = ", ".join(["auto", "none", *sorted(algorithm.presets)])
+        raise ConfigError(f"unknown preset {preset!r} for {algorithm.name}; allowed: {allowed}")
+    return preset, dict(algorithm.presets[preset])
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def resolve(algorithm: Any, preset: str | None = None, flags: Mapping[str, Any] | None = None,
+            overrides: Sequence[str] = (), flag_names: Mapping[str, str] | None = None) -> tuple[RunConfig, Any]:
+    """The run config and the algorithm config of a new run of ``algorithm``.
+
+    The one order of precedence of ``mpo-jax train``, the sweeps and the benchmarks,
+    lowest first: ``RunConfig``'s and the algorithm config's defaults, the algorithm's
+    ``default_run_overrides``, the preset (``"run"`` and ``"algo"`` parts, see
+    :func:`resolve_preset`), then ``flags`` (run config fields given on their own, e.g.
+    ``--env``, ``--steps``; None values are not given) and ``overrides``
+    (``key=value``, sorted by :func:`split_overrides`). A flag and an override of the same
+    field must agree. ``flag_names`` names the flags in messages (``{"total_env_steps":
+    "--steps"}``). The algorithm's ``check_new_run`` is applied to the algorithm config.
+
+    Raises:
+      ConfigError: with a one-line message, for any problem.
+    """
+    run_sets, algo_sets = split_overrides(overrides, algorithm.config_cls, algorithm.name)
+    _, preset_values = resolve_preset(algorithm, preset)
+    base: dict[str, Any] = dict(algorithm.default_run_overrides)
+    base.update(preset_values.get("run", {}))
+    base["algo"] = algorithm.name
+    given = {name: value for name, value in (flags or {}).items() if value is not None}
+    base.update(given)
+    try:
+        run = apply_overrides(config_from_dict(RunConfig, base), run_sets)
+    except ValueError as e:
+        raise ConfigError(_one_line(e)) from None
+    for name, value in given.items():
+        if getattr(run, name) != value:  # a --set of the same field would silently win
+            flag = (flag_names or {}).get(name, name)
+            raise ConfigError(f"{flag} {value} and --set {name}={getattr(run, name)} disagree; give only one of them")
+    try:
+        algo_config = apply_overrides(algorithm.config_cls(**preset_values.get("algo", {})), algo_sets)
+        # Checks for new runs only (a saved run that predates one still resumes and evaluates).
+        if algorithm.check_new_run is not None:
+            algorithm.check_new_run(algo_config)
+    except ValueError as e:
+        raise ConfigError(f"{algorithm.name} config: {_one_line(e)}") from None
+    return run, algo_config

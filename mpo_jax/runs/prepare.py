@@ -24,15 +24,13 @@ from mpo_jax.agents import registry
 from mpo_jax.configs import (
     ConfigError,
     RunConfig,
-    apply_overrides,
     config_diff,
-    config_from_dict,
     config_from_saved_dict,
     config_to_dict,
-    field_names,
     parse_override,
-    resolve_key,
+    resolve,
     saved_defaults,
+    split_overrides,
 )
 from mpo_jax.runs import run_lock, tracking
 from mpo_jax.runs.checkpoint import CheckpointStore, CorruptCheckpointError, abstract_state
@@ -53,10 +51,8 @@ __all__ = [
     "prepare_new_run",
     "prepare_resume",
     "resolve_devices",
-    "resolve_preset",
     "restore_latest",
     "skipped_note",
-    "split_overrides",
     "trained_config",
     "video_recorder",
 ]
@@ -109,28 +105,6 @@ def get_algorithm(name: str) -> registry.Algorithm:
         raise UsageError(one_line(e)) from None
     except ImportError as e:
         raise UsageError(f"algorithm {name!r} could not be imported: {one_line(e)}") from None
-
-
-def split_overrides(overrides: Sequence[str], algo_cls: type, algo_name: str = "algorithm") -> tuple[list[str], list[str]]:
-    """Sorts ``--set key=value`` strings into (run config, algorithm config) overrides.
-
-    A key is looked up in both configs; ``run.<key>`` / ``algo.<key>`` pick one
-    explicitly. Raises :class:`UsageError` for a malformed, unknown or ambiguous key.
-    """
-    run_keys = set(field_names(RunConfig)) - {"algo"}  # chosen by --algo, so not listed as settable
-    algo_keys = set(field_names(algo_cls))
-    to_run: list[str] = []
-    to_algo: list[str] = []
-    for text in overrides:
-        try:
-            key, value = parse_override(text)
-            if key in ("algo", "run.algo"):
-                raise UsageError("--set algo=... is not allowed; choose the algorithm with --algo")
-            target, key = resolve_key(key, run_keys, algo_keys, algo_name)
-        except ConfigError as e:
-            raise UsageError(f"--set: {e}") from None
-        (to_run if target == "run" else to_algo).append(f"{key}={value}")
-    return to_run, to_algo
 
 
 def resolve_devices(algorithm: registry.Algorithm, run: RunConfig) -> int:
@@ -215,25 +189,9 @@ def check_counter_range(name: str, trainer: Any, total_env_steps: int) -> None:
                          f"can count in chunks of {per_chunk}; allowed: <= {limit}")
 
 
-def resolve_preset(algorithm: registry.Algorithm, preset: str | None) -> tuple[str | None, dict[str, Any]]:
-    """The preset to apply and its ``{"run": ..., "algo": ...}`` overrides.
-
-    ``"auto"`` chooses by the JAX backend, so a bare ``mpo-jax train`` on a laptop
-    gets networks sized for a CPU while the same command on a GPU machine gets the
-    paper-sized defaults.
-    """
-    if preset is None or preset == "none":
-        return None, {}
-    if preset == "auto":
-        import jax
-
-        preset = "cpu" if jax.default_backend() == "cpu" else "gpu"
-        if preset not in algorithm.presets:
-            return None, {}
-    if preset not in algorithm.presets:
-        allowed = ", ".join(["auto", "none", *sorted(algorithm.presets)])
-        raise UsageError(f"unknown preset {preset!r} for {algorithm.name}; allowed: {allowed}")
-    return preset, dict(algorithm.presets[preset])
+# The command line's flags for run config fields, named in messages.
+_FLAG_NAMES = {"env": "--env", "total_env_steps": "--steps", "seed": "--seed", "num_envs": "--num-envs",
+               "devices": "--devices"}
 
 
 def prepare_new_run(
@@ -273,30 +231,12 @@ def prepare_new_run(
     video_settings = resolve_video_settings(None, video)
     algo_name = algo or RunConfig.algo
     algorithm = get_algorithm(algo_name)
-    run_sets, algo_sets = split_overrides(overrides, algorithm.config_cls, algorithm.name)
-    base: dict[str, Any] = dict(algorithm.default_run_overrides)
-    preset_name, preset_values = resolve_preset(algorithm, preset)
-    base.update(preset_values.get("run", {}))
-    base["algo"] = algorithm.name
-    flags = (("env", env, "--env"), ("total_env_steps", steps, "--steps"), ("seed", seed, "--seed"),
-             ("num_envs", num_envs, "--num-envs"), ("devices", devices, "--devices"))
-    for name, value, _ in flags:
-        if value is not None:
-            base[name] = value
+    flags = {"env": env, "total_env_steps": steps, "seed": seed, "num_envs": num_envs, "devices": devices}
     try:
-        run = apply_overrides(config_from_dict(RunConfig, base), run_sets)
-    except (ConfigError, ValueError) as e:
-        raise UsageError(one_line(e)) from None
-    for name, value, flag in flags:
-        if value is not None and getattr(run, name) != value:  # a --set of the same field would silently win
-            raise UsageError(f"{flag} {value} and --set {name}={getattr(run, name)} disagree; give only one of them")
-    try:
-        algo_config = apply_overrides(algorithm.config_cls(**preset_values.get("algo", {})), algo_sets)
-        # Checks for new runs only (a saved run that predates one still resumes and evaluates).
-        if algorithm.check_new_run is not None:
-            algorithm.check_new_run(algo_config)
-    except (ConfigError, ValueError) as e:
-        raise UsageError(f"{algorithm.name} config: {one_line(e)}") from None
+        run, algo_config = resolve(algorithm, preset, flags, overrides, flag_names=_FLAG_NAMES)
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    _, algo_sets = split_overrides(overrides, algorithm.config_cls, algorithm.name)
     root = Path(out) if out is not None else default_run_dir(algorithm.name, run.env, seed=run.seed)
     if out is not None:  # a generated name that is taken gets a suffix in train() instead
         check_new_run_dir(root)

@@ -114,7 +114,7 @@ def test_split_sets_routes_keys_to_the_algorithms_that_have_them():
         common.split_sets(["no_such_key=1"], ["mpo"])
     with pytest.raises(ValueError, match="not one of --algos"):
         common.split_sets(["trpo:cg_iters=3"], ["mpo"])
-    with pytest.raises(ValueError, match="no preset 'gpu2'"):
+    with pytest.raises(ValueError, match="unknown preset 'gpu2' for mpo"):
         common.make_config("mpo", [], "gpu2")
 
 
@@ -341,7 +341,7 @@ def test_learn_vs_ppo_and_sac_reject_bad_runs_before_any_work(tmp_path, capsys):
                              "--set", "unroll_length=8", "--set", "num_minibatches=8"],
          "Brax PPO on dmc:CartpoleSwingup: batch_size x num_minibatches = 32768 is not a multiple of num_envs=1000"),
         (learn_vs_sac.main, ["--algo", "nope"], "unknown algorithm 'nope'"),
-        (learn_vs_sac.main, ["--set", "no_such_key=1"], "unknown config key 'no_such_key'"),
+        (learn_vs_sac.main, ["--set", "no_such_key=1"], "unknown mpo config key 'no_such_key'"),
         (learn_vs_sac.main, ["--num-envs", "0"], "--num-envs 0: must be >= 1"),
         (learn_vs_sac.main, ["--envs", "builtin:pendulum"], "Brax peers run on dmc:"),
     ):

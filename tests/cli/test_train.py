@@ -633,10 +633,12 @@ def test_bare_train_defaults_to_mpo_on_inverted_pendulum(monkeypatch):
     assert task == "brax:inverted_pendulum"
     assert num_envs == dict(mpo.default_run_overrides).get("num_envs", 256)
     assert kwargs["impl"] == "jax" and kwargs["episode_length"] is None
-    name, preset = prepare.resolve_preset(mpo, "auto")
+    from mpo_jax.configs import ConfigError, resolve_preset
+
+    name, preset = resolve_preset(mpo, "auto")
     assert name == "cpu" and preset["algo"]["policy_hidden_sizes"] == (64, 64)
-    with pytest.raises(UsageError, match="unknown preset 'tpu'"):
-        prepare.resolve_preset(mpo, "tpu")
+    with pytest.raises(ConfigError, match="unknown preset 'tpu'"):
+        resolve_preset(mpo, "tpu")
 
 
 def test_list_envs_calls_env_registry(monkeypatch, capsys):
