@@ -107,6 +107,11 @@ def get_algorithm(name: str) -> registry.Algorithm:
         raise UsageError(f"algorithm {name!r} could not be imported: {one_line(e)}") from None
 
 
+def _known_with(has: Any, sep: str) -> str:
+    """The names of the package's own algorithms whose description ``has`` something, joined by ``sep``."""
+    return sep.join(n for n in registry.KNOWN_ALGORITHMS if has(get_algorithm(n)))
+
+
 def resolve_devices(algorithm: registry.Algorithm, run: RunConfig) -> int:
     """How many devices the run trains on (``run.devices``, 0 = all); checked here so that
     a bad count is reported before anything compiles.
@@ -124,8 +129,8 @@ def resolve_devices(algorithm: registry.Algorithm, run: RunConfig) -> int:
         if run.devices == 0:
             return 1
         raise UsageError(
-            f"devices={run.devices}: {algorithm.name} has no data-parallel trainer (mpo and vmpo do); "
-            "allowed: devices=1 or 0"
+            f"devices={run.devices}: {algorithm.name} has no data-parallel trainer "
+            f"({_known_with(lambda a: a.data_parallel, ' and ')} do); allowed: devices=1 or 0"
         )
     if run.num_envs % n:
         auto = f" (devices=0 means all {n})" if run.devices == 0 else ""
@@ -151,8 +156,9 @@ def build_trainer(algorithm: registry.Algorithm, algo_config: Any, run: RunConfi
         text = str(e.args[0]) if isinstance(e, KeyError) and e.args else one_line(e)
         raise UsageError(f"env {run.env!r}: {text}") from None
     if getattr(env, "num_tasks", 1) > 1 and not algorithm.multi_task:
+        others = _known_with(lambda a: a.multi_task, " or --algo ")
         raise UsageError(f"env {run.env!r} is several tasks (a multi-task env); {algorithm.name} trains on one task, "
-                         "allowed: one task string, or --algo vmpo")
+                         f"allowed: one task string, or --algo {others}")
     if wrap_eval_env is not None:
         eval_env = wrap_eval_env(eval_env)
     try:
