@@ -324,8 +324,10 @@ def cached_trainer(trainer: Any, directory: Path | None, description: Mapping[st
     """``trainer`` (a :class:`mpo_jax.agents.base.Trainer`) with ``init``, ``train_chunk`` (donating
     its state, as the trainers' own does) and ``evaluate`` served by a :class:`ProgramCache` beside
     the compilation cache ``directory`` (:func:`directory_for`); ``trainer`` itself when ``directory`` is None, when ``MPO_JAX_NO_PROGRAM_CACHE``
-    is set, for a data-parallel trainer, or when ``jax.export`` cannot serialise here."""
-    if directory is None or disabled_by_env() or trainer.state_sharding is not None:
+    is set, for a data-parallel trainer or one that is not a ``Trainer`` tuple, or when ``jax.export``
+    cannot serialise here."""
+    if (directory is None or disabled_by_env() or not hasattr(trainer, "_replace")
+            or getattr(trainer, "state_sharding", None) is not None):
         return trainer
     import importlib.util
 

@@ -135,7 +135,11 @@ def first_non_finite_leaf(tree: Any) -> tuple[str, float] | None:
 
 def aot_compile(fn: Any, *args: Any) -> float | None:
     """Seconds to lower and compile jitted ``fn`` for ``args`` (the executable lands in
-    jit's cache, so the next call does not compile again); None if ``fn`` is not jitted."""
+    jit's cache, so the next call does not compile again); None if ``fn`` is not jitted. A
+    :class:`~mpo_jax.program_cache.CachedProgram` loads (or traces and stores) its program first."""
+    precompile = getattr(fn, "precompile", None)
+    if precompile is not None:
+        return precompile(*args)
     lower = getattr(fn, "lower", None)
     if lower is None:
         return None

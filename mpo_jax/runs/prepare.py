@@ -172,7 +172,33 @@ def build_trainer(algorithm: registry.Algorithm, algo_config: Any, run: RunConfi
     if int(trainer.env_steps_per_chunk) < 1:
         raise UsageError(f"{algorithm.name}: env_steps_per_chunk={trainer.env_steps_per_chunk} must be >= 1")
     check_counter_range(algorithm.name, trainer, run.total_env_steps)
+    if wrap_eval_env is None:  # a recording evaluation env (a video) is not part of the cache key
+        trainer = with_program_cache(algorithm, algo_config, run, num_devices, trainer)
     return trainer
+
+
+def with_program_cache(algorithm: registry.Algorithm, algo_config: Any, run: RunConfig, num_devices: int,
+                       trainer: Any) -> Any:
+    """``trainer`` with its programs served by :mod:`mpo_jax.program_cache` when the compilation
+    cache is on in this process (``mpo-jax train`` / ``eval`` without ``--no-compile-cache``); the
+    key's description is everything ``make_trainer`` and the env factory were given."""
+    import sys
+
+    from mpo_jax import compile_cache, program_cache
+
+    description = {
+        "algo": algorithm.name,
+        "algo_config": config_to_dict(algo_config),
+        "env": run.env,
+        "num_envs": run.num_envs,
+        "eval_num_envs": run.eval_num_envs,
+        "env_kwargs": env_kwargs(run),
+        "devices": num_devices,
+    }
+    note = lambda message: print(f"mpo-jax: {message}", file=sys.stderr, flush=True)
+    return program_cache.cached_trainer(
+        trainer, compile_cache.active_dir(), description,
+        modules=(algorithm.make_trainer, type(algo_config), env_factory), note=note)
 
 
 def check_counter_range(name: str, trainer: Any, total_env_steps: int) -> None:

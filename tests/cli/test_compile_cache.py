@@ -74,3 +74,32 @@ def test_a_second_run_of_the_same_shapes_compiles_nothing_new(tmp_path):
     assert sorted(p.name for p in cache.iterdir()) == entries, "the second run loaded every program from the cache"
     _train(tmp_path / "c", tmp_path / "off", "--no-compile-cache")
     assert not (tmp_path / "off").exists()
+
+
+def test_a_second_real_run_loads_its_traced_programs_and_learns_the_same(tmp_path):
+    """mpo-jax train twice on builtin:pendulum with one cache: the first run stores its three
+    programs (init, train_chunk, evaluate) beside the compilation cache, the second loads them
+    (touching them, writing none) and records the same losses and evaluation."""
+    env = {k: v for k, v in os.environ.items() if k not in (compile_cache.DISABLE_ENV, "MPO_JAX_NO_PROGRAM_CACHE")}
+    env.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), MPO_JAX_COMPILE_CACHE_DIR=str(tmp_path / "cache"))
+    programs = tmp_path / "cache_programs"
+
+    def train(out):
+        proc = subprocess.run([sys.executable, "-m", "mpo_jax", "train", "--algo", "mpo", "--env", "builtin:pendulum",
+                               "--preset", "cpu", "--steps", "5248", "--out", str(out), "--no-progress"],
+                              capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        assert "program cache" not in proc.stderr, proc.stderr  # no fallback was reported
+        records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        return [{k: v for k, v in r.items() if not k.endswith("_s") and "sps" not in k and "time" not in k}
+                for r in records]
+
+    first = train(tmp_path / "a")
+    stored = {p.name: p.stat().st_mtime_ns for p in programs.glob("*.program")}
+    assert sorted(name.split("-")[0] for name in stored) == ["evaluate", "init", "train_chunk"]
+    for p in programs.glob("*.program"):
+        os.utime(p, ns=(1, 1))
+    second = train(tmp_path / "b")
+    assert sorted(p.name for p in programs.glob("*.program")) == sorted(stored)  # nothing new
+    assert all(p.stat().st_mtime_ns > 1 for p in programs.glob("*.program"))  # all three loaded
+    assert any("eval/return_mean" in r for r in first) and first == second
