@@ -38,6 +38,7 @@ import inspect
 import json
 import os
 import pickle
+import re
 import sys
 import tempfile
 import threading
@@ -99,10 +100,15 @@ def _file_hash(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+
+
 def _signature(args: tuple) -> str:
-    """Tree structure, shapes, dtypes and weak types of ``args`` (arrays or tracers)."""
+    """Tree structure, shapes, dtypes and weak types of ``args`` (arrays or tracers). Static
+    node data whose text holds a memory address (MJX keeps numpy arrays there) is written
+    without it: what it holds follows from the run description."""
     leaves, tree = jax.tree.flatten(args)
-    parts = [str(tree)]
+    parts = [_ADDRESS.sub("", str(tree))]
     for x in leaves:
         aval = jax.typeof(x) if not isinstance(x, jax.ShapeDtypeStruct) else x
         parts.append(f"{tuple(aval.shape)}:{aval.dtype}:{int(bool(getattr(aval, 'weak_type', False)))}")

@@ -150,3 +150,27 @@ def test_a_trainer_chunk_from_the_cache_equals_the_jitted_chunk(tmp_path):
         assert jax.tree.structure(got) == jax.tree.structure(ref)
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
             np.testing.assert_array_equal(a, b)
+
+
+def test_the_signature_does_not_depend_on_object_addresses_in_static_node_data():
+    """MJX keeps numpy arrays in its pytrees' static data, whose text is '<... object at 0x...>':
+    two processes must still compute the same key for the same state."""
+
+    class Box:
+        def __repr__(self):
+            return f"<Box object at {hex(id(self))}>"
+
+    import dataclasses
+
+    @dataclasses.dataclass
+    class Node:
+        x: jax.Array
+        box: Box
+
+    jax.tree_util.register_dataclass(Node, data_fields=["x"], meta_fields=["box"])
+
+    def tree_of(box):
+        return Node(jnp.zeros(2), box)
+
+    a, b = program_cache._signature((tree_of(Box()),)), program_cache._signature((tree_of(Box()),))
+    assert a == b and "0x" not in a
