@@ -21,6 +21,9 @@
 #                                           # the sweeps experiments/mpo_cheetah_1m_<variant>.toml and Brax SAC
 #                                           # seeds, all at once on the one GPU (1M steps, WALL s each)
 #   bash benchmarks/gpu_calls.sh vmpo-par   # V-MPO std-bound A/B (experiments/vmpo_cheetah_std_ab.toml) + Brax PPO
+#   bash benchmarks/gpu_calls.sh startup    # (~6 min) seconds to the first evaluation, cold and warm caches, V-MPO
+#                                           # and MPO on dmc:CheetahRun (gpu preset); carry a flatbuffers wheel in .whl
+#                                           # (../shared/device/wheels.sh flatbuffers) or the program cache stays off
 #
 # Results go to $OUT (the device tool's output folder) or ./results. Each step has its
 # own `timeout` and wall limit, and each script rewrites its JSON after every evaluation
@@ -179,6 +182,12 @@ case "${1:-}" in
     python3 -m benchmarks.results_csv /tmp/sweep_vmpo --card "$card" --commit "$commit" --out "$out/vmpo_cheetahrun_{variant}.csv"
     python3 -m benchmarks.summarize_runs /tmp/sweep_vmpo | tee "$out/summary.txt"
     ;;
-  *) echo "usage: $0 cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|vmpo-par" >&2; exit 2 ;;
+  startup)
+    timeout 200 python3 -m benchmarks.startup --algo vmpo --env dmc:CheetahRun --preset gpu --steps 655360 \
+      --cases cold,warm --out "$out/startup_vmpo_gpu.json" 2>&1 | grep -E '^(cold|warm)'
+    timeout 170 python3 -m benchmarks.startup --algo mpo --env dmc:CheetahRun --preset gpu --steps 40192 \
+      --cases cold,warm --out "$out/startup_mpo_gpu.json" 2>&1 | grep -E '^(cold|warm)'
+    ;;
+  *) echo "usage: $0 startup|cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|vmpo-par" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"
