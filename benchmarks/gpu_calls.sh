@@ -21,6 +21,8 @@
 #                                           # the sweeps experiments/mpo_cheetah_1m_<variant>.toml and Brax SAC
 #                                           # seeds, all at once on the one GPU (1M steps, WALL s each)
 #   bash benchmarks/gpu_calls.sh vmpo-par   # V-MPO std-bound A/B (experiments/vmpo_cheetah_std_ab.toml) + Brax PPO
+#   bash benchmarks/gpu_calls.sh mpo-speed  # (~6 min) one process: MPO's train rate on dmc:CheetahRun at 128 envs with 64
+#                                           # sequences of 8 and with 512 single transitions, and Brax SAC's, same ratio
 #   bash benchmarks/gpu_calls.sh startup    # (~6 min) seconds to the first evaluation, cold and warm caches, V-MPO
 #                                           # and MPO on dmc:CheetahRun (gpu preset); carry a flatbuffers wheel in .whl
 #                                           # (../shared/device/wheels.sh flatbuffers) or the program cache stays off
@@ -182,12 +184,18 @@ case "${1:-}" in
     python3 -m benchmarks.results_csv /tmp/sweep_vmpo --card "$card" --commit "$commit" --out "$out/vmpo_cheetahrun_{variant}.csv"
     python3 -m benchmarks.summarize_runs /tmp/sweep_vmpo | tee "$out/summary.txt"
     ;;
+  mpo-speed)
+    timeout 330 $MPO_SPS --peers sac --skip-ceiling --out "$out/sps_mpo_sac.json" >"$out/log_speed.txt" 2>&1
+    timeout 120 $MPO_SPS --skip-ceiling --set sequence_length=1 --set batch_sequences=512 --out "$out/sps_mpo_seq1.json" \
+      >>"$out/log_speed.txt" 2>&1
+    grep -E '^dmc|^task' "$out/log_speed.txt" || quiet "$out/log_speed.txt" 8
+    ;;
   startup)
     timeout 200 python3 -m benchmarks.startup --algo vmpo --env dmc:CheetahRun --preset gpu --steps 655360 \
       --cases cold,warm --out "$out/startup_vmpo_gpu.json" 2>&1 | grep -E '^(cold|warm)'
     timeout 170 python3 -m benchmarks.startup --algo mpo --env dmc:CheetahRun --preset gpu --steps 40192 \
       --cases cold,warm --out "$out/startup_mpo_gpu.json" 2>&1 | grep -E '^(cold|warm)'
     ;;
-  *) echo "usage: $0 startup|cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|vmpo-par" >&2; exit 2 ;;
+  *) echo "usage: $0 startup|mpo-speed|cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|vmpo-par" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"
