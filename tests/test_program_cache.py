@@ -119,8 +119,9 @@ def test_the_directory_is_pruned_to_its_cap_oldest_first(tmp_path):
 
 
 def test_a_trainer_chunk_from_the_cache_equals_the_jitted_chunk(tmp_path):
-    """MPO's init, train_chunk and evaluate on a builtin task, through the cache (stored, then
-    loaded by a second cache) and plain: the same state, metrics and evaluation."""
+    """MPO's init, train_chunk and evaluate on a builtin task: stored by one cache (exported, not
+    run), loaded by a second cache on a freshly built trainer, they give the jitted functions'
+    state, metrics and evaluation to the bit."""
     from mpo_jax.agents.mpo import MPOConfig, make_trainer
     from mpo_jax.envs import make_env
 
@@ -130,26 +131,33 @@ def test_a_trainer_chunk_from_the_cache_equals_the_jitted_chunk(tmp_path):
     def build():
         return make_trainer(config, make_env("builtin:pendulum", 4), make_env("builtin:pendulum", 2))
 
+    def wrapped(t):
+        cache = ProgramCache(tmp_path, {"algo": "mpo", "config": repr(config)})
+        return (cache.wrap("init", t.init), cache.wrap("train_chunk", t.train_chunk, True),
+                cache.wrap("evaluate", t.evaluate))
+
     plain = build()
     key, ekey = jax.random.PRNGKey(3), jax.random.PRNGKey(4)
     s0 = plain.init(key)
+    init, chunk, evaluate = wrapped(plain)
+    init._program((key,))  # export and store only
+    chunk._program((s0,))
     s1, m1 = plain.train_chunk(s0)
+    evaluate._program((s1, ekey))
     e1 = plain.evaluate(s1, ekey)
     ref = jax.device_get((s1, m1, e1))
-    for round_ in range(2):
-        t = build()
-        cache = ProgramCache(tmp_path, {"algo": "mpo", "config": repr(config)})
-        init, chunk, evaluate = (cache.wrap("init", t.init), cache.wrap("train_chunk", t.train_chunk, True),
-                                 cache.wrap("evaluate", t.evaluate))
-        s = init(key)
-        chunk.precompile(s)
-        s, m = chunk(s)
-        e = evaluate(s, ekey)
-        assert (init.hits, chunk.hits, evaluate.hits) == ((0, 0, 0) if round_ == 0 else (1, 1, 1))
-        got = jax.device_get((s, m, e))
-        assert jax.tree.structure(got) == jax.tree.structure(ref)
-        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
-            np.testing.assert_array_equal(a, b)
+    assert len(list(tmp_path.glob("*.program"))) == 3
+
+    init, chunk, evaluate = wrapped(build())
+    s = init(key)
+    chunk.precompile(s)
+    s, m = chunk(s)
+    e = evaluate(s, ekey)
+    assert (init.hits, chunk.hits, evaluate.hits) == (1, 1, 1)
+    got = jax.device_get((s, m, e))
+    assert jax.tree.structure(got) == jax.tree.structure(ref)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_the_signature_does_not_depend_on_object_addresses_in_static_node_data():
