@@ -17,6 +17,34 @@ import jax.numpy as jnp
 from mpo_jax.networks import LayerNormMLP
 
 
+def build_heads(module: nn.Module) -> None:
+    """The value head ``head`` (``num_tasks`` outputs) and the policy head (``logits``, or ``mean``
+    and ``std``) of a V-MPO network; called from its ``setup``. The names are parameter-tree keys."""
+    module.head = nn.Dense(module.num_tasks)
+    small = nn.initializers.variance_scaling(1e-2, "fan_in", "uniform")
+    if module.discrete:
+        module.logits = nn.Dense(module.num_outputs, kernel_init=small)
+    else:
+        module.mean = nn.Dense(module.num_outputs, kernel_init=small)
+        module.std = nn.Dense(module.num_outputs, kernel_init=small)
+
+
+def policy_output(module: nn.Module, h):
+    """``logits``, or ``(mean, std)`` with the std ``init_std`` at a zero pre-activation, of the
+    heads :func:`build_heads` made, at features ``h``."""
+    if module.discrete:
+        return module.logits(h)
+    std = nn.softplus(module.std(h)) * (module.init_std / nn.softplus(0.0)) + module.min_std
+    mean = module.mean(h)
+    return (jnp.tanh(mean) if module.tanh_mean else mean), std
+
+
+def value_output(module: nn.Module, h):
+    """The value head at ``h``: ``[...]`` for one task, ``[..., num_tasks]`` for several."""
+    value = module.head(h)
+    return value[..., 0] if module.num_tasks == 1 else value
+
+
 class VMPONet(nn.Module):
     """Policy and value in one module: separate torsos, or one shared torso.
 
@@ -43,20 +71,10 @@ class VMPONet(nn.Module):
         else:
             self.policy_torso = LayerNormMLP(self.policy_hidden_sizes, self.activation)
             self.value_torso = LayerNormMLP(self.value_hidden_sizes, self.activation)
-        self.head = nn.Dense(self.num_tasks)
-        small = nn.initializers.variance_scaling(1e-2, "fan_in", "uniform")
-        if self.discrete:
-            self.logits = nn.Dense(self.num_outputs, kernel_init=small)
-        else:
-            self.mean = nn.Dense(self.num_outputs, kernel_init=small)
-            self.std = nn.Dense(self.num_outputs, kernel_init=small)
+        build_heads(self)
 
     def _policy_head(self, h):
-        if self.discrete:
-            return self.logits(h)
-        std = nn.softplus(self.std(h)) * (self.init_std / nn.softplus(0.0)) + self.min_std
-        mean = self.mean(h)
-        return (jnp.tanh(mean) if self.tanh_mean else mean), std
+        return policy_output(self, h)
 
     def policy(self, obs):
         """The policy output alone: with separate torsos the value torso is not run
@@ -64,8 +82,7 @@ class VMPONet(nn.Module):
         return self._policy_head(self.torso(obs) if self.shared_torso else self.policy_torso(obs))
 
     def _value_head(self, h):
-        value = self.head(h)
-        return value[..., 0] if self.num_tasks == 1 else value
+        return value_output(self, h)
 
     def value(self, obs):
         return self._value_head(self.torso(obs) if self.shared_torso else self.value_torso(obs))

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from mpo_jax.networks import LayerNormMLP
+from mpo_jax.agents.vmpo.networks import build_heads, policy_output, value_output
 from mpo_jax.envs.evaluation import evaluate_episodes
 
 
@@ -103,13 +104,7 @@ class RecurrentVMPONet(nn.Module):
     def setup(self):
         self.torso = LayerNormMLP(self.hidden_sizes, self.activation)
         self.core = nn.OptimizedLSTMCell(self.lstm_size)
-        self.head = nn.Dense(self.num_tasks)
-        small = nn.initializers.variance_scaling(1e-2, "fan_in", "uniform")
-        if self.discrete:
-            self.logits = nn.Dense(self.num_outputs, kernel_init=small)
-        else:
-            self.mean = nn.Dense(self.num_outputs, kernel_init=small)
-            self.std = nn.Dense(self.num_outputs, kernel_init=small)
+        build_heads(self)
 
     def features(self, obs):
         """Torso features ``[..., F]`` of normalised observations (no recurrence)."""
@@ -122,14 +117,7 @@ class RecurrentVMPONet(nn.Module):
 
     def heads(self, h):
         """``(policy_out, value)`` of LSTM outputs ``h [..., H]``."""
-        if self.discrete:
-            policy = self.logits(h)
-        else:
-            std = nn.softplus(self.std(h)) * (self.init_std / nn.softplus(0.0)) + self.min_std
-            mean = self.mean(h)
-            policy = (jnp.tanh(mean) if self.tanh_mean else mean), std
-        value = self.head(h)
-        return policy, (value[..., 0] if self.num_tasks == 1 else value)
+        return policy_output(self, h), value_output(self, h)
 
     def __call__(self, core: CoreState, obs):
         """One acting step: ``(policy_out, value, new_lstm_carry)`` (the carry before any reset)."""
