@@ -23,6 +23,16 @@ experts (behaviour cloning data); later iterations roll out:
   learner would do (so the visited states are the learner's) while still
   heading for low cost, and it is the teacher, not the learner, that runs.
   Labels are still the unregularised expert's.
+
+``expert="mpc"`` replaces the per-condition iLQR controllers with one
+receding-horizon iLQR controller (:func:`mpc.make_ilqr_mpc`) for all states: in
+every rollout it runs "in the shadow" of the policy that drives the system (the
+β-mixture above), replanning from each visited state, warm-started from its own
+shifted plan, and its first action is that state's label. An iLQR expert's
+label depends on the time step and on which condition's trajectory it was
+solved around, so on the pendulum swing-up the same state gets different labels
+and no function of the state fits them all; MPC's depends (up to its warm
+start) on the state alone. Only ``method="dagger"`` takes it.
 """
 
 from __future__ import annotations
@@ -37,12 +47,14 @@ from jax import lax
 
 from mpo_jax.control import kl_lqr
 from mpo_jax.control import linear_gaussian as lg
+from mpo_jax.control import mpc
 from mpo_jax.control.gps import PolicyMean, linearise_policy, policy_rollout_cost
 from mpo_jax.control.ilqr import ILQRConfig, make_ilqr
 from mpo_jax.control.lqr_flm import quadratise_cost, to_linear_gaussian
 from mpo_jax.control.tasks import ControlProblem, trajectory_cost
 
 METHODS = ("dagger", "plato")
+EXPERTS = ("ilqr", "mpc")
 
 
 class DAggerConfig(NamedTuple):
@@ -61,7 +73,13 @@ class DAggerConfig(NamedTuple):
       learning_rate: Adam's step.
       sgd_steps: Adam steps per iteration.
       batch_size: rows per Adam step, drawn uniformly from the filled dataset.
-      ilqr_iterations: iterations of each expert's iLQR solve.
+      ilqr_iterations: iterations of each expert's iLQR solve (``expert="ilqr"``).
+      expert: ``"ilqr"`` (one iLQR controller per condition, solved once) or
+        ``"mpc"`` (receding-horizon iLQR run alongside every rollout; ``method="dagger"`` only).
+      mpc: the receding-horizon controller's :class:`mpc.MPCConfig` (``expert="mpc"``);
+        None is ``MPCConfig()`` (planning over the problem's horizon).
+      angle_dims: state dimensions the learner sees as ``(sin, cos)`` instead of the raw
+        angle (the swing-up angles are not wrapped); ``()`` feeds it the state itself.
     """
 
     method: str = "dagger"
@@ -76,6 +94,9 @@ class DAggerConfig(NamedTuple):
     sgd_steps: int = 300
     batch_size: int = 512
     ilqr_iterations: int = 100
+    expert: str = "ilqr"
+    mpc: mpc.MPCConfig | None = None
+    angle_dims: Sequence[int] = ()
 
 
 class DAggerState(NamedTuple):
@@ -110,7 +131,8 @@ class DAggerMetrics(NamedTuple):
 
 class Experts(NamedTuple):
     """The iLQR experts: ``controller`` (:class:`lg.LinearGaussianController`, leading ``M``),
-    ``cost [M]`` and the trajectories ``xs [M, T + 1, X]``, ``us [M, T, U]``."""
+    ``cost [M]`` and the trajectories ``xs [M, T + 1, X]``, ``us [M, T, U]``. For the MPC
+    expert ``controller`` is None and the rest is its closed loop from each condition."""
 
     controller: lg.LinearGaussianController
     cost: jax.Array
@@ -131,6 +153,48 @@ def solve_experts(problem: ControlProblem, conditions: jax.Array, iterations: in
     result = jax.jit(jax.vmap(lambda x0: solve(x0, us_init)))(conditions)
     controller = jax.vmap(lg.controller_from_ilqr)(result)
     return Experts(controller=controller, cost=result.cost, xs=result.xs, us=result.us)
+
+
+def mpc_expert(problem: ControlProblem, config: mpc.MPCConfig | None = None,
+               key: jax.Array | None = None) -> tuple[mpc.Controller, jax.Array]:
+    """The receding-horizon iLQR expert: ``(controller, us_init [H, U])``, the cold start
+    of every rollout's plan (small random controls, as :func:`solve_experts`)."""
+    controller = mpc.make_ilqr_mpc(problem, mpc.MPCConfig() if config is None else config)
+    key = jax.random.PRNGKey(0) if key is None else key
+    return controller, 0.1 * jax.random.normal(key, (controller.horizon, problem.action_size))
+
+
+def solve_mpc_experts(problem: ControlProblem, conditions: jax.Array, config: mpc.MPCConfig | None = None,
+                      key: jax.Array | None = None) -> Experts:
+    """The MPC expert's own closed loop of ``problem.horizon`` steps from every condition
+    (vmapped); ``controller`` is None."""
+    controller, us_init = mpc_expert(problem, config, key)
+    run = mpc.make_closed_loop(problem, controller, problem.horizon)
+    result = jax.jit(jax.vmap(lambda x0: run(x0, us_init, jax.random.PRNGKey(0))))(conditions)
+    return Experts(controller=None, cost=result.cost, xs=result.xs, us=result.us)
+
+
+def shadow_rollout(problem: ControlProblem, controller: mpc.Controller, us_init: jax.Array, policy, x0: jax.Array,
+                   beta: float | jax.Array, key: jax.Array):
+    """One rollout of the β-mixture of the MPC expert and ``policy(x)``, labelled by the expert.
+
+    The expert plans from every visited state (warm-started from its own shifted plan,
+    whichever action was applied); with probability ``β`` its first action drives the
+    system, else the policy's. Returns ``(xs [T + 1, X], us [T, U] applied, labels [T, U])``,
+    ``labels[t]`` the expert's action at ``xs[t]``.
+    """
+
+    def one_step(carry, inputs):
+        x, plan = carry
+        t, k = inputs
+        label, plan, _ = controller.step(plan, x, None)
+        u = jnp.where(jax.random.uniform(k) < beta, label, policy(x))
+        return (problem.dynamics(x, u, t), plan), (x, u, label)
+
+    T = problem.horizon
+    (x_last, _), (xs, us, labels) = lax.scan(one_step, (x0, controller.init(x0, us_init, None)),
+                                             (jnp.arange(T), jax.random.split(key, T)))
+    return jnp.concatenate([xs, x_last[None]]), us, labels
 
 
 def expert_labels(controller: lg.LinearGaussianController, xs: jax.Array) -> jax.Array:
@@ -178,6 +242,12 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
     """
     if config.method not in METHODS:
         raise ValueError(f"DAggerConfig.method {config.method!r} is unknown; allowed: {', '.join(METHODS)}")
+    if config.expert not in EXPERTS:
+        raise ValueError(f"DAggerConfig.expert {config.expert!r} is unknown; allowed: {', '.join(EXPERTS)}")
+    if config.expert == "mpc" and config.method != "dagger":
+        raise ValueError(f"DAggerConfig.expert='mpc' is for method='dagger' only, got method={config.method!r}")
+    if config.mpc is not None and not isinstance(config.mpc, mpc.MPCConfig):
+        raise ValueError(f"DAggerConfig.mpc must be an MPCConfig or None, got {type(config.mpc).__name__}")
     conditions = jnp.asarray(conditions, jnp.float32)
     if conditions.ndim != 2 or conditions.shape[1] != problem.state_size:
         raise ValueError(f"conditions must have shape [M, {problem.state_size}] (initial states), "
@@ -194,17 +264,32 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
     for name in ("plato_lambda", "plato_policy_std", "learning_rate"):
         if not getattr(config, name) > 0:
             raise ValueError(f"DAggerConfig.{name} must be > 0, got {getattr(config, name)}")
-    experts = solve_experts(problem, conditions, config.ilqr_iterations)
+    if config.expert == "mpc":
+        controller, us_init = mpc_expert(problem, config.mpc)
+        experts = solve_mpc_experts(problem, conditions, config.mpc)
+    else:
+        experts = solve_experts(problem, conditions, config.ilqr_iterations)
     if config.method == "plato":  # the exact local models around the (fixed) expert trajectories
         expert_models = jax.jit(jax.vmap(lambda xs, us: local_model(problem, xs, us)))(experts.xs, experts.us)
     net = PolicyMean(tuple(config.hidden_sizes), U)
     optimiser = optax.adam(config.learning_rate)
 
+    angle_dims = tuple(int(d) for d in config.angle_dims)
+    if any(not 0 <= d < X for d in angle_dims) or len(set(angle_dims)) != len(angle_dims):
+        raise ValueError(f"DAggerConfig.angle_dims={config.angle_dims!r} must be distinct state dimensions in [0, {X})")
+    others = tuple(d for d in range(X) if d not in angle_dims)
+
+    def features(x):
+        if not angle_dims:
+            return x
+        angles = x[jnp.array(angle_dims)]
+        return jnp.concatenate([x[jnp.array(others, jnp.int32)], jnp.sin(angles), jnp.cos(angles)])
+
     def mean_fn(params, x):
-        return net.apply(params, x)
+        return net.apply(params, features(x))
 
     def init(key) -> DAggerState:
-        params = net.init(key, jnp.zeros((X,)))
+        params = net.init(key, features(jnp.zeros((X,))))
         return DAggerState(params=params, opt_state=optimiser.init(params),
                            obs=jnp.zeros((config.capacity, X)), labels=jnp.zeros((config.capacity, U)),
                            filled=jnp.zeros((), jnp.int32), cursor=jnp.zeros((), jnp.int32),
@@ -229,7 +314,13 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
         first = state.iteration == 0
         beta = jnp.where(first, 1.0, config.beta_decay ** state.iteration.astype(jnp.float32))
         roll_keys = jax.random.split(k_roll, M * N).reshape(M, N, -1)
-        if config.method == "dagger":
+        labels = None
+        if config.expert == "mpc":
+            xs, us, labels = jax.vmap(lambda ks, x0s_i: jax.vmap(lambda k, x0: shadow_rollout(
+                problem, controller, us_init, lambda x: mean_fn(state.params, x), x0, beta, k))(ks, x0s_i))(
+                roll_keys, x0s)
+            teacher_kl = jnp.zeros(())
+        elif config.method == "dagger":
             xs, us = jax.vmap(lambda ks, e, x0s_i: jax.vmap(
                 lambda k, x0: mixture_rollout(k, state.params, e, x0, beta))(ks, x0s_i))(
                 roll_keys, experts.controller, x0s)
@@ -256,8 +347,9 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
             xs, us = lax.cond(first, run_experts, run_teachers, None)
             beta = jnp.where(first, 1.0, 0.0)
         rollout_cost = jnp.mean(jax.vmap(jax.vmap(lambda xs_n, us_n: trajectory_cost(problem, xs_n, us_n)))(xs, us))
-        labels = jax.vmap(lambda e, xs_i: jax.vmap(lambda x: expert_labels(e, x))(xs_i))(
-            experts.controller, xs[:, :, :-1])
+        if labels is None:
+            labels = jax.vmap(lambda e, xs_i: jax.vmap(lambda x: expert_labels(e, x))(xs_i))(
+                experts.controller, xs[:, :, :-1])
         # Aggregate: write this iteration's rows at the cursor (wrapping once the dataset is full).
         idx = (state.cursor + jnp.arange(rows)) % config.capacity
         obs = state.obs.at[idx].set(xs[:, :, :-1].reshape(rows, X))
