@@ -44,6 +44,7 @@ from mpo_jax.runs.metrics import MetricsWriter, first_non_finite
 from mpo_jax.runs.run_dir import RunPaths, check_new_run_dir, claim_run_dir, default_run_dir, versions, write_json
 
 METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato", "mpc", "mppi", "mbmpc")
+FRESH_STARTS = 8  # dagger: starts besides the conditions its summary compares learner and expert on
 SAMPLED = ("lqr-flm", "gps")  # methods that fit dynamics to rollouts
 RECEDING = ("mpc", "mppi")  # closed-loop receding-horizon control
 # --env name -> (module of mpo_jax.control, problem constructor). ``mjx:`` problems
@@ -80,6 +81,19 @@ class ControlRunConfig:
     # resolved in __post_init__.
     conditions: int | None = None
     condition_spread: float = 0.3  # gps, dagger, plato, mpc, mppi, mbmpc: std of those draws around the task's x0
+    # dagger: "ilqr" (one iLQR controller per condition) or "mpc" (receding-horizon iLQR labelling every
+    # visited state); plan_horizon / plan_iterations: that MPC's horizon (None = --horizon) and iLQR
+    # iterations a step; warm_start: whether it warm-starts from its shifted plan.
+    expert: str = "ilqr"
+    plan_horizon: int | None = None
+    plan_iterations: int = 2
+    warm_start: bool = True
+    policy_start: bool = False  # dagger --expert mpc: see DAggerConfig.mpc_policy_start
+    angle_inputs: bool = False  # dagger, plato: the learner sees (sin, cos) of the task's angles
+    hidden_sizes: tuple[int, ...] = (32, 32)  # dagger, plato: the learner's hidden layers
+    sgd_steps: int = 300  # dagger, plato: Adam steps per iteration
+    beta_decay: float = 0.5  # dagger: the expert's probability in iteration k is beta_decay^k
+    initial_state_std: float = 0.05  # dagger, plato: std of each rollout's start around its condition
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -109,6 +123,15 @@ class ControlRunConfig:
                 raise UsageError(f"samples x horizon = {self.num_samples} x {self.horizon} transitions are fewer than "
                                  f"the {components} mixture components of {self.method}'s dynamics prior; allowed: "
                                  f"samples x horizon >= {components}")
+        if self.expert not in ("ilqr", "mpc"):
+            raise UsageError(f"unknown expert {self.expert!r}; allowed: ilqr, mpc")
+        if self.expert == "mpc" and self.method != "dagger":
+            raise UsageError(f"--expert mpc is for --method dagger only, got --method {self.method}")
+        if self.method in ("dagger", "plato"):
+            try:
+                dagger_config(self)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
         if self.method in RECEDING:
             try:
                 planner_config(self)
@@ -157,6 +180,24 @@ def model_based_config(config: ControlRunConfig):
         rounds=config.iterations, random_rollouts=config.num_samples, starts=config.conditions,
         initial_state_std=config.condition_spread, mpc=mpc.MPCConfig(horizon=config.horizon),
         model=dynamics_model.ModelConfig(angle_dims=ANGLE_DIMS.get(config.env, ())))
+
+
+def dagger_config(config: ControlRunConfig):
+    """The :class:`mpo_jax.control.dagger.DAggerConfig` of a ``dagger`` / ``plato`` run."""
+    from mpo_jax.control import dagger, mpc
+
+    per_iteration = config.conditions * config.num_samples * config.horizon
+    planner = (mpc.MPCConfig(horizon=config.plan_horizon, iterations=config.plan_iterations)
+               if config.expert == "mpc" else None)
+    if not 0 <= config.beta_decay <= 1 or not config.initial_state_std >= 0 or config.sgd_steps < 1:
+        raise ValueError("beta_decay must be in [0, 1], initial_state_std >= 0 and sgd_steps >= 1")
+    return dagger.DAggerConfig(method=config.method, num_samples=config.num_samples,
+                               capacity=max(dagger.DAggerConfig().capacity, per_iteration * config.iterations),
+                               expert=config.expert, mpc=planner, mpc_warm_start=config.warm_start,
+                               mpc_policy_start=config.policy_start,
+                               angle_dims=ANGLE_DIMS.get(config.env, ()) if config.angle_inputs else (),
+                               hidden_sizes=tuple(config.hidden_sizes), sgd_steps=config.sgd_steps,
+                               beta_decay=config.beta_decay, initial_state_std=config.initial_state_std)
 
 
 def planner_config(config: ControlRunConfig):
@@ -277,9 +318,8 @@ def _dagger_records(config: ControlRunConfig):
 
     problem, conditions, k_init, key = _conditions(config)
     per_iteration = config.conditions * config.num_samples * problem.horizon
-    dagger_config = dagger.DAggerConfig(method=config.method, num_samples=config.num_samples,
-                                        capacity=max(dagger.DAggerConfig().capacity, per_iteration * config.iterations))
-    init, step, mean_fn, experts = dagger.make_dagger(problem, conditions, dagger_config)
+    run_config = dagger_config(config)
+    init, step, mean_fn, experts = dagger.make_dagger(problem, conditions, run_config)
     step = jax.jit(step)
     state = init(k_init)
     for i in range(config.iterations):
@@ -290,8 +330,25 @@ def _dagger_records(config: ControlRunConfig):
                "control/expert_cost": float(m.expert_cost), "control/rollout_cost": float(m.rollout_cost),
                "control/loss": float(m.loss), "control/dataset_size": float(m.dataset_size),
                "control/beta": float(m.beta), "control/teacher_kl": float(m.teacher_kl)}
-    summary = _policy_summary(config, problem, conditions, lambda x: mean_fn(state.params, x))
+    policy = lambda x: mean_fn(state.params, x)  # noqa: E731
+    summary = _policy_summary(config, problem, conditions, policy)
     summary["summary"]["expert_cost_per_condition"] = [float(c) for c in jax.device_get(experts.cost)]
+    summary["summary"]["expert_labels"] = config.iterations * per_iteration
+    if config.method == "dagger":  # fresh starts: drawn around x0 as the conditions are, with another key
+        from mpo_jax.control.gps import default_conditions, policy_rollout_cost
+
+        fresh = default_conditions(problem, FRESH_STARTS + 1, config.condition_spread,
+                                   jax.random.fold_in(jax.random.PRNGKey(config.seed), 1))[1:]
+        if config.expert == "mpc":
+            fresh_experts = dagger.solve_mpc_experts(problem, fresh, run_config.mpc,
+                                                     warm_start=run_config.mpc_warm_start)
+        else:
+            fresh_experts = dagger.solve_experts(problem, fresh, run_config.ilqr_iterations)
+        summary["summary"].update(
+            fresh_starts=[[float(v) for v in c] for c in jax.device_get(fresh)],
+            policy_cost_per_fresh_start=[float(c) for c in jax.device_get(
+                jax.vmap(lambda x0: policy_rollout_cost(problem, policy, x0))(fresh))],
+            expert_cost_per_fresh_start=[float(c) for c in jax.device_get(fresh_experts.cost)])
     yield summary
 
 

@@ -158,6 +158,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gps, dagger, plato: initial states the policy is trained from (default 4); mpc, mppi: "
                         "starts controlled as one vmapped batch (default 1); mbmpc: closed-loop starts per round "
                         "(default 4)")
+    c.add_argument("--expert", default=None, choices=("ilqr", "mpc"),
+                   help="dagger: the expert labelling the visited states: ilqr (one iLQR controller per "
+                        "condition, the default) or mpc (receding-horizon iLQR re-planning from every state)")
+    c.add_argument("--plan-horizon", type=_count, default=None, metavar="H",
+                   help="dagger --expert mpc: the MPC expert's planning horizon (default: --horizon)")
+    c.add_argument("--plan-iterations", type=_count, default=None, metavar="N",
+                   help="dagger --expert mpc: iLQR iterations per control step (default 2)")
+    c.add_argument("--cold-plans", action="store_true", default=None,
+                   help="dagger --expert mpc: plan every step afresh instead of from the shifted plan")
+    c.add_argument("--policy-start", action="store_true", default=None,
+                   help="dagger --expert mpc: from iteration 1 on, warm-start each step from the cheaper of the "
+                        "expert's shifted plan and the learner's own plan from the state")
+    c.add_argument("--angle-inputs", action="store_true", default=None,
+                   help="dagger, plato: the learner sees (sin, cos) of the task's angles")
+    c.add_argument("--hidden", type=lambda v: tuple(int(h) for h in v.split(",") if h), default=None,
+                   metavar="H1,H2", help="dagger, plato: the learner's hidden layers (default 32,32; '' linear)")
+    c.add_argument("--sgd-steps", type=_count, default=None, metavar="N",
+                   help="dagger, plato: Adam steps per iteration (default 300)")
+    c.add_argument("--beta-decay", type=float, default=None,
+                   help="dagger: the expert's probability in iteration k is beta_decay^k (default 0.5)")
+    c.add_argument("--start-std", type=float, default=None,
+                   help="dagger, plato: std of each rollout's start around its condition (default 0.05)")
     c.add_argument("--out", metavar="DIR", help="run directory (must be new or empty)")
     w = sub.add_parser("sweep", help="train every run of a sweep file (grid / random axes, tasks, seeds)",
                        description="Train a sweep: vmapped batches where configs differ only in seed and float "
@@ -400,7 +422,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                        ("--fixed-epsilon", "adapt_epsilon", None if args.fixed_epsilon is None else False,
                         ("lqr-flm",)),
                        ("--conditions", "conditions", args.conditions,
-                        ("gps", "dagger", "plato", "mpc", "mppi", "mbmpc"))]
+                        ("gps", "dagger", "plato", "mpc", "mppi", "mbmpc")),
+                       ("--expert", "expert", args.expert, ("dagger",)),
+                       ("--plan-horizon", "plan_horizon", args.plan_horizon, ("dagger",)),
+                       ("--plan-iterations", "plan_iterations", args.plan_iterations, ("dagger",)),
+                       ("--cold-plans", "warm_start", None if args.cold_plans is None else False, ("dagger",)),
+                       ("--policy-start", "policy_start", args.policy_start, ("dagger",)),
+                       ("--angle-inputs", "angle_inputs", args.angle_inputs, ("dagger", "plato")),
+                       ("--hidden", "hidden_sizes", args.hidden, ("dagger", "plato")),
+                       ("--sgd-steps", "sgd_steps", args.sgd_steps, ("dagger", "plato")),
+                       ("--beta-decay", "beta_decay", args.beta_decay, ("dagger",)),
+                       ("--start-std", "initial_state_std", args.start_std, ("dagger", "plato"))]
             given = [option for option in options if option[2] is not None]
             refused = [option for option in given if args.method in METHODS and args.method not in option[3]]
             if refused:

@@ -78,6 +78,11 @@ class DAggerConfig(NamedTuple):
         ``"mpc"`` (receding-horizon iLQR run alongside every rollout; ``method="dagger"`` only).
       mpc: the receding-horizon controller's :class:`mpc.MPCConfig` (``expert="mpc"``);
         None is ``MPCConfig()`` (planning over the problem's horizon).
+      mpc_warm_start: the MPC expert warm-starts every step from its shifted plan (True)
+        or plans afresh from small random controls (False; see :func:`mpc_expert`).
+      mpc_policy_start: from iteration 1 on, the MPC expert warm-starts each step from the
+        cheaper of its shifted plan and the learner's own plan from the state
+        (:func:`shadow_rollout`).
       angle_dims: state dimensions the learner sees as ``(sin, cos)`` instead of the raw
         angle (the swing-up angles are not wrapped); ``()`` feeds it the state itself.
     """
@@ -97,6 +102,8 @@ class DAggerConfig(NamedTuple):
     expert: str = "ilqr"
     mpc: mpc.MPCConfig | None = None
     angle_dims: Sequence[int] = ()
+    mpc_warm_start: bool = True
+    mpc_policy_start: bool = False
 
 
 class DAggerState(NamedTuple):
@@ -155,38 +162,68 @@ def solve_experts(problem: ControlProblem, conditions: jax.Array, iterations: in
     return Experts(controller=controller, cost=result.cost, xs=result.xs, us=result.us)
 
 
-def mpc_expert(problem: ControlProblem, config: mpc.MPCConfig | None = None,
-               key: jax.Array | None = None) -> tuple[mpc.Controller, jax.Array]:
+def mpc_expert(problem: ControlProblem, config: mpc.MPCConfig | None = None, key: jax.Array | None = None,
+               warm_start: bool = True) -> tuple[mpc.Controller, jax.Array]:
     """The receding-horizon iLQR expert: ``(controller, us_init [H, U])``, the cold start
-    of every rollout's plan (small random controls, as :func:`solve_experts`)."""
+    of every rollout's plan (small random controls, as :func:`solve_experts`).
+
+    ``warm_start=False`` plans every step afresh from ``us_init`` (``initial_iterations``
+    then ``iterations`` iLQR iterations), so its action is a function of the state alone;
+    a warm-started plan also remembers the way it meant to go.
+    """
     controller = mpc.make_ilqr_mpc(problem, mpc.MPCConfig() if config is None else config)
     key = jax.random.PRNGKey(0) if key is None else key
-    return controller, 0.1 * jax.random.normal(key, (controller.horizon, problem.action_size))
+    us_init = 0.1 * jax.random.normal(key, (controller.horizon, problem.action_size))
+    if warm_start:
+        return controller, us_init
+
+    def step(state, x, key=None):
+        return controller.step(controller.init(x, us_init, key), x, key)
+
+    return mpc.Controller(init=lambda x0, us, key=None: mpc.PlanState(us=us), step=step,
+                          horizon=controller.horizon), us_init
 
 
 def solve_mpc_experts(problem: ControlProblem, conditions: jax.Array, config: mpc.MPCConfig | None = None,
-                      key: jax.Array | None = None) -> Experts:
+                      key: jax.Array | None = None, warm_start: bool = True) -> Experts:
     """The MPC expert's own closed loop of ``problem.horizon`` steps from every condition
     (vmapped); ``controller`` is None."""
-    controller, us_init = mpc_expert(problem, config, key)
+    controller, us_init = mpc_expert(problem, config, key, warm_start)
     run = mpc.make_closed_loop(problem, controller, problem.horizon)
     result = jax.jit(jax.vmap(lambda x0: run(x0, us_init, jax.random.PRNGKey(0))))(conditions)
     return Experts(controller=None, cost=result.cost, xs=result.xs, us=result.us)
 
 
+def policy_plan(problem: ControlProblem, policy, x: jax.Array, horizon: int) -> jax.Array:
+    """The actions ``[H, U]`` of ``policy`` run for ``horizon`` steps on the model from ``x``."""
+
+    def step(x, t):
+        u = policy(x)
+        return problem.dynamics(x, u, t), u
+
+    return lax.scan(step, x, jnp.arange(horizon))[1]
+
+
 def shadow_rollout(problem: ControlProblem, controller: mpc.Controller, us_init: jax.Array, policy, x0: jax.Array,
-                   beta: float | jax.Array, key: jax.Array):
+                   beta: float | jax.Array, key: jax.Array, policy_start: bool | jax.Array = False):
     """One rollout of the β-mixture of the MPC expert and ``policy(x)``, labelled by the expert.
 
     The expert plans from every visited state (warm-started from its own shifted plan,
     whichever action was applied); with probability ``β`` its first action drives the
     system, else the policy's. Returns ``(xs [T + 1, X], us [T, U] applied, labels [T, U])``,
-    ``labels[t]`` the expert's action at ``xs[t]``.
+    ``labels[t]`` the expert's action at ``xs[t]``. ``policy_start`` warm-starts each step
+    from the policy's own plan from the state instead where that costs the model less (the
+    expert then refines the way the policy goes rather than the way it meant to go itself).
     """
 
     def one_step(carry, inputs):
         x, plan = carry
         t, k = inputs
+        if policy_start is not False:  # the cheaper of the expert's shifted plan and the policy's own plan from x
+            own = policy_plan(problem, policy, x, controller.horizon)
+            keep = jnp.logical_or(jnp.logical_not(policy_start),
+                                  mpc.rollout_cost(problem, x, plan.us) <= mpc.rollout_cost(problem, x, own))
+            plan = mpc.PlanState(us=jnp.where(keep, plan.us, own))
         label, plan, _ = controller.step(plan, x, None)
         u = jnp.where(jax.random.uniform(k) < beta, label, policy(x))
         return (problem.dynamics(x, u, t), plan), (x, u, label)
@@ -265,8 +302,8 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
         if not getattr(config, name) > 0:
             raise ValueError(f"DAggerConfig.{name} must be > 0, got {getattr(config, name)}")
     if config.expert == "mpc":
-        controller, us_init = mpc_expert(problem, config.mpc)
-        experts = solve_mpc_experts(problem, conditions, config.mpc)
+        controller, us_init = mpc_expert(problem, config.mpc, warm_start=config.mpc_warm_start)
+        experts = solve_mpc_experts(problem, conditions, config.mpc, warm_start=config.mpc_warm_start)
     else:
         experts = solve_experts(problem, conditions, config.ilqr_iterations)
     if config.method == "plato":  # the exact local models around the (fixed) expert trajectories
@@ -317,7 +354,8 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
         labels = None
         if config.expert == "mpc":
             xs, us, labels = jax.vmap(lambda ks, x0s_i: jax.vmap(lambda k, x0: shadow_rollout(
-                problem, controller, us_init, lambda x: mean_fn(state.params, x), x0, beta, k))(ks, x0s_i))(
+                problem, controller, us_init, lambda x: mean_fn(state.params, x), x0, beta, k,
+                jnp.logical_not(first) if config.mpc_policy_start else False))(ks, x0s_i))(
                 roll_keys, x0s)
             teacher_kl = jnp.zeros(())
         elif config.method == "dagger":
