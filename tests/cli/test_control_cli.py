@@ -76,6 +76,25 @@ def test_imitation_of_ilqr_experts_through_the_cli(method, tmp_path):
     assert records[-1]["control/cost"] < 1.1 * records[-1]["control/expert_cost"]
 
 
+def test_dagger_with_the_mpc_expert_through_the_cli(tmp_path):
+    run = tmp_path / "mpc"
+    assert main(["control", "--method", "dagger", "--expert", "mpc", "--plan-horizon", "10", "--policy-start",
+                 "--env", "builtin:point_mass", "--horizon", "20", "--iterations", "3", "--conditions", "2",
+                 "--samples", "2", "--out", str(run)]) == 0
+    records = _records(run)
+    assert [r["control/dataset_size"] for r in records] == [80, 160, 240]
+    config = json.loads((run / "config.json").read_text())["control_config"]
+    assert (config["expert"], config["plan_horizon"], config["policy_start"]) == ("mpc", 10, True)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["expert_labels"] == 240
+    assert len(summary["fresh_starts"]) == len(summary["policy_cost_per_fresh_start"]) == 8
+    assert len(summary["expert_cost_per_fresh_start"]) == 8
+    # The expert's cost is its own closed loop's (MPC from each condition), as in the records.
+    assert math.isclose(sum(summary["expert_cost_per_condition"]) / 2, records[-1]["control/expert_cost"],
+                        rel_tol=1e-5)
+    assert records[-1]["control/cost"] < 1.1 * records[-1]["control/expert_cost"]
+
+
 def test_lqr_flm_lowers_the_sample_cost(tmp_path):
     run = tmp_path / "flm"
     assert main(["control", "--method", "lqr-flm", "--env", "builtin:point_mass", "--horizon", "30",
@@ -164,6 +183,11 @@ def test_receding_horizon_options_are_checked_before_compiling():
      "--conditions (gps/dagger/plato/mpc/mppi/mbmpc only): not an option of --method lqr-flm"),
     (["control", "--method", "dagger", "--epsilon", "0.5"],
      "--epsilon (lqr-flm/gps only): not an option of --method dagger"),
+    (["control", "--method", "plato", "--expert", "mpc"], "--expert (dagger only): not an option of --method plato"),
+    (["control", "--method", "mpc", "--plan-horizon", "10"],
+     "--plan-horizon (dagger only): not an option of --method mpc"),
+    (["control", "--method", "gps", "--angle-inputs"], "--angle-inputs (dagger/plato only): not an option of"),
+    (["control", "--method", "dagger", "--beta-decay", "2"], "beta_decay must be in [0, 1]"),
     (["control", "--method", "gps", "--fixed-epsilon"],
      "--fixed-epsilon (lqr-flm only): not an option of --method gps"),
     (["control", "--method", "gps", "--conditions", "0"], "conditions=0 is invalid; allowed: >= 1"),
