@@ -1,5 +1,5 @@
 """``mpo-jax control``: trajectory optimisation runs (iLQR, LQR with fitted local models,
-guided policy search, DAgger and PLATO with iLQR experts) and receding-horizon control
+guided policy search, DAgger and PLATO with iLQR experts, DAgger with an MPC expert) and receding-horizon control
 (iLQR-MPC, MPPI), and iLQR-MPC on a learned dynamics model (mbmpc).
 
 A run directory holds ``config.json``, ``metrics.jsonl`` (one record per
@@ -12,6 +12,11 @@ none, so there it counts iterations. GPS's ``control/cost`` is its global policy
 controllers' is ``control/local_cost``; so is DAgger's and PLATO's learner's (the
 experts' is ``control/expert_cost``), and their ``env_steps`` count iterations x
 conditions x rollouts x horizon as GPS's do.
+``--expert mpc`` gives DAgger the receding-horizon iLQR expert of
+:mod:`mpo_jax.control.dagger` (``--plan-horizon``, ``--plan-iterations``, ``--cold-plans``,
+``--policy-start``); a DAgger summary also holds the learner's and the expert's costs from 8
+fresh starts drawn around x0 as the conditions are, and ``expert_labels``, the labels
+trained on.
 
 ``mpc`` and ``mppi`` (:mod:`mpo_jax.control.mpc`) run the closed loop instead: every
 control step plans ``--horizon`` steps ahead from the current state and applies the

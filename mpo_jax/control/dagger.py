@@ -1,4 +1,4 @@
-"""Imitating local controllers: DAgger and PLATO with iLQR experts.
+"""Imitating local controllers: DAgger and PLATO with iLQR experts, DAgger with an MPC expert.
 
 Shape legend:
   M  conditions (initial states);  N  rollouts per condition;  T  horizon;
