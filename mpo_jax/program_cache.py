@@ -250,6 +250,14 @@ def _refuse(obj: Any) -> Any:
                      "which is not JSON-serialisable")
 
 
+def _matches(in_avals: Any, leaves: list) -> bool:
+    """Whether an exported program's input avals are the shapes and dtypes of ``leaves``."""
+    if len(in_avals) != len(leaves):
+        return False
+    return all(tuple(a.shape) == tuple(jax.typeof(x).shape) and a.dtype == jax.typeof(x).dtype
+               for a, x in zip(in_avals, leaves))
+
+
 class CachedProgram:
     """``fn`` (a jitted function) with its traced program loaded from, or stored into, a
     :class:`ProgramCache`. Call it as ``fn``; :meth:`precompile` loads or builds and compiles the
@@ -272,6 +280,14 @@ class CachedProgram:
         leaves, in_tree = jax.tree.flatten(args)
         path = self.cache.path(self.name, args)
         loaded = self.cache.load(path)
+        if loaded is not None and not _matches(loaded[0].in_avals, leaves):
+            self.cache.note_once("mismatch", f"program cache: {path.name} was stored for other argument "
+                                             "shapes; removed, tracing instead")
+            try:
+                path.unlink()
+            except OSError:
+                pass
+            loaded = None
         if loaded is not None:
             exported, out_tree = loaded
             self.hits += 1

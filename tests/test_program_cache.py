@@ -182,3 +182,20 @@ def test_the_signature_does_not_depend_on_object_addresses_in_static_node_data()
 
     a, b = program_cache._signature((tree_of(Box()),)), program_cache._signature((tree_of(Box()),))
     assert a == b and "0x" not in a
+
+
+def test_a_program_file_stored_for_other_shapes_is_not_called(tmp_path, monkeypatch):
+    """Should a file under this key hold a program of other input shapes (a key that failed to
+    separate them), it is removed and the function traced, not called with the wrong arguments."""
+    fn, _ = _counted()
+    key = jax.random.PRNGKey(0)
+    small = {"x": jnp.zeros((1, 3)), "n": jnp.asarray(0, jnp.int32)}
+    ProgramCache(tmp_path, {"run": "a"}).wrap("step", fn)(small, key)
+    (stored,) = tmp_path.glob("*.program")
+    monkeypatch.setattr(program_cache, "_signature", lambda args: "one signature for all")
+    cache = ProgramCache(tmp_path, {"run": "a"}, note=(notes := []).append)
+    stored.rename(cache.path("step", (_state(), key)))
+    cached = cache.wrap("step", fn)
+    out, _ = cached(_state(), key)
+    assert out["x"].shape == (2, 3) and cached.hits == 0
+    assert len(notes) == 1 and "other argument shapes" in notes[0]
