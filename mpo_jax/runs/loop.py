@@ -330,7 +330,8 @@ class OneRun:
     * ``member(tree, i)``: member ``i``'s part of a state, and ``stack(trees)`` its inverse;
       ``split(metrics)``: one metrics dict per member;
     * ``compile_chunk(state)`` / ``compile_evaluate(state, keys)``: seconds to compile
-      ahead of the first call (None when the function is not jitted).
+      ahead of the first call (None when the function is not jitted);
+    * ``programs_loaded()``: how many traced programs came from the program cache (for the message).
 
     Here K = 1 and the state is the trainer's own (no member axis); the vmapped program
     of several runs is :class:`mpo_jax.sweep.batched.BatchedTrainer`.
@@ -367,6 +368,11 @@ class OneRun:
 
     def compile_evaluate(self, state: Any, keys: Sequence[jax.Array]) -> float | None:
         return aot_compile(self.trainer.evaluate, state, keys[0])
+
+    def programs_loaded(self) -> int:
+        """How many of the trainer's traced programs came from :mod:`mpo_jax.program_cache`."""
+        return sum(int(getattr(f, "hits", 0)) for f in (self.trainer.init, self.trainer.train_chunk,
+                                                         self.trainer.evaluate))
 
 
 class RunDisplay:
@@ -674,8 +680,10 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
             compile_s = program.compile_chunk(state)
             eval_compile_s = eval_compile.result()
             if compile_s is not None:
+                loaded = program.programs_loaded()
                 display.message(f"compiled train_chunk in {compile_s:.1f}s"
-                                + (f", the evaluation in {eval_compile_s:.1f}s beside it" if eval_compile_s else ""))
+                                + (f", the evaluation in {eval_compile_s:.1f}s beside it" if eval_compile_s else "")
+                                + (f" ({loaded} traced programs from the program cache)" if loaded else ""))
             first_chunk_is_compile = compile_s is None
             for m in members:
                 m.summary["compile_s"] = compile_s

@@ -92,6 +92,9 @@ class BatchedTrainer:
     def compile_evaluate(self, state: Any, keys: jax.Array | Sequence[jax.Array]) -> float:
         return loop.aot_compile(self._evaluate, self.hparams, state, jnp.stack(list(keys)))
 
+    def programs_loaded(self) -> int:
+        return 0  # a sweep's vmapped program is traced each time (mpo_jax.program_cache serves single runs)
+
 
 def make_batched_trainer(members: Sequence[PreparedRun]) -> BatchedTrainer:
     """The :class:`BatchedTrainer` of prepared runs that share one batch key."""

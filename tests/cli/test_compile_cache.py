@@ -91,15 +91,17 @@ def test_a_second_real_run_loads_its_traced_programs_and_learns_the_same(tmp_pat
         assert proc.returncode == 0, proc.stderr
         assert "program cache" not in proc.stderr, proc.stderr  # no fallback was reported
         records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        loaded = "3 traced programs from the program cache" in proc.stdout + proc.stderr
         return [{k: v for k, v in r.items() if not k.endswith("_s") and "sps" not in k and "time" not in k}
-                for r in records]
+                for r in records], loaded
 
-    first = train(tmp_path / "a")
+    first, loaded_first = train(tmp_path / "a")
     stored = {p.name: p.stat().st_mtime_ns for p in programs.glob("*.program")}
     assert sorted(name.split("-")[0] for name in stored) == ["evaluate", "init", "train_chunk"]
     for p in programs.glob("*.program"):
         os.utime(p, ns=(1, 1))
-    second = train(tmp_path / "b")
+    second, loaded_second = train(tmp_path / "b")
+    assert not loaded_first and loaded_second  # the progress lines say where the programs came from
     assert sorted(p.name for p in programs.glob("*.program")) == sorted(stored)  # nothing new
     assert all(p.stat().st_mtime_ns > 1 for p in programs.glob("*.program"))  # all three loaded
     assert any("eval/return_mean" in r for r in first) and first == second
