@@ -103,6 +103,14 @@ def _file_hash(path: str) -> str:
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 
 
+def _aval(x: Any) -> jax.ShapeDtypeStruct:
+    """Shape, dtype and weak type of an array, tracer or ``ShapeDtypeStruct``."""
+    if isinstance(x, jax.ShapeDtypeStruct):
+        return x
+    t = jax.typeof(x)
+    return jax.ShapeDtypeStruct(t.shape, t.dtype, weak_type=bool(getattr(t, "weak_type", False)))
+
+
 def _signature(args: tuple) -> str:
     """Tree structure, shapes, dtypes and weak types of ``args`` (arrays or tracers). Static
     node data whose text holds a memory address (MJX keeps numpy arrays there) is written
@@ -110,8 +118,8 @@ def _signature(args: tuple) -> str:
     leaves, tree = jax.tree.flatten(args)
     parts = [_ADDRESS.sub("", str(tree))]
     for x in leaves:
-        aval = jax.typeof(x) if not isinstance(x, jax.ShapeDtypeStruct) else x
-        parts.append(f"{tuple(aval.shape)}:{aval.dtype}:{int(bool(getattr(aval, 'weak_type', False)))}")
+        aval = _aval(x)
+        parts.append(f"{tuple(aval.shape)}:{aval.dtype}:{int(bool(aval.weak_type))}")
     return "|".join(parts)
 
 
@@ -250,12 +258,10 @@ def _refuse(obj: Any) -> Any:
                      "which is not JSON-serialisable")
 
 
-def _matches(in_avals: Any, leaves: list) -> bool:
-    """Whether an exported program's input avals are the shapes and dtypes of ``leaves``."""
-    if len(in_avals) != len(leaves):
-        return False
-    return all(tuple(a.shape) == tuple(jax.typeof(x).shape) and a.dtype == jax.typeof(x).dtype
-               for a, x in zip(in_avals, leaves))
+def _matches(in_avals: Any, avals: list) -> bool:
+    """Whether an exported program's input avals have the shapes and dtypes of ``avals``."""
+    return len(in_avals) == len(avals) and all(
+        tuple(a.shape) == tuple(b.shape) and a.dtype == b.dtype for a, b in zip(in_avals, avals))
 
 
 class CachedProgram:
@@ -264,23 +270,25 @@ class CachedProgram:
     program for given arguments ahead of the first call and returns its seconds.
 
     ``donate_first``: the first argument's buffers are donated, as the trainers' ``train_chunk`` does.
+    A call flattens its arguments once and finds its program by the tree structure and the leaves'
+    avals (as jit's own dispatch does); the text key of the file is computed only when a program
+    is first built.
     """
 
     def __init__(self, cache: ProgramCache, name: str, fn: Callable, donate_first: bool = False):
         self.cache, self.name, self.fn, self.donate_first = cache, name, fn, donate_first
-        self._programs: dict[str, Callable | None] = {}
+        self._programs: dict[tuple, Callable | None] = {}
         self._lock = threading.Lock()
         self.hits = 0  # programs loaded from disk (tests, reports)
         self.__wrapped__ = fn
 
-    def _build(self, args: tuple) -> Callable | None:
-        """The jitted call of the exported program for ``args``' signature, or None (use ``fn``)."""
+    def _build(self, args: tuple, in_tree: Any, avals: list) -> Callable | None:
+        """The jitted call (of flat leaves) of the exported program for ``args``, or None (use ``fn``)."""
         from jax import export
 
-        leaves, in_tree = jax.tree.flatten(args)
         path = self.cache.path(self.name, args)
         loaded = self.cache.load(path)
-        if loaded is not None and not _matches(loaded[0].in_avals, leaves):
+        if loaded is not None and not _matches(loaded[0].in_avals, avals):
             self.cache.note_once("mismatch", f"program cache: {path.name} was stored for other argument "
                                              "shapes; removed, tracing instead")
             try:
@@ -301,9 +309,6 @@ class CachedProgram:
                 out_trees.append(tree)
                 return out_leaves
 
-            avals = [jax.ShapeDtypeStruct(jax.typeof(x).shape, jax.typeof(x).dtype,
-                                          weak_type=bool(getattr(jax.typeof(x), "weak_type", False)))
-                     for x in leaves]
             try:
                 exported = export.export(jax.jit(flat))(*avals)
             except Exception as e:  # e.g. a program jax.export cannot represent: trace as before
@@ -315,29 +320,32 @@ class CachedProgram:
         num_first = len(jax.tree.leaves(args[0])) if self.donate_first and args else 0
         call = jax.jit(exported.call, donate_argnums=tuple(range(num_first)))
 
-        def run(*call_args):
-            return jax.tree.unflatten(out_tree, call(*jax.tree.leaves(call_args)))
+        def run(leaves):
+            return jax.tree.unflatten(out_tree, call(*leaves))
 
-        run.lower = lambda *a: call.lower(*jax.tree.leaves(a))  # type: ignore[attr-defined]
+        run.lower = lambda leaves: call.lower(*leaves)  # type: ignore[attr-defined]
         return run
 
-    def _program(self, args: tuple) -> Callable | None:
-        sig = _signature(args)
+    def _program(self, args: tuple) -> tuple[Callable | None, list]:
+        """The program for ``args`` (built on first use) and ``args``' leaves."""
+        leaves, tree = jax.tree.flatten(args)
+        avals = [_aval(x) for x in leaves]
+        memo = (tree, tuple((tuple(a.shape), a.dtype, bool(a.weak_type)) for a in avals))
         with self._lock:
-            if sig not in self._programs:
-                self._programs[sig] = self._build(args)
-            return self._programs[sig]
+            if memo not in self._programs:
+                self._programs[memo] = self._build(args, tree, avals)
+            return self._programs[memo], leaves
 
     def __call__(self, *args):
-        program = self._program(args)
-        return self.fn(*args) if program is None else program(*args)
+        program, leaves = self._program(args)
+        return self.fn(*args) if program is None else program(leaves)
 
     def precompile(self, *args) -> float:
         """Loads or builds the program for ``args`` and compiles it (the executable lands in jit's
         cache, so the call that follows does not compile again); returns the seconds taken."""
         t0 = time.perf_counter()
-        program = self._program(args)
-        (self.fn if program is None else program).lower(*args).compile()
+        program, leaves = self._program(args)
+        (self.fn.lower(*args) if program is None else program.lower(leaves)).compile()
         return time.perf_counter() - t0
 
 
@@ -345,9 +353,9 @@ def cached_trainer(trainer: Any, directory: Path | None, description: Mapping[st
                    modules: Iterable[Any] = (), note: Callable[[str], None] | None = None) -> Any:
     """``trainer`` (a :class:`mpo_jax.agents.base.Trainer`) with ``init``, ``train_chunk`` (donating
     its state, as the trainers' own does) and ``evaluate`` served by a :class:`ProgramCache` beside
-    the compilation cache ``directory`` (:func:`directory_for`); ``trainer`` itself when ``directory`` is None, when ``MPO_JAX_NO_PROGRAM_CACHE``
-    is set, for a data-parallel trainer or one that is not a ``Trainer`` tuple, or when ``jax.export``
-    cannot serialise here."""
+    the compilation cache ``directory`` (:func:`directory_for`); ``trainer`` itself when ``directory``
+    is None, when ``MPO_JAX_NO_PROGRAM_CACHE`` is set, for a data-parallel trainer or one that is not a
+    ``Trainer`` tuple, or when ``jax.export`` cannot serialise here."""
     if (directory is None or disabled_by_env() or not hasattr(trainer, "_replace")
             or getattr(trainer, "state_sharding", None) is not None):
         return trainer
