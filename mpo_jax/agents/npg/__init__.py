@@ -7,8 +7,8 @@ default: every iteration takes the full step ``beta x`` of eq. (T5) in
 
 import dataclasses
 
-from mpo_jax.agents.base import Algorithm
-from mpo_jax.agents.trpo import PRESETS, VMAPPABLE_FIELDS, TrainState, TRPOConfig, default_run_overrides, make_trainer
+from mpo_jax.agents.trpo import ALGORITHM as TRPO_ALGORITHM
+from mpo_jax.agents.trpo import PRESETS, TrainState, TRPOConfig, default_run_overrides, make_trainer
 from mpo_jax.configs import require
 
 
@@ -25,15 +25,8 @@ class NPGConfig(TRPOConfig):
 
 Config = NPGConfig
 
-ALGORITHM = Algorithm(
-    name="npg",
-    config_cls=NPGConfig,
-    make_trainer=make_trainer,
-    presets=PRESETS,
-    default_run_overrides=default_run_overrides(),
-    vmappable_fields=VMAPPABLE_FIELDS,
-    check_new_run=NPGConfig.check_new_run,
-    validate_for_env=NPGConfig.validate_for_env,
-)
+# TRPO's description under NPG's name and config, with NPG's new-run check.
+ALGORITHM = dataclasses.replace(TRPO_ALGORITHM, name="npg", config_cls=NPGConfig,
+                                check_new_run=NPGConfig.check_new_run)
 
 __all__ = ["ALGORITHM", "PRESETS", "Config", "NPGConfig", "TrainState", "default_run_overrides", "make_trainer"]
