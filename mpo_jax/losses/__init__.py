@@ -45,7 +45,9 @@ from mpo_jax.losses.mpo import (
     parametric_e_step,
     temperature_loss,
 )
-from mpo_jax.losses.returns import advantages, gae_advantages, n_step_targets, retrace_targets, standardize
+from mpo_jax.losses.returns import (
+    advantages, gae_advantages, n_step_targets, n_step_windows, retrace_targets, standardize,
+)
 
 __all__ = [
     "categorical",
@@ -74,6 +76,7 @@ __all__ = [
     "advantages",
     "gae_advantages",
     "n_step_targets",
+    "n_step_windows",
     "retrace_targets",
     "standardize",
 ]

@@ -1,7 +1,8 @@
 """Return and advantage estimators from sequences: Retrace(lambda), n-step, GAE(lambda).
 
 * :func:`retrace_targets` - off-policy ``Q`` targets (MPO's critic).
-* :func:`n_step_targets`  - bootstrapped n-step value targets (V-MPO's value).
+* :func:`n_step_targets`  - bootstrapped n-step value targets (V-MPO's value, MPO's
+  ``critic_targets="n_step"``); :func:`n_step_windows` gives their parts.
 * :func:`gae_advantages`  - GAE(gamma, lambda) advantages (TRPO / NPG); plus the
   values they give the TD(lambda) returns.
 * :func:`advantages`      - ``G - sg(V)`` from any targets (V-MPO's E-step input).
@@ -160,6 +161,73 @@ def retrace_targets(
 
 
 @functools.partial(jax.jit, static_argnames="n")
+def n_step_windows(
+    r_t: Array,
+    discount_t: Array,
+    done_t: Array,
+    gamma: Numeric,
+    n: int,
+) -> tuple[Array, Array, Array]:
+    """The n-step windows of sequences, cut at episode boundaries, as three arrays.
+
+    For each ``t`` the window covers steps ``t, ..., t + m - 1``, where ``m <= n``
+    stops early at the first step ``e >= t`` with ``done_e = 1`` and at the end of
+    the sequence; ``k_t = t + m - 1`` is its last step. Returns
+
+        reward_sum_t = sum_{i=0}^{m-1} gamma^i r_{t+i},
+        bootstrap_t  = gamma^m d_{k_t},
+        last_t       = k_t,
+
+    so that any estimate ``V`` of the observations ``x'_k`` reached at the steps
+    (a value, or a return distribution) gives the n-step target
+    ``reward_sum_t + bootstrap_t * V[last_t]``: a window that ends on a termination
+    does not bootstrap (``d = 0``), one that ends on a truncation, on step
+    ``t + n - 1`` or on the sequence's last row bootstraps from ``x'_k``. (Inside a
+    window every step has ``done = 0`` and hence ``d = 1``; the discounts are still
+    multiplied in, so inconsistent flags degrade gracefully.)
+
+    Args:
+      r_t, discount_t, done_t: ``[T, B]``, as in the module docstring.
+      gamma: scalar discount factor.
+      n: Python int ``>= 1`` (static: it sets the number of unrolled terms).
+
+    Returns:
+      ``(reward_sum, bootstrap, last)``: ``[T, B]`` float, float (stop-gradiented)
+      and int32 row indices into the time axis.
+    """
+    if not isinstance(n, numbers.Integral) or isinstance(n, (bool, np.bool_)) or n < 1:
+        raise ValueError(f"n-step windows: n must be an int >= 1, got {n!r}.")
+    n = int(n)
+    _check_sequences(r_t, discount_t, done_t)
+    chex.assert_rank(gamma, 0)
+    dtype = jnp.result_type(r_t, jnp.float32)
+    r_t, discount_t, done_t = (sg(jnp.asarray(x, dtype)) for x in (r_t, discount_t, done_t))
+    gamma = jnp.asarray(gamma, dtype)
+    num_steps = r_t.shape[0]
+
+    def shifted(x, k):
+        # Row t holds x[t + k]; rows past the end are zero (and masked below).
+        return jnp.concatenate([x[k:], jnp.zeros_like(x[:k])], axis=0)
+
+    time = jnp.broadcast_to(jnp.arange(num_steps, dtype=jnp.int32)[:, None], r_t.shape)
+    reward_sum = jnp.zeros_like(r_t)
+    bootstrap = jnp.zeros_like(r_t)
+    last = time
+    scale = jnp.ones_like(r_t)  # gamma^i prod_{j<i} d_{t+j}
+    open_window = jnp.ones_like(r_t, dtype=bool)
+    for i in range(min(n, num_steps)):
+        r_i, d_i, done_i = (shifted(x, i) for x in (r_t, discount_t, done_t))
+        reward_sum = reward_sum + jnp.where(open_window, scale * r_i, 0.0)
+        closes = (i == n - 1) | (done_i > 0) | (time + i == num_steps - 1)
+        ends_here = open_window & closes
+        bootstrap = jnp.where(ends_here, scale * gamma * d_i, bootstrap)
+        last = jnp.where(ends_here, time + i, last)
+        scale = scale * gamma * d_i
+        open_window = open_window & ~closes
+    return sg(reward_sum), sg(bootstrap), last
+
+
+@functools.partial(jax.jit, static_argnames="n")
 def n_step_targets(
     r_t: Array,
     discount_t: Array,
@@ -170,22 +238,21 @@ def n_step_targets(
 ) -> Array:
     """n-step bootstrapped value targets from sequences, cut at episode boundaries.
 
-    For each ``t`` the window covers steps ``t, ..., t + m - 1``, where ``m <= n``
-    stops early at the first step ``e >= t`` with ``done_e = 1`` and at the end of
-    the sequence. With ``k = t + m - 1`` the last step of the window:
+    With the windows of :func:`n_step_windows` (``m <= n`` steps from ``t``, last
+    step ``k = t + m - 1``):
 
         G_t = sum_{i=0}^{m-1} gamma^i r_{t+i} + gamma^m d_k v_tp1_k,
 
     so a window ending on a termination does not bootstrap, and one ending on a
     truncation, on step ``t + n - 1`` or on the last row bootstraps from the value
-    of the observation reached at that step. (Inside a window every step has
-    ``done = 0`` and hence ``d = 1``; the discounts are still multiplied in, so
-    inconsistent flags degrade gracefully.) ``n = 1`` gives ``r_t + gamma d_t v_tp1_t``.
+    of the observation reached at that step. ``n = 1`` gives ``r_t + gamma d_t v_tp1_t``.
 
-    V-MPO's value targets use it (with ``v_tp1`` the state value of ``x'_t``). As
-    an off-policy critic target it has no importance correction, so it is biased
-    when the behaviour policy differs from the evaluated one; the MPO agent uses
-    :func:`retrace_targets` instead.
+    V-MPO's value targets use it (with ``v_tp1`` the state value of ``x'_t``), and
+    MPO's critic with ``critic_targets="n_step"`` (Acme's default, n = 5). As an
+    off-policy critic target it has no importance correction, so it is biased
+    when the behaviour policy differs from the evaluated one (towards the returns
+    of the older policies that filled the replay); :func:`retrace_targets` is the
+    corrected alternative.
 
     Args:
       r_t: ``[T, B]`` rewards.
@@ -198,34 +265,12 @@ def n_step_targets(
     Returns:
       ``[T, B]`` stop-gradiented targets.
     """
-    if not isinstance(n, numbers.Integral) or isinstance(n, (bool, np.bool_)) or n < 1:
-        raise ValueError(f"n_step_targets: n must be an int >= 1, got {n!r}.")
-    n = int(n)
     _check_sequences(r_t, discount_t, done_t, v_tp1)
-    chex.assert_rank(gamma, 0)
     dtype = v_tp1.dtype
-    r_t, discount_t, done_t, v_tp1 = (
-        sg(jnp.asarray(x, dtype)) for x in (r_t, discount_t, done_t, v_tp1))
-    gamma = jnp.asarray(gamma, dtype)
-    num_steps = r_t.shape[0]
-
-    def shifted(x, k):
-        # Row t holds x[t + k]; rows past the end are zero (and masked below).
-        return jnp.concatenate([x[k:], jnp.zeros_like(x[:k])], axis=0)
-
-    time = jnp.arange(num_steps)[:, None]
-    targets = jnp.zeros_like(r_t)
-    scale = jnp.ones_like(r_t)  # gamma^i prod_{j<i} d_{t+j}
-    open_window = jnp.ones_like(r_t, dtype=bool)
-    for i in range(min(n, num_steps)):
-        r_i, d_i, done_i, v_i = (shifted(x, i) for x in (r_t, discount_t, done_t, v_tp1))
-        targets = targets + jnp.where(open_window, scale * r_i, 0.0)
-        closes = (i == n - 1) | (done_i > 0) | (time + i == num_steps - 1)
-        ends_here = open_window & closes
-        targets = targets + jnp.where(ends_here, scale * gamma * d_i * v_i, 0.0)
-        scale = scale * gamma * d_i
-        open_window = open_window & ~closes
-    return sg(targets)
+    reward_sum, bootstrap, last = n_step_windows(
+        jnp.asarray(r_t, dtype), jnp.asarray(discount_t, dtype), jnp.asarray(done_t, dtype), gamma, n)
+    v_last = jnp.take_along_axis(sg(jnp.asarray(v_tp1, dtype)), last, axis=0)
+    return sg(reward_sum + bootstrap * v_last)
 
 
 @jax.jit

@@ -121,6 +121,64 @@ def test_learner_wiring_targets_ratios_and_e_step_use_the_right_networks():
     assert np.all(np.asarray(run(b=moved)[1]["targets"][t]) != np.asarray(run(b=open_)[1]["targets"][t]))
 
 
+def _ref_n_step_targets(r, discount, done, v, gamma, n):
+    """Python loop: sum of up to n rewards from t, cut after an episode end or at the sequence end,
+    plus gamma^m d v at the window's last step."""
+    t_len, b_len = r.shape
+    out = np.zeros_like(r)
+    for b in range(b_len):
+        for t in range(t_len):
+            total = 0.0
+            for i in range(n):
+                s = t + i
+                total += gamma ** i * r[s, b]
+                if done[s, b] or i == n - 1 or s == t_len - 1:
+                    total += gamma ** (i + 1) * discount[s, b] * v[s, b]
+                    break
+            out[t, b] = total
+    return out
+
+
+@pytest.mark.parametrize("critic_type", ["scalar", "categorical"])
+def test_n_step_critic_targets_match_a_python_loop(critic_type):
+    """critic_targets="n_step": the targets are the n-step returns of the sampled sequences
+    bootstrapped from the same E_{pi_old} Q'(x'_k) as the one-step targets (recovered here
+    from the n_step=1 run, whose targets are r + gamma d v). The categorical critic's targets
+    are distributions; with a support wide enough that nothing is clipped their means are
+    the same n-step returns."""
+    from mpo_jax import replay as replay_lib
+
+    extra = {"v_min": -1e4, "v_max": 1e4, "num_atoms": 101} if critic_type == "categorical" else {}
+    base = {**TINY, "sequence_length": 6, "critic_type": critic_type, "critic_targets": "n_step",
+            "reward_scale": 2.0, "discount": 0.9, **extra}
+
+    def targets_for(n):
+        config = MPOConfig(**{**base, "n_step": n})
+        trainer = _trainer(config)
+        state = trainer.init(jax.random.PRNGKey(0))
+        state, _ = trainer.train_chunk(state)
+        batch = replay_lib.sample_sequences(state.replay, jax.random.PRNGKey(1), 16, config.sequence_length)
+        # Episode ends inside the sequences: a termination and a truncation.
+        batch = batch._replace(done=batch.done.at[2, :4].set(1.0).at[3, 4:8].set(1.0),
+                               discount=batch.discount.at[2, :4].set(0.0).at[3, 4:8].set(1.0))
+        _, _, out = trainer.internals["losses"](state.params, state.duals, state.target_params, batch,
+                                                state.env_state.obs_stats, jax.random.PRNGKey(2),
+                                                with_targets=True)
+        return np.asarray(out["targets"], np.float64), batch
+
+    one, batch = targets_for(1)
+    r = 2.0 * np.asarray(batch.reward, np.float64)
+    d = np.asarray(batch.discount, np.float64)
+    done = np.asarray(batch.done, np.float64)
+    v = np.where(d > 0, (one - r) / (0.9 * np.where(d > 0, d, 1.0)), 0.0)
+    assert np.std(v) > 1e-3  # the bootstrap values really vary
+    for n in (3, 6):
+        got, _ = targets_for(n)
+        np.testing.assert_allclose(got, _ref_n_step_targets(r, d, done, v, 0.9, n), rtol=1e-4, atol=2e-3)
+    with pytest.raises(ValueError, match="n_step"):
+        MPOConfig(**{**base, "n_step": 7})
+
+
 def test_terminal_bootstrap_states_do_not_reach_any_loss():
     """A terminal x'_t (discount 0) enters nothing: Retrace multiplies its value by 0 and
     the E- and M-step mask it out (the critic never trains there). With a truncation

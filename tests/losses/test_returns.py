@@ -249,3 +249,25 @@ def test_gae_matches_python_loop_with_termination_and_truncation():
     v_next = np.concatenate([v[1:], zeros[:1]])  # consistent values telescope; the last step ends in 0
     mc = returns.gae_advantages(r, ones, zeros, v, v_next, 1.0, 1.0)
     np.testing.assert_allclose(mc, np.cumsum(r[::-1], axis=0)[::-1] - v, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("n", [1, 3, 20])
+def test_n_step_windows_parts_match_python_loop(n):
+    """reward_sum, bootstrap = gamma^m d_k and the last row k of each window, from a loop."""
+    r, discount, done, _, _, _ = _random_sequences(6)
+    gamma = 0.9
+    t_len, b_len = r.shape
+    want_sum, want_boot, want_last = (np.zeros_like(r) for _ in range(3))
+    for b in range(b_len):
+        for t in range(t_len):
+            for i in range(n):
+                s = t + i
+                want_sum[t, b] += gamma ** i * r[s, b]
+                if done[s, b] or i == n - 1 or s == t_len - 1:
+                    want_boot[t, b] = gamma ** (i + 1) * discount[s, b]
+                    want_last[t, b] = s
+                    break
+    got_sum, got_boot, got_last = returns.n_step_windows(*_f32(r, discount, done), gamma, n)
+    np.testing.assert_allclose(got_sum, want_sum, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got_boot, want_boot, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(got_last, want_last.astype(np.int32))

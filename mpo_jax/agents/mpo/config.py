@@ -19,6 +19,7 @@ from mpo_jax.networks import LAYER_NORMS
 
 ACTION_SQUASHES = ("clip", "tanh")
 E_STEPS = ("nonparametric", "parametric")
+CRITIC_TARGETS = ("retrace", "n_step")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,9 +44,10 @@ class MPOConfig:
     # Independent critics; with 2 (SAC, TD3) the Retrace targets and the E-step use the minimum of the
     # target critics, which counters the over-estimation a max-seeking E-step feeds on.
     num_critics: int = 1
-    # "scalar": Q regressed on Retrace targets; "categorical": a return distribution on num_atoms atoms
-    # spread over [v_min, v_max] (C51; Acme's DMPO), trained by cross-entropy to one-step projected
-    # targets r + gamma Z'(x', a' ~ pi_old) from every step of the sampled sequences (no traces). The
+    # "scalar": Q regressed on critic_targets; "categorical": a return distribution on num_atoms atoms
+    # spread over [v_min, v_max] (C51; Acme's DMPO), trained by cross-entropy to projected targets
+    # r + gamma Z'(x', a' ~ pi_old) (one-step; n-step with critic_targets="n_step") from every step of the
+    # sampled sequences. The
     # support must cover the discounted returns: DM Control's rewards in [0, 1] at discount 0.99 give [0, 100].
     critic_type: str = "scalar"
     num_atoms: int = 51  # atoms of the categorical critic (Acme DMPO: 51)
@@ -67,6 +69,14 @@ class MPOConfig:
     # Critic (float hyper-parameters: may be traced / vmapped).
     discount: float = 0.99  # Acme, Brax SAC
     retrace_lambda: float = 0.95  # Acme's retrace_lambda
+    # What the critic regresses on. "retrace": Retrace(lambda) over each sampled sequence, corrected by
+    # the importance ratios pi_old / mu (the categorical critic: one-step targets, Retrace's corrections
+    # being defined for expected values only). "n_step": uncorrected n-step returns, the first n_step
+    # rewards of the sequence from each step (fewer near the sequence's end and at episode ends) plus the
+    # discounted E_{pi_old} Q' (or Z') where the window ends, for both critic types (Acme's default,
+    # n = 5: faster reward propagation, biased towards the returns of the policies that filled the replay).
+    critic_targets: str = "retrace"
+    n_step: int = 5  # the window of critic_targets="n_step" (Acme: 5); <= sequence_length
     reward_scale: float = 1.0  # rewards are multiplied by this before the targets
     critic_learning_rate: float = 3e-4  # Adam on the critic (Acme: 1e-4)
     target_update_period: int = 100  # hard target copy every N SGD steps (Acme: 100); 0 = Polyak
@@ -142,6 +152,11 @@ class MPOConfig:
         need(self.action_squash != "tanh" or not self.action_penalization, "action_penalization",
              "false with action_squash='tanh' (tanh keeps every action inside the box: nothing to penalise)")
         need(self.critic_type in ("scalar", "categorical"), "critic_type", "scalar, categorical")
+        need(self.critic_targets in CRITIC_TARGETS, "critic_targets", ", ".join(CRITIC_TARGETS))
+        need(isinstance(self.n_step, int) and not isinstance(self.n_step, bool) and self.n_step >= 1,
+             "n_step", "an int >= 1")
+        need(self.critic_targets != "n_step" or self.n_step <= self.sequence_length, "n_step",
+             f"<= sequence_length ({self.sequence_length}): a window lies inside one sampled sequence")
         need(self.critic_type == "scalar" or self.num_critics == 1, "num_critics",
              "1 with critic_type='categorical'")
         need(int(self.num_atoms) >= 2, "num_atoms", ">= 2")

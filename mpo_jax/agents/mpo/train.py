@@ -5,9 +5,11 @@ The whole training step lives in :func:`make_trainer`; read it top to bottom:
 * ``act``          - sample actions from the online policy (behaviour policy mu)
 * ``rollout``      - ``unroll_length`` vmapped env steps, recorded for replay
 * ``losses``       - one SGD step's objective:
-    critic   : Retrace targets from the target networks (Munos et al. 2016); with
+    critic   : Retrace targets from the target networks (Munos et al. 2016), or with
+               ``critic_targets="n_step"`` uncorrected n-step returns (Acme's default); with
                ``num_critics=2`` from the minimum of the two target critics; with
-               ``critic_type="categorical"`` one-step projected distributional targets (C51)
+               ``critic_type="categorical"`` projected distributional targets (C51), one-step
+               or n-step
     E-step   : non-parametric q from N target-policy samples, temperature dual
                (MPO paper eq. 7-8, :func:`mpo_jax.losses.mpo.temperature_loss`); with
                ``action_penalization`` a second one on the out-of-box cost
@@ -278,6 +280,14 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         )
         return m_loss, m_extras, temperature_loss, e_metrics
 
+    use_n_step = config.critic_targets == "n_step"
+
+    def n_step_windows(batch: ReplayRow):
+        """The n-step windows of the batch's sequences (critic_targets="n_step"): reward sums,
+        bootstrap factors gamma^m d_k and each window's last row k, all ``[L, B]``."""
+        return returns_lib.n_step_windows(batch.reward * config.reward_scale, batch.discount, batch.done,
+                                          jnp.asarray(config.discount, jnp.float32), config.n_step)
+
     def losses(params: Params, raw_duals: DualParams, target_params: Params, batch: ReplayRow,
                obs_stats, key, with_targets: bool = False):
         """One SGD step's objective on a batch of sequences ``[L, B, ...]``.
@@ -310,9 +320,15 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             probs = jax.lax.stop_gradient(jax.nn.softmax(critic_logits(target_params.critic, q_obs, q_act)))
             q_all = jnp.sum(probs * support, axis=-1)  # [1 + N, L, B]: the means the E-step reads
             q_sampled = q_all[1:]
-            target_probs = categorical.categorical_td_targets(
-                batch.reward * config.reward_scale, batch.discount, jnp.mean(probs[1:], axis=0), support,
-                config.discount)  # [L, B, K]
+            next_probs = jnp.mean(probs[1:], axis=0)  # [L, B, K]
+            if use_n_step:  # Phi(R_t + gamma^m d_k Z'(x'_k)) at each window's last step k
+                reward_sum, bootstrap, last = n_step_windows(batch)
+                target_probs = categorical.categorical_td_targets(
+                    reward_sum, bootstrap, jnp.take_along_axis(next_probs, last[..., None], axis=0), support, 1.0)
+            else:
+                target_probs = categorical.categorical_td_targets(
+                    batch.reward * config.reward_scale, batch.discount, next_probs, support,
+                    config.discount)  # [L, B, K]
             targets = jnp.sum(target_probs * support, axis=-1)
             online_logits = critic_logits(params.critic, obs, batch.action)
             q_online = categorical.categorical_mean(online_logits, support)
@@ -322,11 +338,15 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             q_target_t, q_sampled = q_all[0], q_all[1:]  # [L, B], [N, L, B]
             v_tp1 = jnp.mean(q_sampled, axis=0)  # E_{a~pi_old} Q'(x'_t, a)
 
-            # Critic: regress every Q_k(x_t, a_t) on the same Retrace targets (from min_k Q'_k).
-            targets = returns_lib.retrace_targets(
-                batch.reward * config.reward_scale, batch.discount, batch.done,
-                q_target_t, v_tp1, log_rhos, config.discount, config.retrace_lambda,
-            )
+            # Critic: regress every Q_k(x_t, a_t) on the same targets (from min_k Q'_k).
+            if use_n_step:
+                reward_sum, bootstrap, last = n_step_windows(batch)
+                targets = reward_sum + bootstrap * jnp.take_along_axis(v_tp1, last, axis=0)
+            else:
+                targets = returns_lib.retrace_targets(
+                    batch.reward * config.reward_scale, batch.discount, batch.done,
+                    q_target_t, v_tp1, log_rhos, config.discount, config.retrace_lambda,
+                )
             q_online_k = critics_apply(params.critic, obs, batch.action)  # [K, L, B]
             q_online = q_online_k[0]
             critic_loss = 0.5 * jnp.sum(jnp.mean(jnp.square(q_online_k - targets), axis=(1, 2)))
