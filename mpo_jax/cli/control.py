@@ -50,6 +50,8 @@ from mpo_jax.runs.run_dir import RunPaths, check_new_run_dir, claim_run_dir, def
 
 METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato", "mpc", "mppi", "mbmpc")
 FRESH_STARTS = 8  # dagger: starts besides the conditions its summary compares learner and expert on
+VALIDATION_STARTS = 8  # dagger --keep best: starts (neither conditions nor fresh) the kept iteration is chosen on
+KEEPS = ("last", "best")
 SAMPLED = ("lqr-flm", "gps")  # methods that fit dynamics to rollouts
 RECEDING = ("mpc", "mppi")  # closed-loop receding-horizon control
 # --env name -> (module of mpo_jax.control, problem constructor). ``mjx:`` problems
@@ -94,6 +96,10 @@ class ControlRunConfig:
     plan_iterations: int = 2
     warm_start: bool = True
     policy_start: bool = False  # dagger --expert mpc: see DAggerConfig.mpc_policy_start
+    compare_plans: bool = False  # dagger --expert mpc --policy-start: see DAggerConfig.mpc_compare_after
+    # dagger: the policy the summary reports: the last iteration's, or ("best") the iteration's whose worst
+    # cost ratio to the expert over the conditions and VALIDATION_STARTS more starts is lowest.
+    keep: str = "last"
     angle_inputs: bool = False  # dagger, plato: the learner sees (sin, cos) of the task's angles
     hidden_sizes: tuple[int, ...] = (32, 32)  # dagger, plato: the learner's hidden layers
     sgd_steps: int = 300  # dagger, plato: Adam steps per iteration
@@ -132,6 +138,10 @@ class ControlRunConfig:
             raise UsageError(f"unknown expert {self.expert!r}; allowed: ilqr, mpc")
         if self.expert == "mpc" and self.method != "dagger":
             raise UsageError(f"--expert mpc is for --method dagger only, got --method {self.method}")
+        if self.keep not in KEEPS:
+            raise UsageError(f"keep={self.keep!r} is invalid; allowed: {', '.join(KEEPS)}")
+        if self.compare_plans and not (self.expert == "mpc" and self.policy_start):
+            raise UsageError("--compare-plans needs --expert mpc and --policy-start (it compares the two warm starts)")
         if self.method in ("dagger", "plato"):
             try:
                 dagger_config(self)
@@ -199,7 +209,7 @@ def dagger_config(config: ControlRunConfig):
     return dagger.DAggerConfig(method=config.method, num_samples=config.num_samples,
                                capacity=max(dagger.DAggerConfig().capacity, per_iteration * config.iterations),
                                expert=config.expert, mpc=planner, mpc_warm_start=config.warm_start,
-                               mpc_policy_start=config.policy_start,
+                               mpc_policy_start=config.policy_start, mpc_compare_after=config.compare_plans,
                                angle_dims=ANGLE_DIMS.get(config.env, ()) if config.angle_inputs else (),
                                hidden_sizes=tuple(config.hidden_sizes), sgd_steps=config.sgd_steps,
                                beta_decay=config.beta_decay, initial_state_std=config.initial_state_std)
@@ -327,16 +337,37 @@ def _dagger_records(config: ControlRunConfig):
     init, step, mean_fn, experts = dagger.make_dagger(problem, conditions, run_config)
     step = jax.jit(step)
     state = init(k_init)
+    if config.keep == "best":  # the learner's worst cost ratio to the expert over conditions and validation starts
+        import jax.numpy as jnp
+        from mpo_jax.control.gps import default_conditions, policy_rollout_cost
+
+        validation = default_conditions(problem, VALIDATION_STARTS + 1, config.condition_spread,
+                                        jax.random.fold_in(jax.random.PRNGKey(config.seed), 2))[1:]
+        judged = jnp.concatenate([conditions, validation])
+        judged_expert = jnp.concatenate([experts.cost, _expert_costs(config, problem, validation, run_config)])
+        worst_ratio = jax.jit(lambda params: jnp.max(jax.vmap(lambda x0: policy_rollout_cost(
+            problem, lambda x: mean_fn(params, x), x0))(judged) / judged_expert))
+        kept, kept_ratio, kept_iteration = state.params, math.inf, 0
     for i in range(config.iterations):
         key, sub = jax.random.split(key)
         state, m = step(sub, state)
         m = jax.device_get(m)
-        yield {"env_steps": (i + 1) * per_iteration, "iteration": i + 1, "control/cost": float(m.policy_cost),
-               "control/expert_cost": float(m.expert_cost), "control/rollout_cost": float(m.rollout_cost),
-               "control/loss": float(m.loss), "control/dataset_size": float(m.dataset_size),
-               "control/beta": float(m.beta), "control/teacher_kl": float(m.teacher_kl)}
-    policy = lambda x: mean_fn(state.params, x)  # noqa: E731
+        record = {"env_steps": (i + 1) * per_iteration, "iteration": i + 1, "control/cost": float(m.policy_cost),
+                  "control/expert_cost": float(m.expert_cost), "control/rollout_cost": float(m.rollout_cost),
+                  "control/loss": float(m.loss), "control/dataset_size": float(m.dataset_size),
+                  "control/beta": float(m.beta), "control/teacher_kl": float(m.teacher_kl)}
+        if config.keep == "best":
+            ratio = float(worst_ratio(state.params))
+            record["control/worst_ratio"] = ratio
+            if ratio < kept_ratio:  # NaN never is
+                kept, kept_ratio, kept_iteration = state.params, ratio, i + 1
+        yield record
+    params = state.params if config.keep == "last" or kept_iteration == 0 else kept
+    policy = lambda x: mean_fn(params, x)  # noqa: E731
     summary = _policy_summary(config, problem, conditions, policy)
+    if config.keep == "best":
+        summary["summary"].update(kept_iteration=kept_iteration, kept_worst_ratio=kept_ratio,
+                                  validation_starts=[[float(v) for v in c] for c in jax.device_get(validation)])
     summary["summary"]["expert_cost_per_condition"] = [float(c) for c in jax.device_get(experts.cost)]
     summary["summary"]["expert_labels"] = config.iterations * per_iteration
     if config.method == "dagger":  # fresh starts: drawn around x0 as the conditions are, with another key
@@ -344,17 +375,22 @@ def _dagger_records(config: ControlRunConfig):
 
         fresh = default_conditions(problem, FRESH_STARTS + 1, config.condition_spread,
                                    jax.random.fold_in(jax.random.PRNGKey(config.seed), 1))[1:]
-        if config.expert == "mpc":
-            fresh_experts = dagger.solve_mpc_experts(problem, fresh, run_config.mpc,
-                                                     warm_start=run_config.mpc_warm_start)
-        else:
-            fresh_experts = dagger.solve_experts(problem, fresh, run_config.ilqr_iterations)
         summary["summary"].update(
             fresh_starts=[[float(v) for v in c] for c in jax.device_get(fresh)],
             policy_cost_per_fresh_start=[float(c) for c in jax.device_get(
                 jax.vmap(lambda x0: policy_rollout_cost(problem, policy, x0))(fresh))],
-            expert_cost_per_fresh_start=[float(c) for c in jax.device_get(fresh_experts.cost)])
+            expert_cost_per_fresh_start=[float(c) for c in jax.device_get(
+                _expert_costs(config, problem, fresh, run_config))])
     yield summary
+
+
+def _expert_costs(config: ControlRunConfig, problem, starts, run_config):
+    """``[S]`` the DAgger expert's own cost from each start: the MPC expert's closed loop, or iLQR's plan."""
+    from mpo_jax.control import dagger
+
+    if config.expert == "mpc":
+        return dagger.solve_mpc_experts(problem, starts, run_config.mpc, warm_start=run_config.mpc_warm_start).cost
+    return dagger.solve_experts(problem, starts, run_config.ilqr_iterations).cost
 
 
 def _mbmpc_records(config: ControlRunConfig):

@@ -170,6 +170,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--policy-start", action="store_true", default=None,
                    help="dagger --expert mpc: from iteration 1 on, warm-start each step from the cheaper of the "
                         "expert's shifted plan and the learner's own plan from the state")
+    c.add_argument("--compare-plans", action="store_true", default=None,
+                   help="dagger --expert mpc --policy-start: plan from both warm starts and label with the plan "
+                        "that costs less after the step's iLQR iterations (twice the planning)")
+    c.add_argument("--keep", default=None, choices=("last", "best"),
+                   help="dagger: the policy the summary reports: the last iteration's (default) or the one whose "
+                        "worst cost ratio to the expert over the conditions and 8 validation starts is lowest")
     c.add_argument("--angle-inputs", action="store_true", default=None,
                    help="dagger, plato: the learner sees (sin, cos) of the task's angles")
     c.add_argument("--hidden", type=lambda v: tuple(int(h) for h in v.split(",") if h), default=None,
@@ -428,6 +434,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                        ("--plan-iterations", "plan_iterations", args.plan_iterations, ("dagger",)),
                        ("--cold-plans", "warm_start", None if args.cold_plans is None else False, ("dagger",)),
                        ("--policy-start", "policy_start", args.policy_start, ("dagger",)),
+                       ("--compare-plans", "compare_plans", args.compare_plans, ("dagger",)),
+                       ("--keep", "keep", args.keep, ("dagger", "plato")),
                        ("--angle-inputs", "angle_inputs", args.angle_inputs, ("dagger", "plato")),
                        ("--hidden", "hidden_sizes", args.hidden, ("dagger", "plato")),
                        ("--sgd-steps", "sgd_steps", args.sgd_steps, ("dagger", "plato")),

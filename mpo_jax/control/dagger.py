@@ -83,6 +83,9 @@ class DAggerConfig(NamedTuple):
       mpc_policy_start: from iteration 1 on, the MPC expert warm-starts each step from the
         cheaper of its shifted plan and the learner's own plan from the state
         (:func:`shadow_rollout`).
+      mpc_compare_after: with ``mpc_policy_start``, plan from both warm starts and label with the
+        plan that costs less after the step's iterations, instead of choosing the warm start by
+        its cost before them (:func:`shadow_rollout`).
       angle_dims: state dimensions the learner sees as ``(sin, cos)`` instead of the raw
         angle (the swing-up angles are not wrapped); ``()`` feeds it the state itself.
     """
@@ -104,6 +107,7 @@ class DAggerConfig(NamedTuple):
     angle_dims: Sequence[int] = ()
     mpc_warm_start: bool = True
     mpc_policy_start: bool = False
+    mpc_compare_after: bool = False
 
 
 class DAggerState(NamedTuple):
@@ -205,7 +209,8 @@ def policy_plan(problem: ControlProblem, policy, x: jax.Array, horizon: int) -> 
 
 
 def shadow_rollout(problem: ControlProblem, controller: mpc.Controller, us_init: jax.Array, policy, x0: jax.Array,
-                   beta: float | jax.Array, key: jax.Array, policy_start: bool | jax.Array = False):
+                   beta: float | jax.Array, key: jax.Array, policy_start: bool | jax.Array = False,
+                   compare_after: bool = False):
     """One rollout of the β-mixture of the MPC expert and ``policy(x)``, labelled by the expert.
 
     The expert plans from every visited state (warm-started from its own shifted plan,
@@ -214,17 +219,29 @@ def shadow_rollout(problem: ControlProblem, controller: mpc.Controller, us_init:
     ``labels[t]`` the expert's action at ``xs[t]``. ``policy_start`` warm-starts each step
     from the policy's own plan from the state instead where that costs the model less (the
     expert then refines the way the policy goes rather than the way it meant to go itself).
+    ``compare_after`` (static) plans from both warm starts and keeps the plan, and its first
+    action as the label, that costs the model less after the step's iLQR iterations (twice the
+    planning per step): two warm starts can be equally cheap before the iterations and lead to
+    different swings after them.
     """
 
     def one_step(carry, inputs):
         x, plan = carry
         t, k = inputs
-        if policy_start is not False:  # the cheaper of the expert's shifted plan and the policy's own plan from x
+        if policy_start is not False and compare_after:  # plan from both, keep the cheaper result
             own = policy_plan(problem, policy, x, controller.horizon)
-            keep = jnp.logical_or(jnp.logical_not(policy_start),
-                                  mpc.rollout_cost(problem, x, plan.us) <= mpc.rollout_cost(problem, x, own))
-            plan = mpc.PlanState(us=jnp.where(keep, plan.us, own))
-        label, plan, _ = controller.step(plan, x, None)
+            label, plan_shadow, info_shadow = controller.step(plan, x, None)
+            label_own, plan_own, info_own = controller.step(mpc.PlanState(us=own), x, None)
+            keep = jnp.logical_or(jnp.logical_not(policy_start), info_shadow.plan_cost <= info_own.plan_cost)
+            label = jnp.where(keep, label, label_own)
+            plan = mpc.PlanState(us=jnp.where(keep, plan_shadow.us, plan_own.us))
+        else:
+            if policy_start is not False:  # the cheaper of the expert's shifted plan and the policy's own plan
+                own = policy_plan(problem, policy, x, controller.horizon)
+                keep = jnp.logical_or(jnp.logical_not(policy_start),
+                                      mpc.rollout_cost(problem, x, plan.us) <= mpc.rollout_cost(problem, x, own))
+                plan = mpc.PlanState(us=jnp.where(keep, plan.us, own))
+            label, plan, _ = controller.step(plan, x, None)
         u = jnp.where(jax.random.uniform(k) < beta, label, policy(x))
         return (problem.dynamics(x, u, t), plan), (x, u, label)
 
@@ -355,7 +372,8 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
         if config.expert == "mpc":
             xs, us, labels = jax.vmap(lambda ks, x0s_i: jax.vmap(lambda k, x0: shadow_rollout(
                 problem, controller, us_init, lambda x: mean_fn(state.params, x), x0, beta, k,
-                jnp.logical_not(first) if config.mpc_policy_start else False))(ks, x0s_i))(
+                jnp.logical_not(first) if config.mpc_policy_start else False,
+                config.mpc_compare_after))(ks, x0s_i))(
                 roll_keys, x0s)
             teacher_kl = jnp.zeros(())
         elif config.method == "dagger":
