@@ -95,6 +95,23 @@ def test_dagger_with_the_mpc_expert_through_the_cli(tmp_path):
     assert records[-1]["control/cost"] < 1.1 * records[-1]["control/expert_cost"]
 
 
+def test_dagger_keeps_the_iteration_with_the_lowest_worst_ratio(tmp_path):
+    run = tmp_path / "best"
+    assert main(["control", "--method", "dagger", "--expert", "mpc", "--plan-horizon", "10", "--policy-start",
+                 "--compare-plans", "--keep", "best", "--env", "builtin:point_mass", "--horizon", "20",
+                 "--iterations", "3", "--conditions", "2", "--samples", "2", "--out", str(run)]) == 0
+    ratios = [r["control/worst_ratio"] for r in _records(run)]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["kept_iteration"] == 1 + ratios.index(min(ratios))
+    assert summary["kept_worst_ratio"] == min(ratios)
+    assert len(summary["validation_starts"]) == 8
+    # The summary's costs are the kept policy's: its conditions' ratio is within the kept worst one.
+    per_condition = [p / e for p, e in zip(summary["policy_cost_per_condition"], summary["expert_cost_per_condition"])]
+    assert max(per_condition) <= summary["kept_worst_ratio"] * (1 + 1e-5)
+    # And the validation starts are neither the conditions nor the fresh starts.
+    assert not set(map(tuple, summary["validation_starts"])) & set(map(tuple, summary["fresh_starts"]))
+
+
 def test_lqr_flm_lowers_the_sample_cost(tmp_path):
     run = tmp_path / "flm"
     assert main(["control", "--method", "lqr-flm", "--env", "builtin:point_mass", "--horizon", "30",
@@ -188,6 +205,9 @@ def test_receding_horizon_options_are_checked_before_compiling():
      "--plan-horizon (dagger only): not an option of --method mpc"),
     (["control", "--method", "gps", "--angle-inputs"], "--angle-inputs (dagger/plato only): not an option of"),
     (["control", "--method", "dagger", "--beta-decay", "2"], "beta_decay must be in [0, 1]"),
+    (["control", "--method", "dagger", "--expert", "mpc", "--compare-plans"],
+     "--compare-plans needs --expert mpc and --policy-start"),
+    (["control", "--method", "mpc", "--keep", "best"], "--keep (dagger/plato only): not an option of --method mpc"),
     (["control", "--method", "gps", "--fixed-epsilon"],
      "--fixed-epsilon (lqr-flm only): not an option of --method gps"),
     (["control", "--method", "gps", "--conditions", "0"], "conditions=0 is invalid; allowed: >= 1"),

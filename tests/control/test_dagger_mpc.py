@@ -73,9 +73,9 @@ def test_the_shadow_expert_labels_the_states_the_learner_drives_to():
     np.testing.assert_allclose(labels, us, atol=0)
     # beta = 0: a poor policy drives; every visited state still gets the expert's action there, K x.
     policy = lambda x: 0.3 * jnp.ones((U,))  # noqa: E731
-    for policy_start in (False, True):
+    for policy_start, compare_after in ((False, False), (True, False), (True, True)):
         xs, us, labels = dagger.shadow_rollout(problem, controller, us_init, policy, x0, 0.0, jax.random.PRNGKey(0),
-                                               policy_start)
+                                               policy_start, compare_after)
         np.testing.assert_allclose(us, 0.3, atol=0)
         np.testing.assert_allclose(labels, np.asarray(xs[:-1]) @ K.T, atol=2e-3 * np.abs(labels).max())
 
@@ -122,3 +122,21 @@ def test_bad_mpc_expert_settings_are_refused():
         dagger.make_dagger(problem, conditions, dagger.DAggerConfig(expert="mpc", mpc={"horizon": 5}))
     with pytest.raises(ValueError, match=r"angle_dims=\(3,\)"):
         dagger.make_dagger(problem, conditions, dagger.DAggerConfig(angle_dims=(3,)))
+
+
+def test_compare_after_labels_with_the_plan_that_costs_less_after_planning():
+    """One iLQR iteration from either warm start reaches the same optimum on a linear-quadratic task,
+    so with a planner that cannot improve (an iteration of step size ~0) the comparison after planning
+    is the comparison of the warm starts themselves: the label is the first action of the cheaper one."""
+    problem, _ = _linear_quadratic()
+    frozen = mpc.MPCConfig(horizon=5, iterations=1, initial_iterations=0, alphas=(1e-12,))
+    controller = mpc.make_ilqr_mpc(problem, frozen)
+    x0 = jnp.array([1.0, -0.5, 0.3])
+    for policy_u, expect_policy in ((jnp.full((U,), 0.2), True), (jnp.full((U,), 3.0), False)):
+        policy = lambda x, u=policy_u: u  # noqa: E731
+        shadow = jnp.full((5, U), 1.5)  # the expert's own warm start: a costly constant push
+        _, _, labels = dagger.shadow_rollout(problem, controller, shadow, policy, x0, 0.0, jax.random.PRNGKey(0),
+                                             True, True)
+        own_cost = mpc.rollout_cost(problem, x0, jnp.broadcast_to(policy_u, (5, U)))
+        assert (own_cost < mpc.rollout_cost(problem, x0, shadow)) == expect_policy
+        np.testing.assert_allclose(labels[0], policy_u if expect_policy else shadow[0], atol=1e-5)
