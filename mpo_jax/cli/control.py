@@ -14,9 +14,10 @@ experts' is ``control/expert_cost``), and their ``env_steps`` count iterations x
 conditions x rollouts x horizon as GPS's do.
 ``--expert mpc`` gives DAgger the receding-horizon iLQR expert of
 :mod:`mpo_jax.control.dagger` (``--plan-horizon``, ``--plan-iterations``, ``--cold-plans``,
-``--policy-start``); a DAgger summary also holds the learner's and the expert's costs from 8
-fresh starts drawn around x0 as the conditions are, and ``expert_labels``, the labels
-trained on.
+``--policy-start``, ``--compare-plans``); ``--keep best`` reports the iteration whose worst cost
+ratio to the expert over the conditions and 8 validation starts is lowest. A DAgger summary also
+holds the learner's and the expert's costs from 8 fresh starts drawn around x0 as the conditions
+are, and ``expert_labels``, the labels trained on.
 
 ``mpc`` and ``mppi`` (:mod:`mpo_jax.control.mpc`) run the closed loop instead: every
 control step plans ``--horizon`` steps ahead from the current state and applies the
