@@ -280,6 +280,11 @@ class _LocalVecEnv(VecEnv):
     def __repr__(self) -> str:
         return f"_LocalVecEnv({self.num_envs} of {self.global_num_envs} envs of {self.spec.name!r})"
 
+    def tiled(self, copies: int) -> "_LocalVecEnv":
+        wide = super().tiled(copies)
+        wide.global_num_envs = self.global_num_envs * int(copies)
+        return wide
+
     def _reset_tasks(self, key: jax.Array) -> tuple[Any, jax.Array]:
         keys = jax.random.split(key, self.global_num_envs)
         keys = jax.lax.dynamic_slice_in_dim(keys, jax.lax.axis_index(AXIS) * self.num_envs, self.num_envs)

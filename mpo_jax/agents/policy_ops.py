@@ -71,7 +71,48 @@ def evaluate_policy(eval_env, ops: PolicyOps, policy_fn: Callable[[jax.Array], A
     def act_fn(obs, _key):
         return ops.to_env_action(ops.mode(policy_fn(normalize(obs_stats, obs))))
 
-    out = evaluate_episodes(eval_env, act_fn, key)
-    return {"eval/return_mean": out["return_mean"], "eval/return_std": out["return_std"],
-            "eval/return_min": jnp.min(out["returns"]), "eval/return_max": jnp.max(out["returns"]),
-            "eval/length_mean": out["length_mean"]}
+    return mode_metrics(evaluate_episodes(eval_env, act_fn, key))
+
+
+def evaluate_policy_pair(eval_env, ops: PolicyOps, policy_fn: Callable[[jax.Array], Any], obs_stats, key,
+                         second_action: Callable[[jax.Array, Any, jax.Array], jax.Array]) -> tuple[dict, dict]:
+    """:func:`evaluate_policy` together with a second way of acting, in one episode loop.
+
+    Every evaluation episode is run twice side by side from the same reset (the two
+    copies of :func:`mpo_jax.envs.evaluate_episodes`): the first copy acts with
+    ``ops.mode``, the second with ``second_action``, and the policy is applied once to
+    the observations of both. Each copy's episodes equal those of a separate evaluation
+    with the same key.
+
+    Args:
+      eval_env, ops, policy_fn, obs_stats, key: as in :func:`evaluate_policy`.
+      second_action: ``(normalised obs [E, O], policy output for those rows, step key)
+        -> agent action`` (what ``ops.to_env_action`` takes), e.g. a sample of the policy.
+
+    Returns:
+      ``(metrics, second)``: :func:`evaluate_policy`'s metrics of the mode, and the
+      second copy's ``{"return_mean", "return_std", "length_mean", "returns" [E],
+      "lengths" [E]}``.
+    """
+    num_envs = eval_env.num_envs
+
+    def act_fn(obs, step_key):
+        obs = normalize(obs_stats, obs)
+        out = policy_fn(obs)
+        first = jax.tree.map(lambda x: x[:num_envs], out)
+        second = jax.tree.map(lambda x: x[num_envs:], out)
+        action = jnp.concatenate([ops.mode(first), second_action(obs[num_envs:], second, step_key)], axis=0)
+        return ops.to_env_action(action)
+
+    both = evaluate_episodes(eval_env, act_fn, key, copies=2)
+    mode, second = ({name: value[c] for name, value in both.items()} for c in (0, 1))
+    return mode_metrics(mode), second
+
+
+def mode_metrics(episodes: dict) -> dict:
+    """The ``eval/...`` metrics of :func:`evaluate_policy` from the result of
+    :func:`mpo_jax.envs.evaluate_episodes` for one batch."""
+    returns = episodes["returns"]
+    return {"eval/return_mean": episodes["return_mean"], "eval/return_std": episodes["return_std"],
+            "eval/return_min": jnp.min(returns), "eval/return_max": jnp.max(returns),
+            "eval/length_mean": episodes["length_mean"]}

@@ -19,6 +19,7 @@ def evaluate_episodes(
     obs_stats: RunningStats | None = None,
     policy_state: Any = None,
     observe: Callable[[Any, Any], Any] | None = None,
+    copies: int | None = None,
 ) -> dict[str, jax.Array]:
     """Runs the first episode of every env in ``env`` and reports its return.
 
@@ -40,15 +41,27 @@ def evaluate_episodes(
         pending)`` and ``observe(pending, transition) -> policy_state`` gives the state
         of the next step (e.g. reset where ``transition.done``).
       observe: required with ``policy_state``.
+      copies: if given (``C >= 1``), every episode is run ``C`` times side by side in the
+        same loop, each copy from the same reset (the same ``key``), so ``C`` policies
+        are compared on the same start states for the cost of one wider batch rather
+        than ``C`` loops. ``act_fn`` then sees all ``C * E`` rows at once, copy-major
+        (row ``c * E + i`` is env ``i`` of copy ``c``), with the same step key for every
+        copy, and ``policy_state`` has ``C * E`` rows too. Up to its first ``done`` a
+        copy's episodes are those a separate call with the same key and its actions
+        would give.
 
     Returns:
       ``{"return_mean": [], "return_std": [], "length_mean": [], "returns": [E],
-      "lengths": [E]}`` (float32; ``lengths`` int32).
+      "lengths": [E]}`` (float32; ``lengths`` int32); with ``copies``, every entry has a
+      leading axis ``C`` (``returns`` ``[C, E]``, ``return_mean`` ``[C]``, ...).
     """
     if (policy_state is None) != (observe is None):
         raise ValueError("evaluate_episodes: policy_state and observe go together (a stateful policy needs both)")
     reset_key, act_key = jax.random.split(key)
     state = env.reset(reset_key)
+    if copies is not None:
+        state = env.tile_state(state, copies)
+        env = env.tiled(copies)
     num_envs = env.num_envs
 
     def one_step(carry, step_key):
@@ -75,10 +88,13 @@ def evaluate_episodes(
     )
     step_keys = jax.random.split(act_key, env.spec.episode_length)
     (_, _, returns, lengths, _), _ = jax.lax.scan(one_step, carry, step_keys)
+    if copies is not None:
+        returns = returns.reshape(copies, -1)
+        lengths = lengths.reshape(copies, -1)
     return {
-        "return_mean": jnp.mean(returns),
-        "return_std": jnp.std(returns),
-        "length_mean": jnp.mean(lengths.astype(jnp.float32)),
+        "return_mean": jnp.mean(returns, axis=-1),
+        "return_std": jnp.std(returns, axis=-1),
+        "length_mean": jnp.mean(lengths.astype(jnp.float32), axis=-1),
         "returns": returns,
         "lengths": lengths,
     }

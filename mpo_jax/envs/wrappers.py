@@ -13,6 +13,7 @@ discount, a time-out bootstraps from ``Transition.next_obs``.
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any
 
@@ -163,6 +164,31 @@ class VecEnv:
             key=state_key,
             reset_cache=cache,
         )
+
+    def tiled(self, copies: int) -> "VecEnv":
+        """The same env with ``copies * num_envs`` envs, for stepping several copies of one
+        batch side by side (see :meth:`tile_state`): env ``i`` of copy ``c`` is row
+        ``c * num_envs + i``.
+
+        The copies start from the same states and follow the same dynamics, so until their
+        first ``done`` each row evolves exactly as its env in the original batch would
+        under the same actions. Fresh resets after that draw keys for the wider batch, so
+        later episodes differ from the original ones.
+        """
+        _check_int("copies", copies)
+        wide = copy.copy(self)  # a VecEnv holds only static configuration
+        wide.num_envs = self.num_envs * int(copies)
+        return wide
+
+    def tile_state(self, state: VecEnvState, copies: int) -> VecEnvState:
+        """A state of this env (``E`` rows) as the state of :meth:`tiled` ``(copies)``:
+        every per-env leaf repeated ``copies`` times along the env axis; the observation
+        statistics and the reset key, shared by all envs, kept as they are."""
+        _check_int("copies", copies)
+        tile = lambda tree: jax.tree.map(lambda x: jnp.concatenate([x] * int(copies), axis=0), tree)
+        return state._replace(task_state=tile(state.task_state), obs=tile(state.obs),
+                              episode_return=tile(state.episode_return),
+                              episode_length=tile(state.episode_length), reset_cache=tile(state.reset_cache))
 
     def _prepare_action(self, action: jax.Array) -> jax.Array:
         expected = self.spec.action_shape(self.num_envs)

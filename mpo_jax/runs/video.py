@@ -20,6 +20,7 @@ episode a frame is. GIF is always available (Pillow); MP4 needs
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import io
 import math
@@ -329,7 +330,9 @@ def make_renderer(env: VecEnv, width: int, height: int) -> FrameRenderer:
 
 class _Sink:
     """Host side of a :class:`RecordingEnv`: the frames and done flags of the first
-    evaluation pass (an algorithm may run a second one, e.g. a greedy evaluation)."""
+    evaluation pass (the steps between the first reset and the next, should an evaluation
+    reset the env more than once). An evaluation that steps several copies of each episode
+    side by side (:meth:`RecordingEnv.tiled`) is one pass; its first copy is recorded."""
 
     def __init__(self):
         self.clear()
@@ -373,6 +376,13 @@ class RecordingEnv(VecEnv):
         self._extract = renderer.extract
         self.count = min(int(count), env.num_envs)
         self.sink = _Sink()
+
+    def tiled(self, copies: int) -> "RecordingEnv":
+        """The wider env records the same rows: the first ``count`` envs of the first copy."""
+        wide = copy.copy(self)
+        wide._inner = self._inner.tiled(copies)
+        wide.num_envs = wide._inner.num_envs
+        return wide
 
     def reset(self, *args: Any, **kwargs: Any):
         state = self._inner.reset(*args, **kwargs)

@@ -366,6 +366,32 @@ def test_greedy_critic_action_is_the_best_candidate_under_the_critic():
     assert "eval/greedy_q_return_mean" not in off
 
 
+def test_mean_and_greedy_critic_evaluations_in_one_loop_equal_separate_ones():
+    """The greedy-critic copy of each episode runs in the mean action's loop; both must equal an
+    evaluation of their own with the same key (same resets, same step keys for the samples)."""
+    import jax.numpy as jnp
+
+    from mpo_jax.agents.policy_ops import make_policy_ops
+    from mpo_jax.envs import evaluate_episodes
+    from mpo_jax.running_stats import normalize
+
+    trainer = _trainer(MPOConfig(**{**TINY, "greedy_eval_samples": 16}), task="builtin:pendulum")
+    state, _ = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))
+    key = jax.random.PRNGKey(3)
+    folded = trainer.evaluate(state, key)
+    ops, eval_env = make_policy_ops(trainer.spec), make_env("builtin:pendulum", 2)
+    box = lambda u: ops.to_env_action(jnp.clip(u, -1.0, 1.0))  # action_squash="clip"
+    obs_of = lambda raw: normalize(state.env_state.obs_stats, raw)
+    mean = evaluate_episodes(eval_env, lambda raw, k: box(
+        trainer.internals["policy_apply"](state.params.policy, obs_of(raw))[0]), key)
+    greedy = evaluate_episodes(eval_env, lambda raw, k: box(
+        trainer.internals["greedy_q_action"](state.params, obs_of(raw), k)), key)
+    for name, value in [("eval/return_mean", mean["return_mean"]), ("eval/return_std", mean["return_std"]),
+                        ("eval/return_max", jnp.max(mean["returns"])), ("eval/length_mean", mean["length_mean"]),
+                        ("eval/greedy_q_return_mean", greedy["return_mean"])]:
+        np.testing.assert_allclose(float(folded[name]), float(value), rtol=1e-6, err_msg=name)
+
+
 def test_categorical_critic_trains_and_its_value_is_the_distribution_mean():
     import jax.numpy as jnp
 

@@ -9,10 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mpo_jax.agents.policy_ops import make_policy_ops
 from mpo_jax.agents.vmpo import VMPOConfig, make_trainer
 from mpo_jax.agents.vmpo.networks import VMPONet
 from mpo_jax.agents.vmpo.train import saturated_fraction
-from mpo_jax.envs import make_env
+from mpo_jax.envs import evaluate_episodes, make_env
+from mpo_jax.running_stats import normalize
 
 TINY = dict(
     policy_hidden_sizes=(32, 32),
@@ -71,6 +73,27 @@ def test_sampled_evaluation_equals_the_mean_one_at_zero_std_and_differs_at_init(
     # Same resets and the same mean policy: the mean-action evaluation does not see the std at all.
     assert collapsed["eval/return_mean"] == at_init["eval/return_mean"]
     assert at_init["eval/sampled_return_mean"] != at_init["eval/return_mean"]  # std 0.5: other actions
+
+
+@pytest.mark.parametrize("task", ["builtin:point_mass", "builtin:catch"])
+def test_one_evaluation_loop_gives_the_numbers_of_separate_mean_and_sampled_evaluations(task):
+    """The mean-action and the sampled-action episodes share one episode loop; each must equal
+    an evaluation of its own with the same key (the same resets and step keys)."""
+    trainer = _trainer(VMPOConfig(**TINY), task)
+    state, _ = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))  # statistics no longer identity
+    key = jax.random.PRNGKey(3)
+    folded = trainer.evaluate(state, key)
+    net, ops, eval_env = trainer.internals["net"], make_policy_ops(trainer.spec), make_env(task, 4)
+    policy = lambda obs: net.apply(state.params, normalize(state.env_state.obs_stats, obs), method=VMPONet.policy)
+    mean = evaluate_episodes(eval_env, lambda obs, k: ops.to_env_action(ops.mode(policy(obs))), key)
+    sampled = evaluate_episodes(eval_env, lambda obs, k: ops.to_env_action(ops.sample(policy(obs), k)), key)
+    expected = {"eval/return_mean": mean["return_mean"], "eval/return_std": mean["return_std"],
+                "eval/return_min": jnp.min(mean["returns"]), "eval/return_max": jnp.max(mean["returns"]),
+                "eval/length_mean": mean["length_mean"], "eval/sampled_return_mean": sampled["return_mean"],
+                "eval/sampled_return_std": sampled["return_std"]}
+    assert sorted(folded) == sorted(expected)
+    for name, value in expected.items():
+        np.testing.assert_allclose(float(folded[name]), float(value), rtol=1e-6, err_msg=name)
 
 
 def test_sampled_evaluation_can_be_switched_off():

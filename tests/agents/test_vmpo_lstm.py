@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mpo_jax.agents.policy_ops import make_policy_ops
 from mpo_jax.agents.vmpo import VMPOConfig, make_trainer
 from mpo_jax.agents.vmpo import recurrent
 from mpo_jax.agents.vmpo.recurrent import CoreState, RecurrentVMPONet
@@ -142,6 +143,35 @@ def test_evaluation_carries_its_own_core_state():
         env_state, core, reward = step(env_state, core)
         returns += np.asarray(reward)
     np.testing.assert_allclose(float(base["eval/return_mean"]), returns.mean(), rtol=1e-4)
+
+
+def test_mean_and_sampled_evaluations_in_one_loop_equal_separate_ones():
+    """With sampled_eval, the sampled-action copy of each episode runs in the mean action's loop,
+    each row with its own core state: both equal recurrent evaluations of their own."""
+    trainer = _trainer("builtin:pendulum")
+    state = _perturbed(trainer.init(jax.random.PRNGKey(0)))
+    state = state._replace(params=state.target_params)
+    key = jax.random.PRNGKey(3)
+    folded = trainer.evaluate(state, key)
+    eval_env = make_env("builtin:pendulum", 3, episode_length=5)
+    net, ops = trainer.internals["net"], make_policy_ops(trainer.spec)
+
+    def alone(choose):
+        def act(core, raw, k):
+            policy_out, _, carry = net.apply(state.params, core, trainer.internals["obs_fn"](state.env_state, raw))
+            action = choose(policy_out, k)
+            return ops.to_env_action(action), carry, trainer.internals["action_input"](action, None)
+
+        return recurrent.evaluate_recurrent(eval_env, act, recurrent.zero_core(3, LSTM["lstm_size"], 1), key)
+
+    mean = alone(lambda out, k: ops.mode(out))
+    sampled = alone(ops.sample)
+    for name, value in [("eval/return_mean", mean["return_mean"]), ("eval/return_std", mean["return_std"]),
+                        ("eval/return_min", jnp.min(mean["returns"])), ("eval/length_mean", mean["length_mean"]),
+                        ("eval/sampled_return_mean", sampled["return_mean"]),
+                        ("eval/sampled_return_std", sampled["return_std"])]:
+        np.testing.assert_allclose(float(folded[name]), float(value), rtol=1e-6, err_msg=name)
+    assert float(folded["eval/sampled_return_mean"]) != float(folded["eval/return_mean"])
 
 
 # The resume test's runs (CLI keys); the chunk test builds the same trainer, so it compiles once.

@@ -225,3 +225,28 @@ def test_mujoco_tasks_render_headless(tmp_path):
     assert len(frames) == 8 and frames[0].shape == (64, 96, 3)
     assert_motion(frames)
     assert len(np.unique(frames[0].reshape(-1, 3), axis=0)) > 8  # shaded 3-D, not a flat drawing
+
+
+def test_a_recording_env_records_the_first_copy_of_an_evaluation_that_runs_two():
+    """Evaluations that step a second copy of each episode in the same loop (V-MPO's sampled
+    actions, MPO's greedy critic) record the first copy's episodes, the mean action's."""
+    import jax
+    import jax.numpy as jnp
+
+    from mpo_jax.envs import evaluate_episodes, make_env
+    from mpo_jax.runs.video import FrameRenderer, RecordingEnv
+
+    env = make_env("builtin:pendulum", 3, episode_length=EPISODE)
+    renderer = FrameRenderer(lambda ts: ts, lambda s: np.zeros((4, 4, 3), np.uint8), None)
+    recording = RecordingEnv(env, renderer, count=2)
+    steady = lambda obs: jnp.clip(obs[:, :1], -1.0, 1.0)
+    act = lambda obs, key: jnp.concatenate(
+        [steady(obs[:3]), jax.random.uniform(key, (3, 1), minval=-1.0, maxval=1.0)], axis=0)
+    out = jax.jit(lambda key: evaluate_episodes(recording, act, key, copies=2))(jax.random.PRNGKey(2))
+    jax.effects_barrier()
+    episodes = recording.sink.episodes(recording.count)
+    assert [len(states) for states, _ in episodes] == [EPISODE, EPISODE]
+    np.testing.assert_allclose([ret for _, ret in episodes], np.asarray(out["returns"][0, :2]), rtol=1e-5)
+    alone = evaluate_episodes(env, lambda obs, key: steady(obs), jax.random.PRNGKey(2))
+    np.testing.assert_allclose(np.asarray(out["returns"][0]), np.asarray(alone["returns"]), rtol=1e-6)
+    assert recording.sink.passes == 1

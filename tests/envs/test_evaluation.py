@@ -65,3 +65,46 @@ def test_a_stateful_policy_needs_its_state_and_its_observe_function_together():
                                 policy_state=jnp.zeros((), jnp.int32), observe=lambda pending, transition: pending)
     plain = evaluate_episodes(env, lambda obs, key: zeros, jax.random.PRNGKey(0))
     assert float(counted["return_mean"]) == float(plain["return_mean"])
+
+
+@pytest.mark.parametrize("task, options", [
+    # Episodes end early at different steps (random starts), then fresh resets follow.
+    ("builtin:point_mass", dict(terminate_on_exit=True, bound=0.3, start_range=0.2, episode_length=40)),
+    ("builtin:pendulum", dict(reset_mode="cached", episode_length=30)),
+    ("builtin:catch", {}),
+])
+def test_copies_give_the_episodes_of_separate_evaluations_with_the_same_key(task, options):
+    env = make_env(task, 5, **options)
+    n, spec = env.num_envs, env.spec
+    if spec.discrete:
+        steady = lambda obs, key: jnp.zeros((obs.shape[0],), jnp.int32) + 1
+        noisy = lambda obs, key: jax.random.randint(key, (obs.shape[0],), 0, spec.num_actions)
+    else:
+        steady = lambda obs, key: jnp.clip(jnp.tanh(obs[:, :spec.action_size]), -1.0, 1.0)
+        noisy = lambda obs, key: jax.random.uniform(key, (obs.shape[0], spec.action_size), minval=-1.0, maxval=1.0)
+    both = lambda obs, key: jnp.concatenate([steady(obs[:n], key), noisy(obs[n:], key)], axis=0)
+    key = jax.random.PRNGKey(4)
+    run = jax.jit(lambda act_fn, copies: evaluate_episodes(env, act_fn, key, copies=copies), static_argnums=(0, 1))
+    folded = run(both, 2)
+    separate = [run(steady, None), run(noisy, None)]
+    assert folded["returns"].shape == (2, n) and folded["return_mean"].shape == (2,)
+    for c, alone in enumerate(separate):
+        for name, value in alone.items():
+            np.testing.assert_array_equal(folded[name][c], value, err_msg=f"copy {c}, {name}")
+    assert not np.array_equal(folded["returns"][0], folded["returns"][1])  # two different policies
+    if task == "builtin:point_mass":
+        assert 1 < int(jnp.min(folded["lengths"])) < 40  # early terminations were masked
+    one = run(steady, 1)
+    assert one["returns"].shape == (1, n)
+    np.testing.assert_array_equal(one["returns"][0], separate[0]["returns"])
+
+
+def test_copies_carry_a_policy_state_per_row_and_must_be_positive():
+    env = make_env("builtin:point_mass", 2)
+    zeros = jnp.zeros((4, env.spec.action_size))
+    # The carried state counts steps per row: 4 rows for 2 copies of 2 envs.
+    out = evaluate_episodes(env, lambda obs, key, s: (zeros, s + 1), jax.random.PRNGKey(0), copies=2,
+                            policy_state=jnp.zeros((4,), jnp.int32), observe=lambda pending, transition: pending)
+    assert out["returns"].shape == (2, 2)
+    with pytest.raises(ValueError, match="copies"):
+        evaluate_episodes(env, lambda obs, key: zeros, jax.random.PRNGKey(0), copies=0)

@@ -61,10 +61,10 @@ from mpo_jax import parallel
 from mpo_jax import replay as replay_lib
 from mpo_jax import rollout as rollout_lib
 from mpo_jax.agents.base import Trainer
-from mpo_jax.agents.policy_ops import evaluate_policy, make_policy_ops
+from mpo_jax.agents.policy_ops import evaluate_policy, evaluate_policy_pair, make_policy_ops
 from mpo_jax.agents.mpo.config import MPOConfig
 from mpo_jax.distributions import gaussian_log_prob, gaussian_sample
-from mpo_jax.envs import VecEnv, evaluate_episodes
+from mpo_jax.envs import VecEnv
 from mpo_jax.losses import mpo as mpo_losses
 from mpo_jax.losses.constraints import LagrangePenalty
 from mpo_jax.losses import returns as returns_lib
@@ -526,14 +526,15 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             mean, std = policy_apply(state.params.policy, obs)
             return to_box(mean), std
 
-        out = evaluate_policy(eval_env, ops, policy_fn, state.env_state.obs_stats, key)
-        if config.greedy_eval_samples > 0:
-            # Acting greedily on the critic, same resets: a return well above the policy mean's says
-            # the actor lags what the critic already knows (actor-limited), equal ones critic-limited.
-            stats = state.env_state.obs_stats
-            act_fn = lambda obs, k: to_env_action(greedy_q_action(state.params, normalize(stats, obs), k))
-            greedy = evaluate_episodes(eval_env, act_fn, key)
-            out["eval/greedy_q_return_mean"] = greedy["return_mean"]
+        stats = state.env_state.obs_stats
+        if config.greedy_eval_samples == 0:
+            return evaluate_policy(eval_env, ops, policy_fn, stats, key)
+        # A copy of every episode (same resets, same loop) acts greedily on the critic: a return
+        # well above the policy mean's says the actor lags what the critic already knows
+        # (actor-limited), equal ones critic-limited.
+        greedy_action = lambda obs, _policy_out, k: to_box(greedy_q_action(state.params, obs, k))
+        out, greedy = evaluate_policy_pair(eval_env, ops, policy_fn, stats, key, greedy_action)
+        out["eval/greedy_q_return_mean"] = greedy["return_mean"]
         return out
 
     def state_specs(state: TrainState) -> TrainState:

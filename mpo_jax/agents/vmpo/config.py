@@ -82,7 +82,8 @@ class VMPOConfig:
     # Evaluation.
     # Evaluation also runs the *sampled* policy (eval/sampled_return_mean, same resets and key as the
     # policy mean's eval/return_mean): a mean-action return far below it says the mean is a poor
-    # deterministic policy while the Gaussian around it is fine. One more episode batch per evaluation.
+    # deterministic policy while the Gaussian around it is fine. The sampled episodes step in the same
+    # loop as the mean's, so the evaluation batch is twice as wide, not twice as long.
     sampled_eval: bool = True
 
     # Values for fields added after runs were saved without them (mpo_jax.configs.saved_defaults):

@@ -173,12 +173,14 @@ def bootstrap_values(net: RecurrentVMPONet, params, carries, next_obs: jax.Array
 
 
 def evaluate_recurrent(env, act: Callable[[CoreState, jax.Array, jax.Array], tuple[jax.Array, Any, jax.Array]],
-                       core0: CoreState, key: jax.Array) -> dict[str, jax.Array]:
+                       core0: CoreState, key: jax.Array, copies: int | None = None) -> dict[str, jax.Array]:
     """:func:`mpo_jax.envs.evaluate_episodes` for a recurrent policy: the first episode of
     every env of ``env`` (reset with the same key split), the policy carrying its own core
     state from ``core0`` (zeros), reset where an episode ends.
 
-    ``act(core, raw_obs [E, O], key) -> (env_action, lstm_carry, action_input)``.
+    ``act(core, raw_obs [E, O], key) -> (env_action, lstm_carry, action_input)``; with
+    ``copies`` (see ``evaluate_episodes``) every batch, ``core0`` included, has
+    ``copies * E`` rows.
     """
     def act_fn(obs, step_key, core):
         env_action, lstm, action_input = act(core, obs, step_key)
@@ -188,4 +190,4 @@ def evaluate_recurrent(env, act: Callable[[CoreState, jax.Array, jax.Array], tup
         lstm, action_input = pending
         return advance(lstm, action_input, transition.reward, transition.done)
 
-    return evaluate_episodes(env, act_fn, key, policy_state=core0, observe=observe)
+    return evaluate_episodes(env, act_fn, key, policy_state=core0, observe=observe, copies=copies)

@@ -70,7 +70,7 @@ from mpo_jax import duals as duals_lib
 from mpo_jax import parallel
 from mpo_jax import rollout as rollout_lib
 from mpo_jax.agents.base import Trainer
-from mpo_jax.agents.policy_ops import evaluate_policy, make_policy_ops
+from mpo_jax.agents.policy_ops import evaluate_policy, evaluate_policy_pair, make_policy_ops
 from mpo_jax.agents.vmpo import recurrent
 from mpo_jax.agents.vmpo.config import VMPOConfig
 from mpo_jax.agents.vmpo.networks import VMPONet
@@ -603,23 +603,28 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
 
     def evaluate_single_mlp(state: TrainState, key):
         policy_fn = lambda obs: net.apply(state.params, obs, method=VMPONet.policy)
-        out = evaluate_policy(eval_env, ops, policy_fn, state.env_state.obs_stats, key)
-        if config.sampled_eval:
-            # The same resets (same key) with actions sampled from the policy, as the rollouts act:
-            # eval/return_mean far below this says the mean is a poor deterministic policy.
-            stats = state.env_state.obs_stats
-            act_fn = lambda obs, k: to_env_action(sample(policy_fn(normalize(stats, obs)), k))
-            sampled = evaluate_episodes(eval_env, act_fn, key)
-            out["eval/sampled_return_mean"] = sampled["return_mean"]
-            out["eval/sampled_return_std"] = sampled["return_std"]
+        stats = state.env_state.obs_stats
+        if not config.sampled_eval:
+            return evaluate_policy(eval_env, ops, policy_fn, stats, key)
+        # A copy of every episode (same resets, same loop) acts with actions sampled from the
+        # policy, as the rollouts do: eval/return_mean far below this says the mean is a poor
+        # deterministic policy.
+        out, sampled = evaluate_policy_pair(eval_env, ops, policy_fn, stats, key,
+                                            lambda _obs, policy_out, k: sample(policy_out, k))
+        out["eval/sampled_return_mean"] = sampled["return_mean"]
+        out["eval/sampled_return_std"] = sampled["return_std"]
         return out
 
-    def evaluate_task(state: TrainState, key, task: int | None, sampled: bool):
-        """Episodes of one task (``None``: the single task) with the mean (or sampled) action;
-        a recurrent policy carries its own core state, zeros at each env's first step."""
+    def evaluate_task(state: TrainState, key, task: int | None):
+        """Episodes of one task (``None``: the single task) with the mean action and, with
+        ``sampled_eval``, a second copy of each (same resets, the same loop) with sampled
+        actions; a recurrent policy carries its own core state, zeros at each env's first
+        step. Returns evaluate_episodes' results with a leading axis: the mean's, then the
+        samples' (``[1]`` or ``[2]``)."""
         task_env = eval_env.envs[task] if multi else eval_env
         n = task_env.num_envs
-        ids = jnp.full((n,), task, jnp.int32) if multi else None
+        copies = 2 if config.sampled_eval else 1
+        ids = jnp.full((copies * n,), task, jnp.int32) if multi else None
 
         def agent_obs(raw):
             if multi:
@@ -631,7 +636,11 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
             return eval_env.task_action(task, action) if multi else action
 
         def choose(policy_out, k):
-            return sample(policy_out, k) if sampled else ops.mode(policy_out)
+            """The mean action in the first ``n`` rows, a sample in the next ``n``."""
+            mean = ops.mode(jax.tree.map(lambda x: x[:n], policy_out))
+            if copies == 1:
+                return mean
+            return jnp.concatenate([mean, sample(jax.tree.map(lambda x: x[n:], policy_out), k)], axis=0)
 
         if lstm:
             def act(core, raw, k):
@@ -639,14 +648,14 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
                 action = choose(mask_policy(policy_out, ids), k)
                 return env_action(action), lstm_carry, action_input(action, ids)
 
-            return recurrent.evaluate_recurrent(task_env, act, recurrent.zero_core(n, config.lstm_size, num_outputs),
-                                                key)
+            return recurrent.evaluate_recurrent(
+                task_env, act, recurrent.zero_core(copies * n, config.lstm_size, num_outputs), key, copies=copies)
 
         def act_fn(raw, k):
             policy_out = mask_policy(net.apply(state.params, agent_obs(raw), method=VMPONet.policy), ids)
             return env_action(choose(policy_out, k))
 
-        return evaluate_episodes(task_env, act_fn, key)
+        return evaluate_episodes(task_env, act_fn, key, copies=copies)
 
     def evaluate(state: TrainState, key):
         if not generic:
@@ -655,7 +664,8 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         keys = jax.random.split(key, num_tasks) if multi else [key]
         out, returns, lengths, sampled_means = {}, [], [], []
         for task, k in zip(tasks, keys):
-            res = evaluate_task(state, k, task, sampled=False)
+            both = evaluate_task(state, k, task)
+            res = {name: value[0] for name, value in both.items()}
             returns.append(res["returns"])
             lengths.append(res["lengths"])
             prefix = f"eval/{task_labels[task]}/" if multi else "eval/"
@@ -663,10 +673,9 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
                         prefix + "return_min": jnp.min(res["returns"]), prefix + "return_max": jnp.max(res["returns"]),
                         prefix + "length_mean": res["length_mean"]})
             if config.sampled_eval:
-                res = evaluate_task(state, k, task, sampled=True)  # the same resets (same key)
-                out[prefix + "sampled_return_mean"] = res["return_mean"]
-                out[prefix + "sampled_return_std"] = res["return_std"]
-                sampled_means.append(res["return_mean"])
+                out[prefix + "sampled_return_mean"] = both["return_mean"][1]
+                out[prefix + "sampled_return_std"] = both["return_std"][1]
+                sampled_means.append(both["return_mean"][1])
         if multi:
             # Overall: the mean over tasks of each task's mean return; the band over all episodes.
             every = jnp.concatenate(returns)
