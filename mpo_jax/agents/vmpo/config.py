@@ -156,5 +156,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "learning_rate": 1e-3,
         },
     },
-    "gpu": {"run": {"num_envs": 2048}, "algo": {}},
+    # At 2048 envs a chunk is 655k env steps and takes about as long as one evaluation, whose
+    # 1000-step episode loop costs the same at any batch on a GPU: evaluating every 4M steps
+    # (every sixth chunk or so) keeps evaluation near a tenth of the wall time or below.
+    "gpu": {"run": {"num_envs": 2048, "eval_every_env_steps": 4_000_000}, "algo": {}},
 }
