@@ -192,6 +192,24 @@ def test_discrete_multi_task_run_masks_the_actions_a_task_does_not_have():
     assert -1.0 <= float(out["eval/catch/return_mean"]) <= 1.0 and float(out["eval/cartpole/return_mean"]) >= 8
 
 
+def test_sampled_episodes_share_each_task_s_loop_and_leave_the_mean_action_metrics_as_they_are():
+    tasks = "builtin:pendulum,builtin:point_mass"
+    make = lambda sampled: make_trainer(VMPOConfig(**{**TINY, "sampled_eval": sampled}), make_env(tasks, 4),
+                                        make_env(tasks, 6))
+    plain, with_samples = make(False), make(True)
+    state = plain.init(jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(2)
+    mean_only = {k: float(v) for k, v in plain.evaluate(state, key).items()}
+    both = {k: float(v) for k, v in with_samples.evaluate(state, key).items()}
+    assert {k: v for k, v in both.items() if "sampled" not in k} == mean_only
+    for prefix in ("eval/pendulum/", "eval/point_mass/"):
+        assert np.isfinite(both[prefix + "sampled_return_std"])
+        assert both[prefix + "sampled_return_mean"] != both[prefix + "return_mean"]  # std 0.5: other actions
+    np.testing.assert_allclose(both["eval/sampled_return_mean"], (both["eval/pendulum/sampled_return_mean"]
+                                                                  + both["eval/point_mass/sampled_return_mean"]) / 2,
+                               rtol=1e-6)
+
+
 def test_multi_task_cli_run_logs_finite_per_task_metrics(tmp_path, capsys):
     from mpo_jax.cli.main import main
 
