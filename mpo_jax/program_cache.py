@@ -1,13 +1,13 @@
 """Traced training programs kept on disk, so that a second run of the same shapes skips tracing.
 
 JAX's persistent compilation cache (:mod:`mpo_jax.compile_cache`) stores XLA executables, but it
-finds them by the program's text: every run still traces its Python functions first to produce
-that text. For an MJX task tracing is most of a warm start (on a 2-core CPU, V-MPO on
-``dmc:CheetahRun``: about 4 s for ``init``, 2 s for the training chunk and 7 s for the
-evaluation, whose program holds the physics twice). This module stores each traced program as a
-``jax.export`` artifact (StableHLO, :func:`jax.export.export`) under a key that names everything
-the program depends on; a later run with the same key deserialises it and lets jit compile it,
-which the compilation cache then answers from disk.
+finds them by the program's text: every run still traces its Python functions first to produce that
+text. For an MJX task tracing is most of a warm start (on a 2-core CPU, V-MPO on
+``dmc:CheetahRun``: about 4 s for ``init``, 2 s for the training chunk and 7 s for the evaluation,
+measured when its program held the physics twice, once per episode loop). This module stores each
+traced program as a ``jax.export`` artifact (StableHLO, :func:`jax.export.export`) under a key that
+names everything the program depends on; a later run with the same key deserialises it and lets jit
+compile it, which the compilation cache then answers from disk.
 
 The key (:meth:`ProgramCache.key`) is a SHA-256 over
 
