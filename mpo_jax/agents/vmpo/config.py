@@ -82,7 +82,8 @@ class VMPOConfig:
     # Evaluation.
     # Evaluation also runs the *sampled* policy (eval/sampled_return_mean, same resets and key as the
     # policy mean's eval/return_mean): a mean-action return far below it says the mean is a poor
-    # deterministic policy while the Gaussian around it is fine. One more episode batch per evaluation.
+    # deterministic policy while the Gaussian around it is fine. The sampled episodes step in the same
+    # loop as the mean's, so the evaluation batch is twice as wide, not twice as long.
     sampled_eval: bool = True
 
     # Values for fields added after runs were saved without them (mpo_jax.configs.saved_defaults):
@@ -155,5 +156,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "learning_rate": 1e-3,
         },
     },
-    "gpu": {"run": {"num_envs": 2048}, "algo": {}},
+    # At 2048 envs a chunk is 655k env steps and takes about as long as one evaluation, whose
+    # 1000-step episode loop costs the same at any batch on a GPU: evaluating every 4M steps
+    # (every sixth chunk or so) keeps evaluation near a tenth of the wall time or below.
+    "gpu": {"run": {"num_envs": 2048, "eval_every_env_steps": 4_000_000}, "algo": {}},
 }
