@@ -48,6 +48,7 @@ __all__ = [
     "env_kwargs",
     "get_algorithm",
     "load_run",
+    "prepare_configured_run",
     "prepare_new_run",
     "prepare_resume",
     "resolve_devices",
@@ -269,6 +270,28 @@ def prepare_new_run(
     except ConfigError as e:
         raise UsageError(str(e)) from None
     _, algo_sets = split_overrides(overrides, algorithm.config_cls, algorithm.name)
+    explicit = any(parse_override(text)[0] == "iterations_per_chunk" for text in algo_sets)  # prefix-free keys
+    return prepare_configured_run(algorithm, run, algo_config, out, loggers=chosen_loggers,
+                                  video_settings=video_settings, fixed_iterations=explicit)
+
+
+def prepare_configured_run(algorithm: registry.Algorithm, run: RunConfig, algo_config: Any,
+                           out: str | Path | None = None, *, loggers: Sequence[str] = tracking.DEFAULT_LOGGERS,
+                           video_settings: Any = None, fixed_iterations: bool = False) -> PreparedRun:
+    """A new run of configs already resolved (:func:`mpo_jax.configs.resolve`): checks the run
+    directory and the step budget and builds the trainer (nothing compiles).
+
+    Args:
+      algorithm, run, algo_config: what the run trains.
+      out: run directory (must be new or empty); default ``runs/<algo>-<env>-s<seed>-<timestamp>``.
+      loggers: parsed logger names (:func:`resolve_loggers`).
+      video_settings: videos during training (:func:`resolve_video_settings`), or None.
+      fixed_iterations: ``iterations_per_chunk`` was chosen by the user, so a chunk larger than
+        the budget is refused instead of ``iterations_per_chunk`` being lowered to fit.
+
+    Raises:
+      UsageError: with a one-line message, for any problem.
+    """
     root = Path(out) if out is not None else default_run_dir(algorithm.name, run.env, seed=run.seed)
     if out is not None:  # a generated name that is taken gets a suffix in train() instead
         check_new_run_dir(root)
@@ -280,9 +303,8 @@ def prepare_new_run(
                          f"{before} env steps{why} before its first update; allowed: total_env_steps > {before}")
     notes: list[str] = []
     budget = run.total_env_steps - before
-    explicit = any(parse_override(text)[0] == "iterations_per_chunk" for text in algo_sets)  # prefix-free keys
     iterations, fitted = iterations_fitting_budget(algo_config, trainer, budget)
-    if iterations is not None and 1 <= fitted < iterations and not explicit:
+    if iterations is not None and 1 <= fitted < iterations and not fixed_iterations:
         # iterations_per_chunk only cuts the run into compiled chunks (log, eval and checkpoint
         # points); learning is the same, so a preset's or default value is lowered to fit.
         notes.append(f"iterations_per_chunk lowered from {algo_config.iterations_per_chunk} to {fitted} so that "
@@ -291,9 +313,10 @@ def prepare_new_run(
         trainer = build_trainer(algorithm, algo_config, run)
     check_chunk_fits_budget(algorithm, algo_config, trainer, budget)
     recorder = training_videos(algorithm, algo_config, run, video_settings, resolve_devices(algorithm, run))
+    loggers = tuple(loggers)
     return PreparedRun(paths=RunPaths(root), run_config=run, algorithm=algorithm, algo_config=algo_config,
-                       trainer=trainer, default_dir=out is None, notes=tuple(notes), loggers=chosen_loggers,
-                       wandb={"id": tracking.new_wandb_id(), "project": None} if "wandb" in chosen_loggers else None,
+                       trainer=trainer, default_dir=out is None, notes=tuple(notes), loggers=loggers,
+                       wandb={"id": tracking.new_wandb_id(), "project": None} if "wandb" in loggers else None,
                        video=recorder)
 
 
