@@ -507,6 +507,7 @@ class RunConfig:
     devices: int = 0  # data-parallel devices; 0 = all that JAX sees (1 for algorithms without data parallelism)
     log_every_env_steps: int = 10_000  # interval of metrics.jsonl / TensorBoard log points
     eval_every_env_steps: int = 50_000  # interval of evaluations
+    eval_at_start: bool = False  # also evaluate the initial policy, before the first chunk of a new run
     checkpoint_every_env_steps: int = 100_000  # interval of checkpoints
     keep_checkpoints: int = 3  # newest checkpoints kept
 

@@ -10,7 +10,7 @@ Examples::
     mpo-jax sweep experiments/mpo_dmc.toml --out runs/sweeps/mpo_dmc
     mpo-jax report runs/sweeps/mpo_dmc runs/mpo-dmc_CheetahRun-s0-20261214-101500 --out reports/mpo_dmc
 
-Exit codes: 0 done, 2 bad input (reported before anything compiles), 3 a training
+Exit codes: 0 done (or stopped by --max-wall-s), 2 bad input (reported before anything compiles), 3 a training
 metric became NaN/inf, 4 a sweep finished with failed runs, 74 a file could not be
 written, 130 stopped by SIGINT (Ctrl-C), 143 stopped by SIGTERM (both with a checkpoint).
 """
@@ -53,6 +53,16 @@ def _non_negative_count(text: str) -> int:
     return value
 
 
+def _wall_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"could not parse {text!r} as a number of seconds") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is invalid; allowed: seconds >= 0 (0: no limit)")
+    return value
+
+
 def _video_size(text: str) -> tuple[int, int]:
     w, x, h = text.lower().partition("x")
     try:
@@ -78,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,
         description="KL-regularised policy optimisation (MPO, V-MPO, ...) trained on the accelerator.",
-        epilog="Exit codes: 0 done, 2 bad input, 3 NaN in training, 4 sweep with failed runs, 74 a file could not "
+        epilog="Exit codes: 0 done (or stopped by --max-wall-s), 2 bad input, 3 NaN in training, 4 sweep with failed runs, 74 a file could not "
         "be written, 130 stopped by SIGINT, 143 stopped by SIGTERM (a checkpoint is saved where it stopped).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -112,6 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bundle of defaults: auto (the default: cpu without an accelerator, else gpu), cpu, gpu, "
                    "none; --set values override it")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue this run from its latest checkpoint")
+    t.add_argument("--max-wall-s", type=_wall_seconds, metavar="SECONDS",
+                   help="stop after the first chunk that ends this many seconds after the start of training "
+                   "(init and compilation included; at least two chunks are trained), with a last evaluation "
+                   "and a checkpoint; --resume continues the run (0: no limit, the default)")
     t.add_argument("--logger", metavar="LIST",
                    help="where log points go besides metrics.jsonl (always written): a comma-separated list of "
                    "jsonl, tensorboard, wandb (default: jsonl,tensorboard; on --resume: the run's own). wandb: pip "
@@ -266,7 +280,7 @@ def _train(args: argparse.Namespace) -> int:
             num_envs=args.num_envs, out=args.out, overrides=args.overrides, preset=args.preset or "auto",
             devices=args.devices, loggers=args.logger, video=video,
         )
-    result = loop.train(prepared, progress=make_progress(enabled=not args.no_progress))
+    result = loop.train(prepared, progress=make_progress(enabled=not args.no_progress), max_wall_s=args.max_wall_s or None)
     if result.exit_code != errors.EXIT_OK:
         print(f"{PROG}: {result.message}", file=sys.stderr)
     return result.exit_code

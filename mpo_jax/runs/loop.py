@@ -76,6 +76,10 @@ __all__ = [
 _EVAL_STREAM = 0x45564C  # "EVL"
 # Counter value of the stream of training-time videos (folded with the env step of each).
 _VIDEO_COUNTER = 2**31 - 2
+# Counter value of the stream of evaluations off the run's cadence (the last one before a
+# wall-clock limit stops the run), folded with the env step: they leave the counter of the
+# regular evaluations as it was, so a stopped run resumed evaluates as an unstopped one.
+_OFF_CADENCE_COUNTER = 2**31 - 3
 
 
 def eval_key(seed: int, counter: int) -> jax.Array:
@@ -87,7 +91,7 @@ def eval_key(seed: int, counter: int) -> jax.Array:
 class TrainResult:
     """What :func:`train` returns; ``exit_code`` is the CLI's exit status."""
 
-    status: str  # "completed" | "nan" | "interrupted"
+    status: str  # "completed" | "time_limit" | "nan" | "interrupted" | "error"
     exit_code: int
     run_dir: Path
     env_steps: int
@@ -197,16 +201,23 @@ def write_config_doc(prepared: PreparedRun) -> None:
     write_json(prepared.paths.config, doc)
 
 
-def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResult:
-    """Trains a prepared run to ``run_config.total_env_steps``.
+def train(prepared: PreparedRun, progress: Progress | None = None, max_wall_s: float | None = None) -> TrainResult:
+    """Trains a prepared run to ``run_config.total_env_steps``, or until ``max_wall_s``.
 
     Writes ``config.json``, ``metrics.jsonl``, ``tb/``, ``checkpoints/``,
     ``learning_curve.png`` and ``summary.json`` under ``prepared.paths.root``, holding
     the directory's lock (:mod:`mpo_jax.runs.run_lock`) all the while.
 
+    ``max_wall_s`` (None: no limit) ends the run early, with a last evaluation and a
+    checkpoint, at the first chunk end after that many seconds of this process (from
+    init; compilation included) once this process has trained two chunks. That evaluation,
+    when it is not due anyway, has keys of its own: the regular evaluations keep their
+    keys, so the run resumed evaluates as if it had never stopped.
+
     Returns:
-      A :class:`TrainResult`: status "completed" (exit 0), "nan" (exit 3: a metric was
-      non-finite; that state is not checkpointed), "interrupted" (a stop signal, see
+      A :class:`TrainResult`: status "completed" (exit 0), "time_limit" (exit 0: stopped
+      by ``max_wall_s`` before ``total_env_steps``; ``--resume`` continues it), "nan" (exit
+      3: a metric was non-finite; that state is not checkpointed), "interrupted" (a stop signal, see
       :mod:`mpo_jax.runs.stop_signals`: a checkpoint at the step it stopped, exit 128 +
       the signal's number; or a bare ``KeyboardInterrupt``, exit 130, no checkpoint) or
       "error" with exit 74 when a file of the run could not be written.
@@ -244,7 +255,7 @@ def train(prepared: PreparedRun, progress: Progress | None = None) -> TrainResul
     except RunWriteError as e:
         return _not_started(prepared, e)
     try:
-        return _train_locked(prepared, progress)
+        return _train_locked(prepared, progress, max_wall_s)
     finally:
         if lock is not None:
             lock.release()
@@ -439,8 +450,8 @@ def resume_with_cli(prepared: PreparedRun) -> str:
     return f"continue with: mpo-jax train --resume {prepared.paths.root}"
 
 
-def _train_locked(prepared: PreparedRun, progress: Progress) -> TrainResult:
-    return train_members([prepared], OneRun(prepared.trainer), RunDisplay(progress))[0]
+def _train_locked(prepared: PreparedRun, progress: Progress, max_wall_s: float | None) -> TrainResult:
+    return train_members([prepared], OneRun(prepared.trainer), RunDisplay(progress), max_wall_s=max_wall_s)[0]
 
 
 @dataclasses.dataclass
@@ -481,18 +492,23 @@ class _Member:
 
 
 def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDisplay,
-                  resume_hint: Callable[[PreparedRun], str] = resume_with_cli) -> list[TrainResult]:
+                  resume_hint: Callable[[PreparedRun], str] = resume_with_cli,
+                  max_wall_s: float | None = None) -> list[TrainResult]:
     """The host loop: trains the K members of ``program`` to their ``total_env_steps``.
 
     Every member is a prepared run (all new, or all resumed at the same env step; the
     same intervals and ``total_env_steps``) whose directory the caller has claimed and
     locked. One ``program.train_chunk`` advances them all; between chunks each member's
     metrics are checked for NaN/inf, logged, evaluated (its own key stream,
-    :func:`eval_key`) and checkpointed at the run's intervals and always at the end.
+    :func:`eval_key`) and checkpointed at the run's intervals and always at the end (a
+    new run with ``eval_at_start`` is also evaluated before its first chunk).
     A member whose metrics, evaluation or state turn non-finite stops there (status
     ``nan``, that state never saved) while the others go on; a stop signal checkpoints
     every running member and ends the loop; a failed write ends it with each member's
-    newest checkpoint named. Returns one :class:`TrainResult` per member, in order.
+    newest checkpoint named. ``max_wall_s`` (seconds of this process, see :func:`train`)
+    makes the first chunk end past it, after at least two chunks, the last one: evaluated
+    and checkpointed, each running member ends as ``time_limit``. Returns one
+    :class:`TrainResult` per member, in order.
     """
     members = [_Member(p) for p in prepared]
     k = len(members)
@@ -522,6 +538,7 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
         return [m.result for m in members]
 
     t_process = time.perf_counter()
+    init_s: float | None = None
     if resumed:
         hosts = [dict(m.prepared.host or {}) for m in members]
         starts = {int(h.get("env_steps", read_counter(m.prepared.state, "env_steps") or 0))
@@ -536,7 +553,9 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
     else:
         try:
             display.message("initialising (env reset, parameters, replay prefill where the algorithm has one) ...")
+            t_init = time.perf_counter()
             state = program.init([jax.random.PRNGKey(m.prepared.run_config.seed) for m in members])
+            init_s = time.perf_counter() - t_init
         except BaseException as e:  # e.g. the first env reset or replay prefill fails: say so in the run dir
             stopped = isinstance(e, KeyboardInterrupt)
             for m in members:
@@ -559,6 +578,8 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
         m.summary = {"run_dir": str(m.prepared.paths.root), "algo": run.algo, "env": run.env,
                      "total_env_steps": run.total_env_steps, "env_steps_per_chunk": per_chunk,
                      **program.summary_fields}
+        if init_s is not None:
+            m.summary["init_s"] = init_s
     wall_base = [float(m.host["wall_s"]) for m in members]
 
     def wall_now(i: int) -> float:
@@ -649,6 +670,47 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
             m.message = (f"stopped by {stop_signals.signal_name(sig)} at env step {env_steps}; checkpoint "
                          f"{m.last_checkpoint}; {resume_hint(m.prepared)}")
 
+    eval_compile_s: float | None = None
+    eval_compiled = False
+
+    def evaluate_members(iterations: tuple[int | None, int | None], counted: bool = True) -> list[dict[str, float]]:
+        """Evaluates every member at ``env_steps``, each with its next key (``counted``) or,
+        off the cadence, with a key of its own stream for this env step; returns each running
+        member's eval metrics (empty for a member stopped here by a NaN/inf)."""
+        nonlocal eval_compiled
+        if counted:
+            keys = [eval_key(m.prepared.run_config.seed, int(m.host["eval_counter"])) for m in members]
+        else:
+            keys = [jax.random.fold_in(eval_key(m.prepared.run_config.seed, _OFF_CADENCE_COUNTER), env_steps)
+                    for m in members]
+        record_eval_compile = None
+        if not eval_compiled:
+            record_eval_compile = eval_compile_s
+            eval_compiled = True
+        t_eval = time.perf_counter()
+        out = program.split(jax.device_get(program.evaluate(state, keys)))
+        eval_wall = time.perf_counter() - t_eval
+        eval_metrics: list[dict[str, float]] = [{} for _ in members]
+        for i, m in enumerate(members):
+            if not m.running:
+                continue
+            em = float_dict(out[i])
+            em["eval/wall_s"] = eval_wall
+            if record_eval_compile is not None:
+                em["eval/compile_s"] = record_eval_compile
+            if counted:
+                m.host["eval_counter"] = int(m.host["eval_counter"]) + 1
+            bad = first_non_finite({key: v for key, v in em.items() if key.startswith("eval/")})
+            if bad is not None:
+                stop_non_finite(i, bad, iterations)
+                continue
+            m.host["last_eval"] = {key: v for key, v in em.items() if not key.endswith("_s")}
+            ret = em.get("eval/return_mean")
+            if ret is not None and (m.host["best_eval_return"] is None or ret > m.host["best_eval_return"]):
+                m.host["best_eval_return"] = ret
+            eval_metrics[i] = em
+        return eval_metrics
+
     try:
         if env_steps >= run.total_env_steps:
             for m in members:
@@ -688,12 +750,29 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
             for m in members:
                 m.summary["compile_s"] = compile_s
             pending_first_record = {"train/compile_s": compile_s} if compile_s is not None else {}
-            eval_compiled = False
             sps_steps, sps_time = 0, 0.0
             warmup: tuple[int, float] | None = None
+            chunks_run, out_of_time = 0, False
             sig = stop_signals.requested()
             if sig is not None:  # came during init or compilation
                 stop(sig)
+            elif run.eval_at_start and not resumed:
+                iterations = (iteration, iteration)
+                eval_metrics = evaluate_members(iterations)
+                for i, m in enumerate(members):
+                    if m.running:
+                        record = {"env_steps": env_steps, "train/wall_s": wall_now(i), **program.record_fields,
+                                  **pending_first_record, **eval_metrics[i]}
+                        m.writer.write(record)
+                        display.log_point(i, record)
+                        m.host["last_logged_env_steps"] = env_steps
+                pending_first_record = {}
+                returns = [(m.host["last_eval"] or {}).get("eval/return_mean") if m.running else None
+                           for m in members]
+                display.chunk_done(env_steps, run.total_env_steps, None, returns, True, True)
+                sig = stop_signals.requested()
+                if sig is not None:
+                    stop(sig)
             while sig is None and env_steps < run.total_env_steps and any(m.running for m in members):
                 before = env_steps
                 t0 = time.perf_counter()
@@ -702,6 +781,7 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
                 chunk_s = time.perf_counter() - t0
                 state = new_state
                 del new_state
+                chunks_run += 1
                 metrics = program.split(jax.device_get(metrics))
                 counted = read_counter(program.member(state, 0), "env_steps")
                 env_steps = before + per_chunk if counted is None else counted
@@ -726,9 +806,12 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
                 else:
                     sps_steps += env_steps - before
                     sps_time += chunk_s
-                final = env_steps >= run.total_env_steps
+                out_of_time = (max_wall_s is not None and chunks_run >= 2 and env_steps < run.total_env_steps
+                               and time.perf_counter() - t_process > max_wall_s)
+                final = env_steps >= run.total_env_steps or out_of_time
                 do_log = final or crossed(before, env_steps, run.log_every_env_steps)
-                do_eval = final or crossed(before, env_steps, run.eval_every_env_steps)
+                regular_eval = env_steps >= run.total_env_steps or crossed(before, env_steps, run.eval_every_env_steps)
+                do_eval = regular_eval or out_of_time
                 do_ckpt = final or crossed(before, env_steps, run.checkpoint_every_env_steps)
                 if sps_time > 0:
                     sps = sps_steps / sps_time
@@ -738,31 +821,7 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
                     sps = None
                 eval_metrics: list[dict[str, float]] = [{} for _ in members]
                 if do_eval:
-                    keys = [eval_key(m.prepared.run_config.seed, int(m.host["eval_counter"])) for m in members]
-                    record_eval_compile = None
-                    if not eval_compiled:
-                        record_eval_compile = eval_compile_s
-                        eval_compiled = True
-                    t_eval = time.perf_counter()
-                    out = program.split(jax.device_get(program.evaluate(state, keys)))
-                    eval_wall = time.perf_counter() - t_eval
-                    for i, m in enumerate(members):
-                        if not m.running:
-                            continue
-                        em = float_dict(out[i])
-                        em["eval/wall_s"] = eval_wall
-                        if record_eval_compile is not None:
-                            em["eval/compile_s"] = record_eval_compile
-                        m.host["eval_counter"] = int(m.host["eval_counter"]) + 1
-                        bad = first_non_finite({key: v for key, v in em.items() if key.startswith("eval/")})
-                        if bad is not None:
-                            stop_non_finite(i, bad, iterations)
-                            continue
-                        m.host["last_eval"] = {key: v for key, v in em.items() if not key.endswith("_s")}
-                        ret = em.get("eval/return_mean")
-                        if ret is not None and (m.host["best_eval_return"] is None or ret > m.host["best_eval_return"]):
-                            m.host["best_eval_return"] = ret
-                        eval_metrics[i] = em
+                    eval_metrics = evaluate_members(iterations, counted=regular_eval)
                     if not any(m.running for m in members):
                         break
                 for i, m in enumerate(members):
@@ -792,6 +851,14 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
                 returns = [(m.host["last_eval"] or {}).get("eval/return_mean") if m.running else None
                            for m in members]
                 display.chunk_done(env_steps, run.total_env_steps, sps, returns, do_log, do_eval)
+                if out_of_time:
+                    for m in members:
+                        if m.running:
+                            m.status = "time_limit"
+                            m.message = (f"stopped at env step {env_steps} of {run.total_env_steps}: past the "
+                                         f"wall-clock limit of {max_wall_s:g} s; checkpoint {m.last_checkpoint}; "
+                                         f"{resume_hint(m.prepared)}")
+                    break
                 sig = stop_signals.requested() if not final else None
                 if sig is not None:
                     stop(sig)
@@ -870,6 +937,11 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
                          + f"; run dir {paths.root}")
             if k == 1:
                 display.message(m.message)
+        elif m.status == "time_limit":
+            if k == 1:
+                display.message(m.message)
+            else:
+                display.member_stopped(paths.root.name, m.message)
         m.result = TrainResult(m.status, m.code, paths.root, steps_m, iteration_m, m.summary, m.message)
     return [m.result for m in members]
 

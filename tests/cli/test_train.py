@@ -714,3 +714,38 @@ def test_a_vmpo_run_saved_before_dual_parametrization_existed_resumes_with_softp
     assert abs(float(duals.project(raw, parametrization="log")) / logged - 1) > 0.3  # a misreading shows
     assert main(["train", "--resume", str(run), "--steps", "128", "--no-progress"]) == 0
     assert main(["eval", str(run)]) == 0, capsys.readouterr().err
+
+
+def test_max_wall_s_stops_with_a_last_evaluation_and_resume_continues_the_same_curve(tmp_path, capsys):
+    whole, limited = tmp_path / "whole", tmp_path / "limited"
+    assert train(whole, 8 * PER_CHUNK) == 0
+    # Any limit has passed once two chunks have run (compilation counts): the run stops at 48.
+    assert train(limited, 8 * PER_CHUNK, "--max-wall-s", "0.001") == 0
+    out = capsys.readouterr().out
+    assert "stopped at env step 48 of 192: past the wall-clock limit of 0.001 s" in out
+    assert f"mpo-jax train --resume {limited}" in out
+    summary = json.loads((limited / "summary.json").read_text())
+    assert summary["status"] == "time_limit" and summary["env_steps"] == 48
+    assert checkpoint_steps(limited) == [48]
+    last = records(limited)[-1]
+    assert last["env_steps"] == 48 and "eval/return_mean" in last  # not an eval point of the cadence (96)
+
+    assert main(["train", "--resume", str(limited), "--no-progress"]) == 0
+    assert json.loads((limited / "summary.json").read_text())["status"] == "completed"
+    a, b = without_timing(records(whole)), without_timing(records(limited))
+    # The same curve, with one evaluation more at the stop (keys of its own: the others keep theirs).
+    assert [{k: v for k, v in r.items() if not k.startswith("eval/")} for r in b] == \
+        [{k: v for k, v in r.items() if not k.startswith("eval/")} for r in a]
+    assert [r for r in b if r["env_steps"] != 48] == [r for r in a if r["env_steps"] != 48]
+    sa, sb = load_state_arrays(whole, 192), load_state_arrays(limited, 192)
+    for k in sa:
+        np.testing.assert_array_equal(np.asarray(sa[k]), np.asarray(sb[k]), err_msg=str(k))
+
+
+def test_eval_at_start_evaluates_the_initial_policy_first(tmp_path):
+    run = tmp_path / "r"
+    assert train(run, 4 * PER_CHUNK, "eval_at_start=true") == 0
+    recs = records(run)
+    assert recs[0]["env_steps"] == 0 and "eval/return_mean" in recs[0] and "train/compile_s" in recs[0]
+    assert "train/sps" not in recs[0]
+    assert [r["env_steps"] for r in recs] == [0, 48, 96]
