@@ -185,9 +185,10 @@ def _on_sigterm(signum, frame) -> None:
 
 def stop_on_sigterm() -> None:
     """Turns SIGTERM (what ``timeout`` sends) into :class:`Terminated` at the next safe
-    point (:func:`check_sigterm`: between chunks of our runs, in the Brax peers' progress
-    callback): the run in progress returns what it has (``terminated: True``) and the
-    script writes its JSON and stops, instead of dying with the run's results unwritten.
+    point (:func:`check_sigterm`: in the Brax peers' progress callback, between runs; our
+    runs take it as the run loop's stop request, see :func:`run_ours`): the run in progress
+    returns what it has (``terminated: True``) and the script writes its JSON and stops,
+    instead of dying with the run's results unwritten.
 
     The handler only sets a flag. Raising from it directly, wherever the main thread
     happened to be inside JAX's dispatch and compilation code, crashed the process once
@@ -314,98 +315,200 @@ def run_brax_ppo(task: str, num_timesteps: int, seed: int = 0, **overrides) -> d
     return run_brax_peer("ppo", task, num_timesteps, seed, **overrides)
 
 
+def _run_config(alg, task: str, num_envs: int, total_env_steps: int, seed: int, eval_num_envs: int,
+                devices: int, **fields):
+    """The run config of one of our runs: :func:`mpo_jax.configs.resolve`'s order (RunConfig's
+    defaults, the algorithm's ``default_run_overrides``, then these values), no preset.
+
+    Raises:
+      ValueError: a value the run config refuses.
+    """
+    from mpo_jax.configs import resolve
+
+    flags = {"env": task, "total_env_steps": total_env_steps, "seed": seed, "num_envs": num_envs,
+             "eval_num_envs": eval_num_envs, "devices": devices, **fields}
+    run, _ = resolve(alg, None, flags)
+    return run
+
+
+# Keys the run loop adds to a metrics record beside the trainer's own metrics.
+_LOOP_RECORD_KEYS = ("env_steps", "train/iteration", "train/sps", "train/wall_s", "train/compile_s")
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def ours_result(algo: str, task: str, seed: int, num_envs: int, config: dict, records: list[dict],
+                summary: dict | None, env_steps_per_chunk: int, terminated: bool = False) -> dict:
+    """:func:`run_ours`'s result, from what the run wrote: its ``metrics.jsonl`` records and
+    (once it ended) its ``summary.json``.
+
+    ``curve`` is ``(env_steps, eval return, train/wall_s)`` of every evaluation, with
+    ``(env_steps, nan, wall_s)`` appended when the summary reports a NaN/inf (``diverged``
+    then names it). ``train_sps`` is the median ``train/sps`` of the log points after the
+    first (the run logs after every chunk, and its first executed chunk pays one-time
+    costs); nan with fewer than two. ``first_chunk_s`` is the chunk's compile time plus that
+    first execution; ``init_s`` the seconds ``init`` took to return (from the summary, so None
+    while the run trains). ``last_metrics`` are the trainer's metrics of the last chunk logged.
+    """
+    summary = summary or {}
+    first = records[0] if records else {}
+    curve = [(int(r["env_steps"]), float(r["eval/return_mean"]), float(r["train/wall_s"]))
+             for r in records if _number(r.get("eval/return_mean"))]
+    wall_s = summary.get("wall_s", records[-1].get("train/wall_s") if records else 0.0)
+    diverged = None
+    nan = summary.get("nan") if summary.get("status") == "nan" else None
+    if nan:
+        diverged = f"non-finite {nan.get('where', 'metric')} {nan.get('metric')!r} ({nan.get('value')}) " \
+                   f"at env step {nan.get('env_steps')}"
+        curve.append((int(nan.get("env_steps", 0)), float("nan"), float(wall_s)))
+    chunks = [r for r in records if _number(r.get("train/sps"))]
+    rates = [float(r["train/sps"]) for r in chunks]
+    compile_s = summary.get("compile_s", first.get("train/compile_s"))
+    first_chunk_s = compile_s
+    if compile_s is not None and rates and rates[0] > 0:
+        first_chunk_s = compile_s + env_steps_per_chunk / rates[0]
+    last = chunks[-1] if chunks else {}
+    status = summary.get("status")
+    return {
+        "algo": algo,
+        "task": task,
+        "seed": seed,
+        "num_envs": num_envs,
+        "config": config,
+        "init_s": summary.get("init_s"),
+        "first_chunk_s": first_chunk_s,
+        "train_sps": float(np.median(rates[1:])) if len(rates) >= 2 else float("nan"),
+        "curve": curve,
+        "wall_s": wall_s,
+        "stopped_early": terminated or status in ("time_limit", "interrupted"),
+        "terminated": terminated,
+        "diverged": diverged,
+        "last_metrics": {k: float("nan") if v is None else float(v) for k, v in last.items()
+                         if k not in _LOOP_RECORD_KEYS and not k.startswith("eval/") and (v is None or _number(v))},
+    }
+
+
+class _RunLines:
+    """What :func:`run_ours` prints of its run (a :class:`mpo_jax.runs.progress.Progress`): the
+    loop's messages and one line per evaluation; after every evaluation ``on_eval()``."""
+
+    def __init__(self, label: str, on_eval: Callable[[], None]):
+        self.label, self.on_eval = label, on_eval
+
+    def start(self, total, completed, last_eval=None) -> None:
+        pass
+
+    def update(self, env_steps, sps=None, eval_return=None) -> None:
+        pass
+
+    def log_point(self, record) -> None:
+        if not _number(record.get("eval/return_mean")):
+            return
+        print(f"[{self.label}] step={record['env_steps']} return={record['eval/return_mean']:.1f} "
+              f"wall={record['train/wall_s']:.0f}s", flush=True)
+        self.on_eval()
+
+    def message(self, text: str) -> None:
+        print(f"[{self.label}] {text}", flush=True)
+
+    def close(self) -> None:
+        pass
+
+
 def run_ours(algo: str, task: str, num_envs: int, total_env_steps: int, seed: int = 0,
              overrides: dict | None = None, eval_every: int | None = None,
              eval_num_envs: int = 16, config=None, max_wall_s: float | None = None,
-             on_update: Callable[[dict], None] | None = None) -> dict:
-    """Trains one of our algorithms through its Trainer, recording compile time,
-    steady-state env steps/sec (excluding evaluation) and the eval curve.
+             on_update: Callable[[dict], None] | None = None, run_dir: str | None = None,
+             devices: int = 1) -> dict:
+    """Trains one of our algorithms as ``mpo-jax train`` does, through the run loop
+    (:func:`mpo_jax.runs.loop.train`), and returns its eval curve, compile time and
+    steady-state env steps/sec (evaluation excluded): :func:`ours_result`.
+
+    The run is an ``mpo-jax train`` run of the same config and seed (same init and
+    evaluation keys, so the same curve), with ``eval_at_start`` (an evaluation before the
+    first chunk), a log point after every chunk, ``eval_every`` as its evaluation interval
+    (default: a tenth of the budget, at least one chunk), one checkpoint at the end and
+    ``metrics.jsonl`` as its only logger. It is written to ``run_dir`` (new or empty), or
+    to a temporary directory removed afterwards.
 
     ``config`` (a built Config) takes the place of ``overrides`` (Config field values).
-    ``max_wall_s`` stops training (after a last evaluation) once that many seconds have
-    passed since ``init`` and at least two chunks have run (the compiled one and one
+    ``max_wall_s`` stops training (after a last evaluation) at the first chunk end past that
+    many seconds since ``init`` once at least two chunks have run (the first one and one
     timed one, so ``train_sps`` is defined); the result then says ``stopped_early: True``,
-    so one slow run cannot eat a whole device call. ``on_update`` is called with the
-    result so far after every evaluation; on SIGTERM (see :func:`stop_on_sigterm`) the
-    result so far is returned with ``terminated: True``. Non-finite training metrics end
-    the run with a NaN evaluation appended to the curve and ``diverged`` saying where."""
-    from mpo_jax.agents.registry import get_algorithm
-    from mpo_jax.envs import make_env
+    so one slow run cannot eat a whole device call. ``on_update`` is called with the result
+    so far after every evaluation. On SIGTERM while :func:`stop_on_sigterm`'s handler is
+    installed the run stops after its chunk in progress (with a checkpoint, as the loop
+    does) and the result so far is returned with ``terminated: True``. A NaN/inf in the
+    training metrics, the evaluation or the state ends the run with a NaN evaluation
+    appended to the curve and ``diverged`` saying where.
 
+    Raises:
+      ValueError: a config or run the loop refuses (before anything compiles).
+      KeyboardInterrupt: Ctrl-C.
+      RuntimeError: a file of the run could not be written.
+    """
+    import contextlib
+    import signal
+    import threading
+    from pathlib import Path
+
+    from mpo_jax.agents.registry import get_algorithm
+    from mpo_jax.configs import config_to_dict
+    from mpo_jax.runs import errors, loop, prepare, stop_signals
+    from mpo_jax.runs.errors import UsageError
+    from mpo_jax.runs.metrics import read_metrics
+
+    global _sigterm_pending
     alg = get_algorithm(algo)
     if config is None:
         config = alg.config_cls(**(overrides or {}))
-    env = make_env(task, num_envs)
-    eval_env = make_env(task, eval_num_envs)
-    trainer = alg.make_trainer(config, env, eval_env)
-    start = time.perf_counter()
-    state, init_s = timed(lambda: trainer.init(jax.random.PRNGKey(seed)))
-    eval_key = jax.random.PRNGKey(seed + 1000)
-    curve = []
-    train_time = 0.0
-    chunk_rates = []
-    compile_s = None
-    next_eval = 0
-    eval_every = eval_every or max(total_env_steps // 10, trainer.env_steps_per_chunk)
-    stopped_early = terminated = False
-    diverged = None
-    metrics: dict = {}
-
-    def result() -> dict:
-        return {
-            "algo": algo,
-            "task": task,
-            "seed": seed,
-            "num_envs": num_envs,
-            "config": dataclasses.asdict(config),
-            "init_s": init_s,
-            "first_chunk_s": compile_s,
-            "train_sps": float(np.median(chunk_rates)) if chunk_rates else float("nan"),
-            "curve": curve,
-            "wall_s": time.perf_counter() - start,
-            "stopped_early": stopped_early,
-            "terminated": terminated,
-            "diverged": diverged,
-            "last_metrics": {k: float(v) for k, v in jax.device_get(metrics).items()},
-        }
-
+    label = f"{algo} {task}"
+    if _sigterm_pending and signal.getsignal(signal.SIGTERM) is _on_sigterm:  # came between two runs
+        print(f"[{label}] terminated (SIGTERM) before it started", flush=True)
+        return ours_result(algo, task, seed, num_envs, config_to_dict(config), [], {}, 0, terminated=True)
+    run = _run_config(alg, task, num_envs, total_env_steps, seed, eval_num_envs, devices, eval_at_start=True,
+                      log_every_env_steps=1, checkpoint_every_env_steps=total_env_steps)
+    temporary = tempfile.TemporaryDirectory(prefix=f"{algo}-run-") if run_dir is None else None
     try:
-        while True:
-            check_sigterm()
-            steps = int(state.env_steps)
-            out_of_time = (max_wall_s is not None and len(chunk_rates) > 0
-                           and time.perf_counter() - start > max_wall_s)
-            if out_of_time and steps < total_env_steps:
-                stopped_early = True
-                print(f"[{algo} {task}] stopping at step={steps}: past max_wall_s={max_wall_s:.0f}", flush=True)
-            if steps >= next_eval or steps >= total_env_steps or stopped_early:
-                eval_key, k = jax.random.split(eval_key)
-                m = jax.device_get(trainer.evaluate(state, k))
-                curve.append((steps, float(m["eval/return_mean"]), time.perf_counter() - start))
-                print(f"[{algo} {task}] step={steps} return={curve[-1][1]:.1f} wall={curve[-1][2]:.0f}s", flush=True)
-                next_eval += eval_every
-                if on_update is not None:
-                    on_update(result())
-            if steps >= total_env_steps or stopped_early:
-                break
-            (state, metrics), dt = timed(lambda: trainer.train_chunk(state))
-            if compile_s is None:
-                compile_s = dt
-            else:
-                train_time += dt
-                chunk_rates.append(trainer.env_steps_per_chunk / dt)
-            bad = [k for k, v in jax.device_get(metrics).items() if not np.isfinite(v)]
-            if bad:
-                # A diverged run ends here with a NaN evaluation (the aggregate scores it 0 from
-                # here on) instead of taking the rest of the benchmark down with it.
-                diverged = f"non-finite metrics {bad} at env step {int(state.env_steps)}"
-                curve.append((int(state.env_steps), float("nan"), time.perf_counter() - start))
-                print(f"[{algo} {task}] diverged: {diverged}", flush=True)
-                break
-    except Terminated:
-        stopped_early = terminated = True
-        print(f"[{algo} {task}] terminated (SIGTERM) at step {curve[-1][0] if curve else 0}", flush=True)
-    return result()
+        root = Path(temporary.name) / "run" if temporary is not None else Path(run_dir)
+        try:
+            prepared = prepare.prepare_configured_run(alg, run, config, root, loggers=("jsonl",))
+        except UsageError as e:
+            raise ValueError(f"{label}: {e}") from None
+        per_chunk = int(prepared.trainer.env_steps_per_chunk)
+        every = eval_every or max(total_env_steps // 10, per_chunk)
+        prepared.run_config = dataclasses.replace(prepared.run_config, eval_every_env_steps=every)
+        trained = config_to_dict(prepared.algo_config)
+        paths = prepared.paths
+
+        def so_far() -> dict:
+            return ours_result(algo, task, seed, num_envs, trained, read_metrics(paths.metrics), None, per_chunk)
+
+        lines = _RunLines(label, (lambda: on_update(so_far())) if on_update is not None else (lambda: None))
+        # The benchmark scripts' SIGTERM handler becomes the loop's stop request for this run.
+        catch = (threading.current_thread() is threading.main_thread()
+                 and signal.getsignal(signal.SIGTERM) is _on_sigterm)
+        with stop_signals.catch_stop_signals(signals=(signal.SIGTERM,)) if catch else contextlib.nullcontext():
+            result = loop.train(prepared, lines, max_wall_s=max_wall_s)
+        terminated = result.status == "interrupted" and result.exit_code == errors.EXIT_TERMINATED
+        if result.status == "interrupted" and not terminated:
+            raise KeyboardInterrupt
+        if result.status == "error":
+            raise RuntimeError(f"{label}: {result.message}")
+        if terminated:
+            _sigterm_pending = True  # the script stops at its next check_sigterm / finish_run
+            print(f"[{label}] terminated (SIGTERM) at step {result.env_steps}", flush=True)
+        elif result.status == "time_limit":
+            print(f"[{label}] stopping at step={result.env_steps}: past max_wall_s={max_wall_s:.0f}", flush=True)
+        elif result.status == "nan":
+            print(f"[{label}] diverged: {result.message}", flush=True)
+        return ours_result(algo, task, seed, num_envs, trained, read_metrics(paths.metrics), result.summary,
+                           per_chunk, terminated=terminated)
+    finally:
+        if temporary is not None:
+            temporary.cleanup()
 
 
 def add_out_argument(p, default: str) -> None:
@@ -602,8 +705,10 @@ def updates_per_iteration(algo: str, config) -> int | None:
 
 def measure_train_rate(algo: str, task: str, num_envs: int, chunks: int, config, seed: int = 0,
                        eval_num_envs: int = 4, devices: int | None = None) -> dict:
-    """Our steady-state training rate: compile ``train_chunk`` ahead of time, run one
-    warm-up chunk, then time ``chunks`` chunks back to back (no evaluation).
+    """Our steady-state training rate: a timing harness, not a run (no evaluation, no run
+    directory, so not :func:`mpo_jax.runs.loop.train`). The trainer is built as a run's is
+    (:func:`mpo_jax.runs.prepare.build_trainer`); its ``train_chunk`` is compiled ahead of
+    time, run once to warm up, then ``chunks`` chunks are timed back to back.
 
     Returns:
       ``train_sps`` (env steps/sec), ``updates_per_s`` (gradient steps/sec or None),
@@ -611,18 +716,26 @@ def measure_train_rate(algo: str, task: str, num_envs: int, chunks: int, config,
       prefill and their compilation), ``env_steps_per_chunk``, ``timed_s`` and the
       chunk program's static memory (:func:`program_memory`).
 
-    ``devices`` (MPO, V-MPO) shards the run over that many local devices; ``None``
-    builds the trainer without the argument (every algorithm's single-device default).
+    ``devices`` (MPO, V-MPO) shards the run over that many local devices; ``None`` is
+    one device.
+
+    Raises:
+      ValueError: a config or device count the run would refuse; ``chunks`` < 1.
+      FloatingPointError: a non-finite metric in the last timed chunk.
     """
     from mpo_jax.agents.registry import get_algorithm
-    from mpo_jax.envs import make_env
+    from mpo_jax.runs.errors import UsageError
+    from mpo_jax.runs.metrics import first_non_finite
+    from mpo_jax.runs.prepare import build_trainer
 
     if chunks < 1:
         raise ValueError(f"chunks must be >= 1, got {chunks}")
     alg = get_algorithm(algo)
-    env, eval_env = make_env(task, num_envs), make_env(task, eval_num_envs)
-    extra = {} if devices is None else {"devices": devices}
-    trainer = alg.make_trainer(config, env, eval_env, **extra)
+    run = _run_config(alg, task, num_envs, 1, seed, eval_num_envs, devices or 1)
+    try:
+        trainer = build_trainer(alg, config, run)
+    except UsageError as e:
+        raise ValueError(f"{algo} {task}: {e}") from None
     state, init_s = timed(lambda: trainer.init(jax.random.PRNGKey(seed)))
     t0 = time.perf_counter()
     compiled = trainer.train_chunk.lower(state).compile()
@@ -633,9 +746,9 @@ def measure_train_rate(algo: str, task: str, num_envs: int, chunks: int, config,
         state, metrics = compiled(state)
     jax.block_until_ready((state, metrics))
     dt = time.perf_counter() - t0
-    bad = [k for k, v in jax.device_get(metrics).items() if not np.isfinite(v)]
-    if bad:
-        raise FloatingPointError(f"{algo} on {task}: non-finite metrics {bad}")
+    bad = first_non_finite(jax.device_get(metrics))
+    if bad is not None:
+        raise FloatingPointError(f"{algo} on {task}: non-finite metric {bad[0]!r} ({bad[1]})")
     upi = updates_per_iteration(algo, config)
     iters = getattr(config, "iterations_per_chunk", None)
     return {

@@ -101,9 +101,44 @@ def test_run_ours_ends_a_diverged_run_with_a_nan_evaluation():
     r = common.run_ours("trpo", "builtin:pendulum", 8, 10**6, overrides={
         "policy_hidden_sizes": (8,), "value_hidden_sizes": (8,), "unroll_length": 8, "iterations_per_chunk": 1,
         "reward_scale": 1e38}, eval_every=64, eval_num_envs=2)
-    assert r["diverged"].startswith("non-finite metrics") and "at env step 64" in r["diverged"]
+    assert r["diverged"].startswith("non-finite metric ") and "at env step 64" in r["diverged"]
     assert r["curve"][-1][0] == 64 and math.isnan(r["curve"][-1][1])
     assert np.isfinite(r["curve"][0][1])  # the evaluation before training
+
+
+TINY_TRPO = {"policy_hidden_sizes": (8,), "value_hidden_sizes": (8,), "unroll_length": 8, "iterations_per_chunk": 2}
+
+
+def test_run_ours_is_the_mpo_jax_train_run_of_its_config_and_seed(tmp_path):
+    """The benchmark's run and the CLI's are one loop: the same evaluations, return for return."""
+    from mpo_jax.cli.main import main
+    from mpo_jax.runs.metrics import eval_points, read_metrics
+
+    r = common.run_ours("trpo", "builtin:pendulum", 8, 640, seed=3, overrides=TINY_TRPO, eval_every=256,
+                        eval_num_envs=2, run_dir=str(tmp_path / "ours"))
+    out = tmp_path / "cli"
+    assert main(["train", "--algo", "trpo", "--env", "builtin:pendulum", "--steps", "640", "--num-envs", "8",
+                 "--seed", "3", "--preset", "none", "--out", str(out), "--no-progress", "--set",
+                 "policy_hidden_sizes=8", "value_hidden_sizes=8", "unroll_length=8", "iterations_per_chunk=2",
+                 "eval_num_envs=2", "eval_every_env_steps=256", "eval_at_start=true", "devices=1"]) == 0
+    cli = [(s, v) for s, v, _ in eval_points(read_metrics(out / "metrics.jsonl"))]
+    assert [s for s, _ in cli] == [0, 256, 512, 640]
+    assert [(s, v) for s, v, _ in r["curve"]] == cli
+    assert json.loads((tmp_path / "ours" / "summary.json").read_text())["status"] == "completed"
+    assert not r["stopped_early"] and r["diverged"] is None and np.isfinite(r["train_sps"])
+    assert r["config"]["unroll_length"] == 8 and "trpo/kl" in r["last_metrics"]
+
+
+def test_run_ours_stops_at_the_wall_limit_after_a_last_evaluation():
+    # Any limit has passed once two chunks have run (compilation counts); the next regular
+    # evaluation would be at 10**5 env steps.
+    r = common.run_ours("trpo", "builtin:pendulum", 8, 10**6, overrides=TINY_TRPO, eval_every=10**5,
+                        eval_num_envs=2, max_wall_s=1e-3)
+    chunk = 2 * 8 * 8  # iterations x unroll x envs
+    assert r["stopped_early"] and not r["terminated"] and r["diverged"] is None
+    assert [s for s, _, _ in r["curve"]] == [0, 2 * chunk]  # the eval at the start and the one at the stop
+    assert all(np.isfinite(v) for _, v, _ in r["curve"]) and r["train_sps"] > 0
+    assert r["first_chunk_s"] > 0 and r["init_s"] > 0 and r["wall_s"] >= r["curve"][-1][2]
 
 
 def test_split_sets_routes_keys_to_the_algorithms_that_have_them():
