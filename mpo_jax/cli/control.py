@@ -13,8 +13,10 @@ controllers' is ``control/local_cost``; so is DAgger's and PLATO's learner's (th
 experts' is ``control/expert_cost``), and their ``env_steps`` count iterations x
 conditions x rollouts x horizon as GPS's do.
 ``--expert mpc`` gives DAgger the receding-horizon iLQR expert of
-:mod:`mpo_jax.control.dagger` (``--plan-horizon``, ``--plan-iterations``, ``--cold-plans``,
-``--policy-start``, ``--compare-plans``); ``--keep best`` reports the iteration whose worst cost
+:mod:`mpo_jax.control.dagger` (``--plan-horizon``, ``--plan-iterations``, ``--plan-restarts``,
+``--cold-plans``, ``--policy-start``, ``--compare-plans``); ``--observe positions``, ``--stack K``,
+``--frame-rates`` and ``--obs-noise STD`` change what its learner sees (the expert plans on the state,
+and the learner's evaluation rollouts observe as its training rollouts did); ``--keep best`` reports the iteration whose worst cost
 ratio to the expert over the conditions and 8 validation starts is lowest. A DAgger summary also
 holds the learner's and the expert's costs from 8 fresh starts drawn around x0 as the conditions
 are, and ``expert_labels``, the labels trained on.
@@ -65,6 +67,13 @@ TASKS = {
     "mjx:pendulum": ("mjx_tasks", "pendulum_swingup"),
     "mjx:cartpole_swingup": ("mjx_tasks", "cartpole_swingup"),
 }
+# dagger --observe positions: the state dimensions that are positions (no velocities).
+POSITION_DIMS = {"builtin:pendulum": (0,), "builtin:cartpole_swingup": (0, 1), "builtin:point_mass": (0, 1),
+                 "mjx:pendulum": (0,), "mjx:cartpole_swingup": (0, 1)}
+OBSERVES = ("state", "positions")
+# dagger --frame-rates: the control interval (s) of each task's default construction.
+CONTROL_INTERVALS = {"builtin:pendulum": 0.05, "builtin:cartpole_swingup": 0.05, "builtin:point_mass": 0.05,
+                     "mjx:pendulum": 0.05, "mjx:cartpole_swingup": 0.05}
 # mbmpc: the state dimensions its model sees as (sin, cos).
 ANGLE_DIMS = {"builtin:pendulum": (0,), "builtin:cartpole_swingup": (1,), "mjx:pendulum": (0,),
               "mjx:cartpole_swingup": (1,)}
@@ -98,10 +107,18 @@ class ControlRunConfig:
     warm_start: bool = True
     policy_start: bool = False  # dagger --expert mpc: see DAggerConfig.mpc_policy_start
     compare_plans: bool = False  # dagger --expert mpc --policy-start: see DAggerConfig.mpc_compare_after
+    # mpc, dagger --expert mpc: cold iLQR plans per control step besides the warm-started one (MPCConfig.restarts)
+    plan_restarts: int = 0
     # dagger: the policy the summary reports: the last iteration's, or ("best") the iteration's whose worst
     # cost ratio to the expert over the conditions and VALIDATION_STARTS more starts is lowest.
     keep: str = "last"
     angle_inputs: bool = False  # dagger, plato: the learner sees (sin, cos) of the task's angles
+    # dagger --expert mpc: what the learner observes ("state" or "positions"), observation frames stacked into
+    # its input, and the std of the noise on them; the expert plans on the state.
+    observe: str = "state"
+    stack: int = 1
+    obs_noise: float = 0.0
+    frame_rates: bool = False  # dagger --stack K > 1: the learner sees the latest frame and finite-difference rates
     hidden_sizes: tuple[int, ...] = (32, 32)  # dagger, plato: the learner's hidden layers
     sgd_steps: int = 300  # dagger, plato: Adam steps per iteration
     beta_decay: float = 0.5  # dagger: the expert's probability in iteration k is beta_decay^k
@@ -141,6 +158,21 @@ class ControlRunConfig:
             raise UsageError(f"--expert mpc is for --method dagger only, got --method {self.method}")
         if self.keep not in KEEPS:
             raise UsageError(f"keep={self.keep!r} is invalid; allowed: {', '.join(KEEPS)}")
+        if isinstance(self.plan_restarts, bool) or not isinstance(self.plan_restarts, int) or self.plan_restarts < 0:
+            raise UsageError(f"plan_restarts={self.plan_restarts!r} is invalid; allowed: an integer >= 0")
+        if self.plan_restarts and not (self.method == "mpc" or self.expert == "mpc"):
+            raise UsageError("--plan-restarts is for --method mpc and --method dagger --expert mpc only")
+        if self.observe not in OBSERVES:
+            raise UsageError(f"observe={self.observe!r} is invalid; allowed: {', '.join(OBSERVES)}")
+        if isinstance(self.stack, bool) or not isinstance(self.stack, int) or self.stack < 1:
+            raise UsageError(f"stack={self.stack!r} is invalid; allowed: an integer >= 1")
+        if not (isinstance(self.obs_noise, (int, float)) and math.isfinite(self.obs_noise) and self.obs_noise >= 0):
+            raise UsageError(f"obs_noise={self.obs_noise!r} is invalid; allowed: finite and >= 0")
+        if (self.observe != "state" or self.stack != 1 or self.obs_noise != 0) and not (
+                self.method == "dagger" and self.expert == "mpc"):
+            raise UsageError("--observe, --stack and --obs-noise are for --method dagger --expert mpc only")
+        if self.frame_rates and self.stack < 2:
+            raise UsageError("--frame-rates needs --stack 2 or more (it differences consecutive frames)")
         if self.compare_plans and not (self.expert == "mpc" and self.policy_start):
             raise UsageError("--compare-plans needs --expert mpc and --policy-start (it compares the two warm starts)")
         if self.method in ("dagger", "plato"):
@@ -203,7 +235,8 @@ def dagger_config(config: ControlRunConfig):
     from mpo_jax.control import dagger, mpc
 
     per_iteration = config.conditions * config.num_samples * config.horizon
-    planner = (mpc.MPCConfig(horizon=config.plan_horizon, iterations=config.plan_iterations)
+    planner = (mpc.MPCConfig(horizon=config.plan_horizon, iterations=config.plan_iterations,
+                             restarts=config.plan_restarts)
                if config.expert == "mpc" else None)
     if not 0 <= config.beta_decay <= 1 or not config.initial_state_std >= 0 or config.sgd_steps < 1:
         raise ValueError("beta_decay must be in [0, 1], initial_state_std >= 0 and sgd_steps >= 1")
@@ -212,6 +245,9 @@ def dagger_config(config: ControlRunConfig):
                                expert=config.expert, mpc=planner, mpc_warm_start=config.warm_start,
                                mpc_policy_start=config.policy_start, mpc_compare_after=config.compare_plans,
                                angle_dims=ANGLE_DIMS.get(config.env, ()) if config.angle_inputs else (),
+                               observed_dims=POSITION_DIMS[config.env] if config.observe == "positions" else None,
+                               stack=config.stack, obs_noise=float(config.obs_noise),
+                               frame_interval=CONTROL_INTERVALS[config.env] if config.frame_rates else None,
                                hidden_sizes=tuple(config.hidden_sizes), sgd_steps=config.sgd_steps,
                                beta_decay=config.beta_decay, initial_state_std=config.initial_state_std)
 
@@ -223,7 +259,7 @@ def planner_config(config: ControlRunConfig):
 
     if config.method == "mppi":
         return mpc.MPPIConfig(horizon=config.horizon, num_samples=config.num_samples)
-    return mpc.MPCConfig(horizon=config.horizon)
+    return mpc.MPCConfig(horizon=config.horizon, restarts=config.plan_restarts)
 
 
 def _problem(config: ControlRunConfig):
@@ -317,12 +353,15 @@ def _gps_records(config: ControlRunConfig):
     yield _policy_summary(config, problem, conditions, lambda x: mean_fn(state.params, x))
 
 
-def _policy_summary(config: ControlRunConfig, problem, conditions, policy) -> dict:
+def _policy_summary(config: ControlRunConfig, problem, conditions, policy, costs=None) -> dict:
     import jax
 
     from mpo_jax.control.gps import policy_rollout_cost
 
-    per_condition = jax.vmap(lambda x0: policy_rollout_cost(problem, policy, x0))(conditions)
+    if costs is None:
+        per_condition = jax.vmap(lambda x0: policy_rollout_cost(problem, policy, x0))(conditions)
+    else:
+        per_condition = costs(policy, conditions)
     return {"summary": {"iterations": config.iterations, "conditions": [[float(v) for v in c] for c in conditions],
                         "policy_cost_per_condition": [float(c) for c in jax.device_get(per_condition)]}}
 
@@ -338,16 +377,22 @@ def _dagger_records(config: ControlRunConfig):
     init, step, mean_fn, experts = dagger.make_dagger(problem, conditions, run_config)
     step = jax.jit(step)
     state = init(k_init)
+    observer = dagger.learner_observer(problem, run_config)
+
+    def learner_costs(policy, starts):  # [S] the learner's cost from each start, observing as it trained
+        return jax.vmap(lambda x0, k: dagger.observed_rollout_cost(problem, observer, policy, x0, k))(
+            starts, dagger.evaluation_keys(starts.shape[0]))
+
     if config.keep == "best":  # the learner's worst cost ratio to the expert over conditions and validation starts
         import jax.numpy as jnp
-        from mpo_jax.control.gps import default_conditions, policy_rollout_cost
+        from mpo_jax.control.gps import default_conditions
 
         validation = default_conditions(problem, VALIDATION_STARTS + 1, config.condition_spread,
                                         jax.random.fold_in(jax.random.PRNGKey(config.seed), 2))[1:]
         judged = jnp.concatenate([conditions, validation])
         judged_expert = jnp.concatenate([experts.cost, _expert_costs(config, problem, validation, run_config)])
-        worst_ratio = jax.jit(lambda params: jnp.max(jax.vmap(lambda x0: policy_rollout_cost(
-            problem, lambda x: mean_fn(params, x), x0))(judged) / judged_expert))
+        worst_ratio = jax.jit(lambda params: jnp.max(learner_costs(lambda h: mean_fn(params, h), judged)
+                                                     / judged_expert))
         kept, kept_ratio, kept_iteration = state.params, math.inf, 0
     for i in range(config.iterations):
         key, sub = jax.random.split(key)
@@ -365,21 +410,20 @@ def _dagger_records(config: ControlRunConfig):
         yield record
     params = state.params if config.keep == "last" or kept_iteration == 0 else kept
     policy = lambda x: mean_fn(params, x)  # noqa: E731
-    summary = _policy_summary(config, problem, conditions, policy)
+    summary = _policy_summary(config, problem, conditions, policy, learner_costs)
     if config.keep == "best":
         summary["summary"].update(kept_iteration=kept_iteration, kept_worst_ratio=kept_ratio,
                                   validation_starts=[[float(v) for v in c] for c in jax.device_get(validation)])
     summary["summary"]["expert_cost_per_condition"] = [float(c) for c in jax.device_get(experts.cost)]
     summary["summary"]["expert_labels"] = config.iterations * per_iteration
     if config.method == "dagger":  # fresh starts: drawn around x0 as the conditions are, with another key
-        from mpo_jax.control.gps import default_conditions, policy_rollout_cost
+        from mpo_jax.control.gps import default_conditions
 
         fresh = default_conditions(problem, FRESH_STARTS + 1, config.condition_spread,
                                    jax.random.fold_in(jax.random.PRNGKey(config.seed), 1))[1:]
         summary["summary"].update(
             fresh_starts=[[float(v) for v in c] for c in jax.device_get(fresh)],
-            policy_cost_per_fresh_start=[float(c) for c in jax.device_get(
-                jax.vmap(lambda x0: policy_rollout_cost(problem, policy, x0))(fresh))],
+            policy_cost_per_fresh_start=[float(c) for c in jax.device_get(learner_costs(policy, fresh))],
             expert_cost_per_fresh_start=[float(c) for c in jax.device_get(
                 _expert_costs(config, problem, fresh, run_config))])
     yield summary

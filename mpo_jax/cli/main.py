@@ -165,6 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dagger --expert mpc: the MPC expert's planning horizon (default: --horizon)")
     c.add_argument("--plan-iterations", type=_count, default=None, metavar="N",
                    help="dagger --expert mpc: iLQR iterations per control step (default 2)")
+    c.add_argument("--plan-restarts", type=_count, default=None, metavar="R",
+                   help="mpc, dagger --expert mpc: cold iLQR plans (10 iterations each, from fixed small random "
+                        "controls) per control step besides the warm-started one; the cheapest plan is applied "
+                        "(default 0)")
     c.add_argument("--cold-plans", action="store_true", default=None,
                    help="dagger --expert mpc: plan every step afresh instead of from the shifted plan")
     c.add_argument("--policy-start", action="store_true", default=None,
@@ -178,6 +182,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "worst cost ratio to the expert over the conditions and 8 validation starts is lowest")
     c.add_argument("--angle-inputs", action="store_true", default=None,
                    help="dagger, plato: the learner sees (sin, cos) of the task's angles")
+    c.add_argument("--observe", default=None, metavar="WHAT",
+                   help="dagger --expert mpc: what the learner sees of the state: state (the default) or "
+                        "positions (the task's position coordinates, no velocities); the expert plans on the state")
+    c.add_argument("--stack", type=_count, default=None, metavar="K",
+                   help="dagger --expert mpc: observation frames stacked into the learner's input, the latest "
+                        "last (default 1; after a reset the first frame fills the stack)")
+    c.add_argument("--obs-noise", type=float, default=None, metavar="STD",
+                   help="dagger --expert mpc: std of Gaussian noise on every value the learner observes (default 0)")
+    c.add_argument("--frame-rates", action="store_true", default=None,
+                   help="dagger --stack K (K >= 2): the learner's features are the latest frame and the differences "
+                        "of consecutive frames over the control interval (finite-difference velocities)")
     c.add_argument("--hidden", type=lambda v: tuple(int(h) for h in v.split(",") if h), default=None,
                    metavar="H1,H2", help="dagger, plato: the learner's hidden layers (default 32,32; '' linear)")
     c.add_argument("--sgd-steps", type=_count, default=None, metavar="N",
@@ -432,11 +447,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                        ("--expert", "expert", args.expert, ("dagger",)),
                        ("--plan-horizon", "plan_horizon", args.plan_horizon, ("dagger",)),
                        ("--plan-iterations", "plan_iterations", args.plan_iterations, ("dagger",)),
+                       ("--plan-restarts", "plan_restarts", args.plan_restarts, ("dagger", "mpc")),
                        ("--cold-plans", "warm_start", None if args.cold_plans is None else False, ("dagger",)),
                        ("--policy-start", "policy_start", args.policy_start, ("dagger",)),
                        ("--compare-plans", "compare_plans", args.compare_plans, ("dagger",)),
                        ("--keep", "keep", args.keep, ("dagger", "plato")),
                        ("--angle-inputs", "angle_inputs", args.angle_inputs, ("dagger", "plato")),
+                       ("--observe", "observe", args.observe, ("dagger",)),
+                       ("--stack", "stack", args.stack, ("dagger",)),
+                       ("--obs-noise", "obs_noise", args.obs_noise, ("dagger",)),
+                       ("--frame-rates", "frame_rates", args.frame_rates, ("dagger",)),
                        ("--hidden", "hidden_sizes", args.hidden, ("dagger", "plato")),
                        ("--sgd-steps", "sgd_steps", args.sgd_steps, ("dagger", "plato")),
                        ("--beta-decay", "beta_decay", args.beta_decay, ("dagger",)),

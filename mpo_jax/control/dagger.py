@@ -33,6 +33,15 @@ label depends on the time step and on which condition's trajectory it was
 solved around, so on the pendulum swing-up the same state gets different labels
 and no function of the state fits them all; MPC's depends (up to its warm
 start) on the state alone. Only ``method="dagger"`` takes it.
+
+With the MPC expert the learner can also see less than the expert: an
+:class:`Observer` (:func:`make_observer`) maps the state to what the learner
+gets, some state dimensions (``observed_dims``, e.g. the positions alone) with
+optional Gaussian noise, and stacks the last ``stack`` of those frames (after a
+reset the first frame fills the stack), so that velocities can be inferred from
+positions. The expert still plans on the full state; the dataset holds the
+learner's inputs; the learner's evaluation rollouts (:func:`observed_rollout_cost`)
+observe through the same :class:`Observer`.
 """
 
 from __future__ import annotations
@@ -55,6 +64,83 @@ from mpo_jax.control.tasks import ControlProblem, trajectory_cost
 
 METHODS = ("dagger", "plato")
 EXPERTS = ("ilqr", "mpc")
+
+
+class Observer(NamedTuple):
+    """What the learner sees of the state ``x [X]``: ``stack`` frames of ``frame_size`` values.
+
+    A frame is ``x[dims] + noise_std * n_t`` with ``n_t ~ N(0, I)`` drawn from
+    ``fold_in(key, t)``, so one key fixes a rollout's whole noise sequence (``key=None``
+    observes without noise). The learner's input is the flat ``[stack * frame_size]``
+    history, oldest frame first.
+
+    Attributes:
+      dims: the state dimensions a frame holds, in that order.
+      stack: frames in the input.
+      noise_std: std of the noise on every observed value.
+      size: ``stack * len(dims)``.
+    """
+
+    dims: tuple[int, ...]
+    stack: int
+    noise_std: float
+    size: int
+
+    def frame(self, x: jax.Array, t, key: jax.Array | None = None) -> jax.Array:
+        o = x[jnp.array(self.dims, jnp.int32)]
+        if key is None or self.noise_std == 0:
+            return o
+        return o + self.noise_std * jax.random.normal(jax.random.fold_in(key, t), o.shape, o.dtype)
+
+    def first(self, x0: jax.Array, key: jax.Array | None = None) -> jax.Array:
+        """The input at a reset: the first frame repeated ``stack`` times."""
+        return jnp.tile(self.frame(x0, 0, key), self.stack)
+
+    def push(self, history: jax.Array, x: jax.Array, t, key: jax.Array | None = None) -> jax.Array:
+        """The input after moving to ``x`` at step ``t``: the oldest frame out, ``x``'s frame in."""
+        return jnp.concatenate([history[len(self.dims):], self.frame(x, t, key)])
+
+    def along(self, xs: jax.Array, key: jax.Array | None = None) -> jax.Array:
+        """``[T, size]`` the inputs at the states ``xs [T, X]`` of one rollout from its reset."""
+
+        def body(history, inputs):
+            x, t = inputs
+            history = self.push(history, x, t, key)
+            return history, history
+
+        first = self.first(xs[0], key)
+        rest = lax.scan(body, first, (xs[1:], jnp.arange(1, xs.shape[0])))[1]
+        return jnp.concatenate([first[None], rest])
+
+
+def make_observer(state_size: int, observed_dims: Sequence[int] | None = None, stack: int = 1,
+                  noise_std: float = 0.0) -> Observer:
+    """An :class:`Observer` of ``observed_dims`` (None: the whole state) stacked ``stack`` deep."""
+    dims = tuple(range(state_size)) if observed_dims is None else tuple(int(d) for d in observed_dims)
+    if not dims or any(not 0 <= d < state_size for d in dims) or len(set(dims)) != len(dims):
+        raise ValueError(f"observed_dims={observed_dims!r} is invalid; allowed: distinct state dimensions in "
+                         f"[0, {state_size})")
+    if isinstance(stack, bool) or not isinstance(stack, int) or stack < 1:
+        raise ValueError(f"stack={stack!r} is invalid; allowed: an integer >= 1")
+    if not (isinstance(noise_std, (int, float)) and noise_std >= 0 and noise_std < float("inf")):
+        raise ValueError(f"obs_noise={noise_std!r} is invalid; allowed: finite and >= 0")
+    return Observer(dims=dims, stack=stack, noise_std=float(noise_std), size=stack * len(dims))
+
+
+def observed_rollout_cost(problem: ControlProblem, observer: Observer, policy, x0: jax.Array,
+                          key: jax.Array | None = None) -> jax.Array:
+    """Total cost over ``problem.horizon`` steps of ``u = policy(input)``, the input from ``observer``
+    (noise from ``key``; None observes without noise). With the whole state, one frame and no noise
+    it is :func:`mpo_jax.control.gps.policy_rollout_cost`."""
+
+    def step(carry, t):
+        x, history = carry
+        u = policy(history)
+        x_next = problem.dynamics(x, u, t)
+        return (x_next, observer.push(history, x_next, t + 1, key)), problem.cost(x, u, t)
+
+    (x_final, _), costs = lax.scan(step, (x0, observer.first(x0, key)), jnp.arange(problem.horizon))
+    return jnp.sum(costs) + problem.final_cost(x_final)
 
 
 class DAggerConfig(NamedTuple):
@@ -88,6 +174,15 @@ class DAggerConfig(NamedTuple):
         its cost before them (:func:`shadow_rollout`).
       angle_dims: state dimensions the learner sees as ``(sin, cos)`` instead of the raw
         angle (the swing-up angles are not wrapped); ``()`` feeds it the state itself.
+      observed_dims: the state dimensions the learner observes (``expert="mpc"`` only); None
+        observes the whole state.
+      stack: observation frames the learner's input holds, the latest last (``expert="mpc"``
+        only for more than 1).
+      obs_noise: std of the Gaussian noise on the learner's observations (``expert="mpc"`` only
+        for more than 0); rollout ``k`` draws it from its own key.
+      frame_interval: with ``stack > 1``, the learner's features are the latest frame and the
+        differences of consecutive frames divided by this (finite-difference rates: with the
+        task's control interval, velocities); None feeds it the frames themselves.
     """
 
     method: str = "dagger"
@@ -108,6 +203,10 @@ class DAggerConfig(NamedTuple):
     mpc_warm_start: bool = True
     mpc_policy_start: bool = False
     mpc_compare_after: bool = False
+    observed_dims: Sequence[int] | None = None
+    stack: int = 1
+    obs_noise: float = 0.0
+    frame_interval: float | None = None
 
 
 class DAggerState(NamedTuple):
@@ -198,19 +297,31 @@ def solve_mpc_experts(problem: ControlProblem, conditions: jax.Array, config: mp
     return Experts(controller=None, cost=result.cost, xs=result.xs, us=result.us)
 
 
-def policy_plan(problem: ControlProblem, policy, x: jax.Array, horizon: int) -> jax.Array:
-    """The actions ``[H, U]`` of ``policy`` run for ``horizon`` steps on the model from ``x``."""
+def policy_plan(problem: ControlProblem, policy, x: jax.Array, horizon: int, observer: Observer | None = None,
+                history: jax.Array | None = None) -> jax.Array:
+    """The actions ``[H, U]`` of ``policy`` run for ``horizon`` steps on the model from ``x``.
 
-    def step(x, t):
-        u = policy(x)
-        return problem.dynamics(x, u, t), u
+    With an ``observer`` the policy acts on its inputs, starting from ``history`` (the input at
+    ``x``) and observing the model's states without noise."""
+    if observer is None:
+        def step(x, t):
+            u = policy(x)
+            return problem.dynamics(x, u, t), u
 
-    return lax.scan(step, x, jnp.arange(horizon))[1]
+        return lax.scan(step, x, jnp.arange(horizon))[1]
+
+    def step_observed(carry, t):
+        x, h = carry
+        u = policy(h)
+        x_next = problem.dynamics(x, u, t)
+        return (x_next, observer.push(h, x_next, t + 1)), u
+
+    return lax.scan(step_observed, (x, history), jnp.arange(horizon))[1]
 
 
 def shadow_rollout(problem: ControlProblem, controller: mpc.Controller, us_init: jax.Array, policy, x0: jax.Array,
                    beta: float | jax.Array, key: jax.Array, policy_start: bool | jax.Array = False,
-                   compare_after: bool = False):
+                   compare_after: bool = False, observer: Observer | None = None, obs_key: jax.Array | None = None):
     """One rollout of the β-mixture of the MPC expert and ``policy(x)``, labelled by the expert.
 
     The expert plans from every visited state (warm-started from its own shifted plan,
@@ -222,14 +333,19 @@ def shadow_rollout(problem: ControlProblem, controller: mpc.Controller, us_init:
     ``compare_after`` (static) plans from both warm starts and keeps the plan, and its first
     action as the label, that costs the model less after the step's iLQR iterations (twice the
     planning per step): two warm starts can be equally cheap before the iterations and lead to
-    different swings after them.
+    different swings after them. With an ``observer`` the policy acts on its inputs
+    (:class:`Observer`, noise from ``obs_key``; ``observer.along(xs[:-1], obs_key)`` gives them
+    again) while the expert plans from the states.
     """
+    if observer is None:
+        observer = Observer(dims=(), stack=0, noise_std=0.0, size=0)  # unused: the policy sees x
 
     def one_step(carry, inputs):
-        x, plan = carry
+        x, plan, h = carry
         t, k = inputs
+        seen = x if observer.stack == 0 else h
         if policy_start is not False and compare_after:  # plan from both, keep the cheaper result
-            own = policy_plan(problem, policy, x, controller.horizon)
+            own = policy_plan(problem, policy, x, controller.horizon, *((observer, h) if observer.stack else ()))
             label, plan_shadow, info_shadow = controller.step(plan, x, None)
             label_own, plan_own, info_own = controller.step(mpc.PlanState(us=own), x, None)
             keep = jnp.logical_or(jnp.logical_not(policy_start), info_shadow.plan_cost <= info_own.plan_cost)
@@ -237,17 +353,20 @@ def shadow_rollout(problem: ControlProblem, controller: mpc.Controller, us_init:
             plan = mpc.PlanState(us=jnp.where(keep, plan_shadow.us, plan_own.us))
         else:
             if policy_start is not False:  # the cheaper of the expert's shifted plan and the policy's own plan
-                own = policy_plan(problem, policy, x, controller.horizon)
+                own = policy_plan(problem, policy, x, controller.horizon, *((observer, h) if observer.stack else ()))
                 keep = jnp.logical_or(jnp.logical_not(policy_start),
                                       mpc.rollout_cost(problem, x, plan.us) <= mpc.rollout_cost(problem, x, own))
                 plan = mpc.PlanState(us=jnp.where(keep, plan.us, own))
             label, plan, _ = controller.step(plan, x, None)
-        u = jnp.where(jax.random.uniform(k) < beta, label, policy(x))
-        return (problem.dynamics(x, u, t), plan), (x, u, label)
+        u = jnp.where(jax.random.uniform(k) < beta, label, policy(seen))
+        x_next = problem.dynamics(x, u, t)
+        h_next = observer.push(h, x_next, t + 1, obs_key) if observer.stack else h
+        return (x_next, plan, h_next), (x, u, label)
 
     T = problem.horizon
-    (x_last, _), (xs, us, labels) = lax.scan(one_step, (x0, controller.init(x0, us_init, None)),
-                                             (jnp.arange(T), jax.random.split(key, T)))
+    h0 = observer.first(x0, obs_key) if observer.stack else jnp.zeros((0,), x0.dtype)
+    (x_last, _, _), (xs, us, labels) = lax.scan(one_step, (x0, controller.init(x0, us_init, None), h0),
+                                                (jnp.arange(T), jax.random.split(key, T)))
     return jnp.concatenate([xs, x_last[None]]), us, labels
 
 
@@ -288,8 +407,28 @@ def plato_teacher(problem: ControlProblem, expert_xs: jax.Array, model, mean_fn,
     return res.controller, res.kl
 
 
+def observes_less(config: DAggerConfig) -> bool:
+    """Whether the learner of ``config`` sees other than the state itself."""
+    return config.observed_dims is not None or config.stack != 1 or config.obs_noise != 0
+
+
+def learner_observer(problem: ControlProblem, config: DAggerConfig) -> Observer:
+    """The :class:`Observer` of the learner of ``config`` on ``problem``."""
+    return make_observer(problem.state_size, config.observed_dims, config.stack, config.obs_noise)
+
+
+def evaluation_keys(num_starts: int) -> jax.Array:
+    """``[S]`` keys of the observation noise of the learner's evaluation rollouts, one a start
+    (fixed, so that evaluations of different iterations see the same noise)."""
+    return jax.random.split(jax.random.PRNGKey(0), num_starts)
+
+
 def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerConfig = DAggerConfig()):
     """Builds ``(init(key) -> DAggerState, step(key, state) -> (DAggerState, DAggerMetrics), mean_fn, experts)``.
+
+    ``mean_fn(params, inputs)`` takes the learner's input: the state, or with
+    ``observed_dims`` / ``stack`` / ``obs_noise`` the :func:`learner_observer` history
+    (evaluate it with :func:`observed_rollout_cost` and :func:`evaluation_keys`).
 
     The experts are solved here, once (jitted, vmapped over conditions); ``step``
     is jittable and does one whole iteration: rollouts, labels, aggregation, training.
@@ -331,21 +470,43 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
     angle_dims = tuple(int(d) for d in config.angle_dims)
     if any(not 0 <= d < X for d in angle_dims) or len(set(angle_dims)) != len(angle_dims):
         raise ValueError(f"DAggerConfig.angle_dims={config.angle_dims!r} must be distinct state dimensions in [0, {X})")
-    others = tuple(d for d in range(X) if d not in angle_dims)
+    try:
+        observer = learner_observer(problem, config)
+    except ValueError as e:
+        raise ValueError(f"DAggerConfig.{e}") from None
+    observing = observes_less(config)
+    if observing and config.expert != "mpc":
+        raise ValueError("DAggerConfig.observed_dims, stack and obs_noise are for expert='mpc' only")
+    D = observer.size
+    # Positions in a frame of the observed angles; the learner sees each frame's angles as (sin, cos).
+    frame_angles = tuple(i for i, d in enumerate(observer.dims) if d in angle_dims)
+    frame_others = tuple(i for i in range(len(observer.dims)) if i not in frame_angles)
 
-    def features(x):
-        if not angle_dims:
-            return x
-        angles = x[jnp.array(angle_dims)]
-        return jnp.concatenate([x[jnp.array(others, jnp.int32)], jnp.sin(angles), jnp.cos(angles)])
+    if config.frame_interval is not None and not (config.frame_interval > 0 and config.stack > 1):
+        raise ValueError(f"DAggerConfig.frame_interval={config.frame_interval!r} is invalid; allowed: None, or "
+                         "> 0 with stack > 1")
 
-    def mean_fn(params, x):
-        return net.apply(params, features(x))
+    def frame_features(frames):  # [K, O] -> [K, F]: each frame's angles as (sin, cos)
+        if not frame_angles:
+            return frames
+        angles = frames[:, jnp.array(frame_angles)]
+        return jnp.concatenate([frames[:, jnp.array(frame_others, jnp.int32)], jnp.sin(angles), jnp.cos(angles)], -1)
+
+    def features(inputs):
+        if config.frame_interval is None:
+            return frame_features(inputs.reshape(observer.stack, len(observer.dims))).reshape(-1) if frame_angles \
+                else inputs
+        frames = inputs.reshape(observer.stack, len(observer.dims))
+        rates = (frames[1:] - frames[:-1]) / config.frame_interval
+        return jnp.concatenate([frame_features(frames[-1:]).reshape(-1), rates[::-1].reshape(-1)])
+
+    def mean_fn(params, inputs):
+        return net.apply(params, features(inputs))
 
     def init(key) -> DAggerState:
-        params = net.init(key, features(jnp.zeros((X,))))
+        params = net.init(key, features(jnp.zeros((D,))))
         return DAggerState(params=params, opt_state=optimiser.init(params),
-                           obs=jnp.zeros((config.capacity, X)), labels=jnp.zeros((config.capacity, U)),
+                           obs=jnp.zeros((config.capacity, D)), labels=jnp.zeros((config.capacity, U)),
                            filled=jnp.zeros((), jnp.int32), cursor=jnp.zeros((), jnp.int32),
                            iteration=jnp.zeros((), jnp.int32))
 
@@ -362,19 +523,22 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
         return jnp.mean(jnp.sum(jnp.square(jax.vmap(lambda x: mean_fn(params, x))(obs) - labels), -1))
 
     def step(key, state: DAggerState):
-        chex.assert_shape(state.obs, (config.capacity, X))
+        chex.assert_shape(state.obs, (config.capacity, D))
         k_x0, k_roll, k_sgd = jax.random.split(key, 3)
         x0s = conditions[:, None] + config.initial_state_std * jax.random.normal(k_x0, (M, N, X))
         first = state.iteration == 0
         beta = jnp.where(first, 1.0, config.beta_decay ** state.iteration.astype(jnp.float32))
         roll_keys = jax.random.split(k_roll, M * N).reshape(M, N, -1)
-        labels = None
+        labels = inputs = None
         if config.expert == "mpc":
             xs, us, labels = jax.vmap(lambda ks, x0s_i: jax.vmap(lambda k, x0: shadow_rollout(
                 problem, controller, us_init, lambda x: mean_fn(state.params, x), x0, beta, k,
                 jnp.logical_not(first) if config.mpc_policy_start else False,
-                config.mpc_compare_after))(ks, x0s_i))(
+                config.mpc_compare_after, observer if observing else None, jax.random.fold_in(k, 1)))(ks, x0s_i))(
                 roll_keys, x0s)
+            if observing:  # the learner's inputs along each rollout, with the noise it acted on
+                inputs = jax.vmap(jax.vmap(lambda k, xs_n: observer.along(xs_n, jax.random.fold_in(k, 1))))(
+                    roll_keys, xs[:, :, :-1])
             teacher_kl = jnp.zeros(())
         elif config.method == "dagger":
             xs, us = jax.vmap(lambda ks, e, x0s_i: jax.vmap(
@@ -408,7 +572,7 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
                 experts.controller, xs[:, :, :-1])
         # Aggregate: write this iteration's rows at the cursor (wrapping once the dataset is full).
         idx = (state.cursor + jnp.arange(rows)) % config.capacity
-        obs = state.obs.at[idx].set(xs[:, :, :-1].reshape(rows, X))
+        obs = state.obs.at[idx].set((xs[:, :, :-1] if inputs is None else inputs).reshape(rows, D))
         all_labels = state.labels.at[idx].set(labels.reshape(rows, U))
         filled = jnp.minimum(state.filled + rows, config.capacity)
 
@@ -424,8 +588,12 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
         valid = (jnp.arange(config.capacity) < filled).astype(jnp.float32)
         err = jnp.sum(jnp.square(jax.vmap(lambda x: mean_fn(params, x))(obs) - all_labels), -1)
         loss = jnp.sum(err * valid) / filled
-        policy_cost = jnp.mean(jax.vmap(lambda x0: policy_rollout_cost(problem, lambda x: mean_fn(params, x), x0))(
-            conditions))
+        if observing:
+            policy_cost = jnp.mean(jax.vmap(lambda x0, k: observed_rollout_cost(
+                problem, observer, lambda h: mean_fn(params, h), x0, k))(conditions, evaluation_keys(M)))
+        else:
+            policy_cost = jnp.mean(jax.vmap(lambda x0: policy_rollout_cost(
+                problem, lambda x: mean_fn(params, x), x0))(conditions))
         new_state = DAggerState(params=params, opt_state=opt_state, obs=obs, labels=all_labels, filled=filled,
                                 cursor=(state.cursor + rows) % config.capacity, iteration=state.iteration + 1)
         metrics = DAggerMetrics(policy_cost=policy_cost, expert_cost=jnp.mean(experts.cost),

@@ -86,6 +86,13 @@ class MPCConfig:
         regularisation gives up.
       alphas: iLQR's line-search step sizes.
       schedule: iLQR's regularisation schedule.
+      restarts: cold plans per control step besides the warm-started one: each runs
+        ``restart_iterations`` iLQR iterations from its own fixed small random controls
+        (std ``restart_std``, the same every step), and the step keeps whichever of
+        them and the warm-started plan costs the model least after its iterations.
+        0 plans from the warm start alone.
+      restart_iterations: iLQR iterations of each cold plan.
+      restart_std: std of the cold plans' initial controls.
     """
 
     horizon: int | None = None
@@ -95,6 +102,9 @@ class MPCConfig:
     relative_tolerance: float = 0.0
     alphas: tuple[float, ...] = ILQRConfig().alphas
     schedule: lqr.RegularisationSchedule = lqr.RegularisationSchedule()
+    restarts: int = 0
+    restart_iterations: int = 10
+    restart_std: float = 0.1
 
     def __post_init__(self):
         if self.horizon is not None:
@@ -102,6 +112,9 @@ class MPCConfig:
         _check_count("MPCConfig", 1, iterations=self.iterations)
         _check_count("MPCConfig", 0, initial_iterations=self.initial_iterations)
         _check_fill("MPCConfig", self.shift_fill)
+        _check_count("MPCConfig", 0, restarts=self.restarts)
+        _check_count("MPCConfig", 1, restart_iterations=self.restart_iterations)
+        _check_positive("MPCConfig", restart_std=self.restart_std)
         if not (math.isfinite(self.relative_tolerance) and self.relative_tolerance >= 0):
             raise ValueError(f"MPCConfig.relative_tolerance={self.relative_tolerance!r} is invalid; "
                              "allowed: finite and >= 0")
@@ -249,6 +262,14 @@ def make_ilqr_mpc(problem: ControlProblem, config: MPCConfig = MPCConfig()) -> C
     MPPI). On a linear system with quadratic cost one iteration is exact, so every
     step applies the finite-horizon LQR feedback of horizon ``H``
     (``tests/control/test_mpc.py``).
+
+    With ``config.restarts = R > 0`` the step also solves ``R`` cold plans from the
+    state (``restart_iterations`` each, from fixed random controls) and applies the
+    first action of the cheapest of the ``R + 1`` plans; ``plan_cost <= warm_cost``
+    still holds. On the builtin cart-pole swing-up a warm-started plan that has
+    committed to a swing the pole cannot finish stays in that local minimum while
+    cold plans from the same states cost 3-30x less
+    (``docs/notes/2026-12-24-dagger-mpc-robustness.md``).
     """
     if not isinstance(config, MPCConfig):
         raise ValueError(f"config must be an MPCConfig, got {type(config).__name__}")
@@ -261,6 +282,9 @@ def make_ilqr_mpc(problem: ControlProblem, config: MPCConfig = MPCConfig()) -> C
 
     solve = solver(config.iterations)
     solve_cold = solver(config.initial_iterations) if config.initial_iterations > 0 else None
+    solve_restart = solver(config.restart_iterations)
+    restart_inits = config.restart_std * jax.random.normal(
+        jax.random.PRNGKey(1), (config.restarts, horizon, problem.action_size))
 
     def init(x0: jax.Array, us_init: jax.Array, key: jax.Array | None = None) -> PlanState:
         del key
@@ -274,9 +298,17 @@ def make_ilqr_mpc(problem: ControlProblem, config: MPCConfig = MPCConfig()) -> C
         del key
         _check_inputs(problem, horizon, x, state.us)
         result = solve(x, state.us)
-        info = StepInfo(plan_cost=result.cost, warm_cost=result.cost_history[0],
-                        improved=jnp.sum(result.accepted.astype(jnp.int32)))
-        return result.us[0], PlanState(us=shift_plan(result.us, config.shift_fill)), info
+        us, cost = result.us, result.cost
+        improved = jnp.sum(result.accepted.astype(jnp.int32))
+        if config.restarts > 0:
+            cold = jax.vmap(lambda u0: solve_restart(x, u0.astype(state.us.dtype)))(restart_inits)
+            best = jnp.argmin(jnp.where(jnp.isfinite(cold.cost), cold.cost, jnp.inf))
+            take = cold.cost[best] < cost
+            us = jnp.where(take, cold.us[best], us)
+            cost = jnp.where(take, cold.cost[best], cost)
+            improved = jnp.where(take, jnp.sum(cold.accepted[best].astype(jnp.int32)), improved)
+        info = StepInfo(plan_cost=cost, warm_cost=result.cost_history[0], improved=improved)
+        return us[0], PlanState(us=shift_plan(us, config.shift_fill)), info
 
     return Controller(init=init, step=step, horizon=horizon)
 

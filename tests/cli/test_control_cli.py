@@ -216,6 +216,23 @@ def test_receding_horizon_options_are_checked_before_compiling():
      "--epsilon (lqr-flm/gps only): not an option of --method mbmpc"),
     (["control", "--method", "mbmpc", "--fixed-epsilon"],
      "--fixed-epsilon (lqr-flm only): not an option of --method mbmpc"),
+    (["control", "--method", "dagger", "--expert", "mpc", "--observe", "velocities"],
+     "observe='velocities' is invalid; allowed: state, positions"),
+    (["control", "--method", "dagger", "--expert", "mpc", "--stack", "0"], "stack=0 is invalid; allowed: an integer >= 1"),
+    (["control", "--method", "dagger", "--expert", "mpc", "--obs-noise", "-0.1"],
+     "obs_noise=-0.1 is invalid; allowed: finite and >= 0"),
+    (["control", "--method", "dagger", "--expert", "mpc", "--obs-noise", "nan"],
+     "obs_noise=nan is invalid; allowed: finite and >= 0"),
+    (["control", "--method", "dagger", "--observe", "positions"],
+     "--observe, --stack and --obs-noise are for --method dagger --expert mpc only"),
+    (["control", "--method", "plato", "--stack", "2"], "--stack (dagger only): not an option of --method plato"),
+    (["control", "--method", "dagger", "--expert", "mpc", "--observe", "positions", "--frame-rates"],
+     "--frame-rates needs --stack 2 or more"),
+    (["control", "--method", "mppi", "--plan-restarts", "2"],
+     "--plan-restarts (dagger/mpc only): not an option of --method mppi"),
+    (["control", "--method", "mpc", "--plan-restarts", "-1"], "plan_restarts=-1 is invalid; allowed: an integer >= 0"),
+    (["control", "--method", "dagger", "--plan-restarts", "1"],
+     "--plan-restarts is for --method mpc and --method dagger --expert mpc only"),
 ])
 def test_bad_control_input_exits_2(argv, message, capsys, tmp_path):
     out = tmp_path / "run"
@@ -293,3 +310,29 @@ def test_receding_horizon_batch_and_sample_flags_reach_the_planner(tmp_path):
     config = json.loads((out / "config.json").read_text())
     flat = json.dumps(config)
     assert '"num_samples": 8' in flat and '"conditions": 2' in flat, flat
+
+
+def test_dagger_observation_and_restart_flags_reach_the_learner_and_the_expert():
+    from mpo_jax.cli.control import ControlRunConfig, dagger_config, planner_config
+
+    run = dagger_config(ControlRunConfig(method="dagger", env="builtin:cartpole_swingup", expert="mpc",
+                                         observe="positions", stack=2, obs_noise=0.05, plan_restarts=3))
+    assert (run.observed_dims, run.stack, run.obs_noise, run.mpc.restarts) == ((0, 1), 2, 0.05, 3)
+    assert run.frame_interval is None
+    assert dagger_config(ControlRunConfig(method="dagger", expert="mpc", observe="positions", stack=3,
+                                          frame_rates=True)).frame_interval == 0.05
+    assert dagger_config(ControlRunConfig(method="dagger", env="builtin:pendulum", expert="mpc",
+                                          observe="positions")).observed_dims == (0,)
+    assert dagger_config(ControlRunConfig(method="dagger", expert="mpc")).observed_dims is None
+    assert planner_config(ControlRunConfig(method="mpc", plan_restarts=2)).restarts == 2
+
+
+def test_dagger_with_stacked_positions_through_the_cli(tmp_path):
+    run = tmp_path / "observed"
+    assert main(["control", "--method", "dagger", "--expert", "mpc", "--plan-horizon", "10", "--env",
+                 "builtin:pendulum", "--horizon", "15", "--iterations", "2", "--conditions", "2", "--samples", "1",
+                 "--sgd-steps", "5", "--angle-inputs", "--observe", "positions", "--stack", "2", "--obs-noise",
+                 "0.01", "--keep", "best", "--out", str(run)]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert len(summary["policy_cost_per_fresh_start"]) == 8
+    assert all(math.isfinite(c) for c in summary["policy_cost_per_fresh_start"] + summary["policy_cost_per_condition"])
