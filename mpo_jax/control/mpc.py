@@ -267,8 +267,8 @@ def make_ilqr_mpc(problem: ControlProblem, config: MPCConfig = MPCConfig()) -> C
     state (``restart_iterations`` each, from fixed random controls) and applies the
     first action of the cheapest of the ``R + 1`` plans; ``plan_cost <= warm_cost``
     still holds. On the builtin cart-pole swing-up a warm-started plan that has
-    committed to a swing the pole cannot finish stays in that local minimum while
-    cold plans from the same states cost 3-30x less
+    committed to a swing the pole cannot finish stays in that local minimum (model
+    costs 130-1138) while cold plans from the same states cost 16-66
     (``docs/notes/2026-12-24-dagger-mpc-robustness.md``).
     """
     if not isinstance(config, MPCConfig):
