@@ -67,11 +67,11 @@ EXPERTS = ("ilqr", "mpc")
 
 
 class Observer(NamedTuple):
-    """What the learner sees of the state ``x [X]``: ``stack`` frames of ``frame_size`` values.
+    """What the learner sees of the state ``x [X]``: ``stack`` frames of ``len(dims)`` values each.
 
     A frame is ``x[dims] + noise_std * n_t`` with ``n_t ~ N(0, I)`` drawn from
     ``fold_in(key, t)``, so one key fixes a rollout's whole noise sequence (``key=None``
-    observes without noise). The learner's input is the flat ``[stack * frame_size]``
+    observes without noise). The learner's input is the flat ``[size]``
     history, oldest frame first.
 
     Attributes:
