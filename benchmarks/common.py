@@ -200,6 +200,11 @@ def stop_on_sigterm() -> None:
     signal.signal(signal.SIGTERM, _on_sigterm)
 
 
+def sigterm_pending() -> bool:
+    """Whether SIGTERM came since :func:`stop_on_sigterm` (for loops that end themselves)."""
+    return _sigterm_pending
+
+
 def check_sigterm() -> None:
     """Raises :class:`Terminated` if SIGTERM came since :func:`stop_on_sigterm` (and
     its handler is still the one installed)."""

@@ -24,6 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks import common
+
 CASES = ("cold", "warm", "off")
 
 
@@ -66,10 +68,18 @@ def run_case(case: str, args: argparse.Namespace, cache: Path, work: Path) -> di
         now = time.perf_counter() - t0
         if first is not None and t_first is None:
             t_first = now
+            print(f"{case}: first log point at {now:.1f} s", flush=True)
         if first_eval is not None and t_eval is None:
             t_eval = now
+            print(f"{case}: first evaluation at {now:.1f} s", flush=True)
         if done:
             break
+        if common.sigterm_pending():  # `timeout` ran out: end the run, keep what was seen
+            proc.terminate()
+            proc.wait()
+            return {"case": case, "first_log_s": t_first, "first_eval_s": t_eval, "process_s": now,
+                    "train_compile_s": (first or {}).get("train/compile_s"),
+                    "eval_compile_s": (first_eval or {}).get("eval/compile_s"), "terminated": True}
         time.sleep(0.05)
     err = proc.stderr.read()
     if proc.returncode != 0:
@@ -102,17 +112,22 @@ def main(argv=None) -> int:
 
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     rows = []
+    common.stop_on_sigterm()
     with tempfile.TemporaryDirectory(prefix="mpo_jax_startup_") as tmp:
         work = Path(tmp)
         cache = work / "cache"
         for case in cases:
             rows.append(run_case(case, args, cache, work))
             r = rows[-1]
+            if r.get("terminated"):
+                print(f"{case}: stopped by SIGTERM at {r['process_s']:.1f} s", flush=True)
+                break
             print(f"{case:5s} first log {r['first_log_s']:6.1f} s  first eval {r['first_eval_s'] or float('nan'):6.1f} s  "
                   f"process {r['process_s']:6.1f} s  train compile {r['train_compile_s'] or float('nan'):6.2f} s  "
                   f"eval compile {r['eval_compile_s'] or float('nan'):6.2f} s  cache entries {r['cache_entries']}",
                   flush=True)
     result = {"algo": args.algo, "env": args.env, "preset": args.preset, "num_envs": args.num_envs,
+              "terminated": any(r.get("terminated") for r in rows),
               "set": args.set, "steps": args.steps, "device": device, "rows": rows}
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
