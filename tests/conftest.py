@@ -49,3 +49,30 @@ def persistent_xla_cache():
     Tests that build fresh trainers (new closures, same programs) then pay for each
     program's compilation once."""
     return _persistent_cache
+
+
+def _n_step_reference(r, discount, done, v, gamma, n):
+    """Python loop over ``[T, B]`` numpy sequences: the sum of up to ``n`` discounted rewards from
+    each t, cut after an episode end (``done``) or at the sequence's end, plus gamma^m d v at the
+    window's last step."""
+    import numpy as np
+
+    t_len, b_len = r.shape
+    out = np.zeros_like(r)
+    for b in range(b_len):
+        for t in range(t_len):
+            total = 0.0
+            for i in range(n):
+                s = t + i
+                total += gamma ** i * r[s, b]
+                if done[s, b] or i == n - 1 or s == t_len - 1:
+                    total += gamma ** (i + 1) * discount[s, b] * v[s, b]
+                    break
+            out[t, b] = total
+    return out
+
+
+@pytest.fixture
+def n_step_reference():
+    """The n-step target reference loop (tests of the return estimators and of MPO's critic targets)."""
+    return _n_step_reference

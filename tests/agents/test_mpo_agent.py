@@ -121,26 +121,8 @@ def test_learner_wiring_targets_ratios_and_e_step_use_the_right_networks():
     assert np.all(np.asarray(run(b=moved)[1]["targets"][t]) != np.asarray(run(b=open_)[1]["targets"][t]))
 
 
-def _ref_n_step_targets(r, discount, done, v, gamma, n):
-    """Python loop: sum of up to n rewards from t, cut after an episode end or at the sequence end,
-    plus gamma^m d v at the window's last step."""
-    t_len, b_len = r.shape
-    out = np.zeros_like(r)
-    for b in range(b_len):
-        for t in range(t_len):
-            total = 0.0
-            for i in range(n):
-                s = t + i
-                total += gamma ** i * r[s, b]
-                if done[s, b] or i == n - 1 or s == t_len - 1:
-                    total += gamma ** (i + 1) * discount[s, b] * v[s, b]
-                    break
-            out[t, b] = total
-    return out
-
-
 @pytest.mark.parametrize("critic_type", ["scalar", "categorical"])
-def test_n_step_critic_targets_match_a_python_loop(critic_type):
+def test_n_step_critic_targets_match_a_python_loop(critic_type, n_step_reference):
     """critic_targets="n_step": the targets are the n-step returns of the sampled sequences
     bootstrapped from the same E_{pi_old} Q'(x'_k) as the one-step targets (recovered here
     from the n_step=1 run, whose targets are r + gamma d v). The categorical critic's targets
@@ -174,7 +156,7 @@ def test_n_step_critic_targets_match_a_python_loop(critic_type):
     assert np.std(v) > 1e-3  # the bootstrap values really vary
     for n in (3, 6):
         got, _ = targets_for(n)
-        np.testing.assert_allclose(got, _ref_n_step_targets(r, d, done, v, 0.9, n), rtol=1e-4, atol=2e-3)
+        np.testing.assert_allclose(got, n_step_reference(r, d, done, v, 0.9, n), rtol=1e-4, atol=2e-3)
     with pytest.raises(ValueError, match="n_step"):
         MPOConfig(**{**base, "n_step": 7})
 

@@ -54,23 +54,6 @@ def _ref_retrace(r, discount, done, q, v, log_rhos, gamma, lam):
     return out
 
 
-def _ref_n_step(r, discount, done, v, gamma, n):
-    t_len, b_len = r.shape
-    out = np.zeros_like(r)
-    for b in range(b_len):
-        for t in range(t_len):
-            total = 0.0
-            for i in range(n):
-                s = t + i
-                total += gamma ** i * r[s, b]
-                last = done[s, b] or i == n - 1 or s == t_len - 1
-                if last:
-                    total += gamma ** (i + 1) * discount[s, b] * v[s, b]
-                    break
-            out[t, b] = total
-    return out
-
-
 def _f32(*xs):
     return tuple(jnp.asarray(x, jnp.float32) for x in xs)
 
@@ -158,9 +141,9 @@ def test_retrace_large_log_rhos_and_no_gradient():
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 5, 20])
-def test_n_step_matches_python_loop(n):
+def test_n_step_matches_python_loop(n, n_step_reference):
     r, discount, done, _, v, _ = _random_sequences(4)
-    expected = _ref_n_step(r, discount, done, v, 0.95, n)
+    expected = n_step_reference(r, discount, done, v, 0.95, n)
     got = returns.n_step_targets(*_f32(r, discount, done, v), 0.95, n)
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
 
