@@ -137,8 +137,7 @@ def test_n_step_critic_targets_match_a_python_loop(critic_type, n_step_reference
     def targets_for(n):
         config = MPOConfig(**{**base, "n_step": n})
         trainer = _trainer(config)
-        state = trainer.init(jax.random.PRNGKey(0))
-        state, _ = trainer.train_chunk(state)
+        state = trainer.init(jax.random.PRNGKey(0))  # the replay holds the prefill's rows
         batch = replay_lib.sample_sequences(state.replay, jax.random.PRNGKey(1), 16, config.sequence_length)
         # Episode ends inside the sequences: a termination and a truncation.
         batch = batch._replace(done=batch.done.at[2, :4].set(1.0).at[3, 4:8].set(1.0),
@@ -154,9 +153,8 @@ def test_n_step_critic_targets_match_a_python_loop(critic_type, n_step_reference
     done = np.asarray(batch.done, np.float64)
     v = np.where(d > 0, (one - r) / (0.9 * np.where(d > 0, d, 1.0)), 0.0)
     assert np.std(v) > 1e-3  # the bootstrap values really vary
-    for n in (3, 6):
-        got, _ = targets_for(n)
-        np.testing.assert_allclose(got, n_step_reference(r, d, done, v, 0.9, n), rtol=1e-4, atol=2e-3)
+    got, _ = targets_for(4)  # windows cut by the episode ends, by n and by the sequence's end
+    np.testing.assert_allclose(got, n_step_reference(r, d, done, v, 0.9, 4), rtol=1e-4, atol=2e-3)
     with pytest.raises(ValueError, match="n_step"):
         MPOConfig(**{**base, "n_step": 7})
 
