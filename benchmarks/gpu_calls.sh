@@ -143,13 +143,13 @@ case "${1:-}" in
     export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the card's memory
     pids=()
     for s in ${SAC_SEEDS:-}; do
-      timeout "$wall" python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds "$s" \
+      timeout --foreground "$wall" python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds "$s" \
         --steps 1000000 --evals 10 --out "/tmp/sac_s$s.json" >"/tmp/log_sac_s$s.txt" 2>&1 &
       pids+=($!)
     done
     for f in ${VARIANTS:-base tanh}; do
       file="experiments/mpo_cheetah_1m_$f.toml"; [ -f "$file" ] || file="experiments/mpo_cheetah_$f.toml"
-      timeout "$wall" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$f" >"/tmp/log_$f.txt" 2>&1 &
+      timeout --foreground "$wall" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$f" >"/tmp/log_$f.txt" 2>&1 &
       pids+=($!)
     done
     wait "${pids[@]}"
@@ -172,10 +172,10 @@ case "${1:-}" in
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
     commit=${COMMIT:-unknown}; wall=${WALL:-500}
     export XLA_PYTHON_CLIENT_PREALLOCATE=false
-    timeout "$wall" python3 -m benchmarks.learn run --algos none --peers ppo --envs dmc:CheetahRun --seeds 0 \
+    timeout --foreground "$wall" python3 -m benchmarks.learn run --algos none --peers ppo --envs dmc:CheetahRun --seeds 0 \
       --steps 30000000 --evals 10 --out /tmp/ppo_s0.json >/tmp/log_ppo.txt 2>&1 &
     p1=$!
-    timeout "$wall" python3 -m mpo_jax sweep experiments/vmpo_cheetah_std_ab.toml --out /tmp/sweep_vmpo \
+    timeout --foreground "$wall" python3 -m mpo_jax sweep experiments/vmpo_cheetah_std_ab.toml --out /tmp/sweep_vmpo \
       >/tmp/log_vmpo.txt 2>&1 &
     wait $p1 $!
     echo "== all done at $(($(date +%s) - t0)) s"
