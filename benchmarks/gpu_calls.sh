@@ -19,7 +19,9 @@
 #   bash benchmarks/gpu_calls.sh mpo-ab2    # (~8 min) the sweeps mpo_cheetah_ab_{seq1,seq2,criticln}.toml, no SAC
 #   VARIANTS="base tanh" SAC_SEEDS="1" WALL=500 bash benchmarks/gpu_calls.sh mpo-par
 #                                           # the sweeps experiments/mpo_cheetah_1m_<variant>.toml and Brax SAC
-#                                           # seeds, all at once on the one GPU (1M steps, WALL s each)
+#                                           # seeds, all at once on the one GPU (1M steps, WALL s each);
+#                                           # TASK=WalkerWalk VARIANTS=mpo_walker_1m_nstep5_categorical: another task
+#                                           # (a variant names experiments/<variant>.toml when no cheetah file has it)
 #   bash benchmarks/gpu_calls.sh vmpo-par   # V-MPO std-bound A/B (experiments/vmpo_cheetah_std_ab.toml) + Brax PPO
 #   bash benchmarks/gpu_calls.sh mpo-speed  # (~6 min) one process: MPO's train rate on dmc:CheetahRun at 128 envs with 64
 #                                           # sequences of 8 and with 512 single transitions, and Brax SAC's, same ratio
@@ -139,16 +141,18 @@ case "${1:-}" in
     # (about 90 s a program, CPU-bound) overlaps, and the programs' kernels interleave. Wall-clock
     # figures of such a call are shared-GPU times, not a single run's speed.
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
-    commit=${COMMIT:-unknown}; wall=${WALL:-500}
+    commit=${COMMIT:-unknown}; wall=${WALL:-500}; task=${TASK:-CheetahRun}
+    lower=$(echo "$task" | tr '[:upper:]' '[:lower:]')
     export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the card's memory
     pids=()
     for s in ${SAC_SEEDS:-}; do
-      timeout --foreground "$wall" python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds "$s" \
+      timeout --foreground "$wall" python3 -m benchmarks.learn run --algos none --peers sac --envs "dmc:$task" --seeds "$s" \
         --steps 1000000 --evals 10 --out "/tmp/sac_s$s.json" >"/tmp/log_sac_s$s.txt" 2>&1 &
       pids+=($!)
     done
     for f in ${VARIANTS:-base tanh}; do
       file="experiments/mpo_cheetah_1m_$f.toml"; [ -f "$file" ] || file="experiments/mpo_cheetah_$f.toml"
+      [ -f "$file" ] || file="experiments/$f.toml"
       timeout --foreground "$wall" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$f" >"/tmp/log_$f.txt" 2>&1 &
       pids+=($!)
     done
@@ -157,12 +161,12 @@ case "${1:-}" in
     for s in ${SAC_SEEDS:-}; do
       quiet "/tmp/log_sac_s$s.txt" 3
       python3 -m benchmarks.results_csv "/tmp/sac_s$s.json" --card "$card" --commit "$commit" \
-        --out "$out/sac_cheetahrun_1m_s$s.csv"
+        --out "$out/sac_${lower}_1m_s$s.csv"
     done
     for f in ${VARIANTS:-base tanh}; do
       quiet "/tmp/log_$f.txt" 3
       python3 -m benchmarks.results_csv "/tmp/sweep_$f" --card "$card" --commit "$commit" \
-        --out "$out/mpo_cheetahrun_1m_$f.csv"
+        --out "$out/mpo_${lower}_1m_$f.csv"
     done
     python3 -m benchmarks.summarize_runs $(for f in ${VARIANTS:-base tanh}; do echo /tmp/sweep_$f; done) \
       | tee "$out/summary.txt"
