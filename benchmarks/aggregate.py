@@ -42,8 +42,47 @@ from mpo_jax.report.stats import (  # noqa: F401  (re-exported: benchmarks.learn
 )
 
 
+def split_label(path: str) -> tuple[str, str | None]:
+    """``"FILE=LABEL"`` -> ``(FILE, LABEL)``; a plain path (or one that exists with its ``=``) -> ``(path, None)``."""
+    if "=" in path and not os.path.exists(path):
+        file, label = path.rsplit("=", 1)
+        if label:
+            return file, label
+    return path, None
+
+
+def read_results_csv(path: str) -> list[dict]:
+    """Runs from a ``benchmarks/results`` CSV (one row per evaluation, the columns
+    ``algo,task,seed,env_steps,wall_s,return,card,commit``): one run per
+    ``(algo, task, seed)``, its curve in the rows' order of env steps."""
+    import csv
+
+    need = {"algo", "task", "seed", "env_steps", "wall_s", "return"}
+    runs: dict[tuple, dict] = {}
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = need - set(reader.fieldnames or ())
+        if missing:
+            raise ValueError(f"{path}: not a results CSV (missing column(s) {', '.join(sorted(missing))}; "
+                             f"expected {','.join(sorted(need))},card,commit)")
+        for line, row in enumerate(reader, start=2):
+            try:
+                point = (int(row["env_steps"]), float(row["return"]), float(row["wall_s"]))
+            except (TypeError, ValueError):
+                raise ValueError(f"{path}:{line}: env_steps, return and wall_s must be numbers, got "
+                                 f"{row['env_steps']!r}, {row['return']!r}, {row['wall_s']!r}") from None
+            key = (row["algo"], row["task"], row["seed"])
+            run = runs.setdefault(key, {"algo": row["algo"], "task": row["task"], "seed": row["seed"], "curve": [],
+                                        "device": row.get("card"), "commit": row.get("commit")})
+            run["curve"].append(point)
+    return list(runs.values())
+
+
 def load_runs(paths: Sequence[str]) -> list[dict]:
-    """Runs (dicts with ``algo``, ``task``, ``curve``) from JSON files of lists of records.
+    """Runs (dicts with ``algo``, ``task``, ``curve``) from JSON files of lists of records
+    or from ``benchmarks/results`` CSV files (:func:`read_results_csv`). ``FILE=LABEL``
+    gives every run of that file the algorithm name ``LABEL`` (two variants of one
+    algorithm, recorded in separate CSVs, then aggregate side by side).
 
     Records without a non-empty ``curve`` (e.g. steps/sec rows) are skipped, and so are
     ``partial`` ones (a run still in progress when its script was killed: the scripts
@@ -52,12 +91,18 @@ def load_runs(paths: Sequence[str]) -> list[dict]:
     appears more than once, the last one read wins (a rerun).
     """
     by_key: dict[tuple, dict] = {}
-    for path in paths:
-        with open(path) as f:
-            data = json.load(f)
-        records = data.get("runs", []) if isinstance(data, dict) else data
-        if not isinstance(records, list):
-            raise ValueError(f"{path}: expected a JSON list of run records")
+    for spec in paths:
+        path, label = split_label(spec)
+        if path.endswith(".csv"):
+            records = read_results_csv(path)
+        else:
+            with open(path) as f:
+                data = json.load(f)
+            records = data.get("runs", []) if isinstance(data, dict) else data
+            if not isinstance(records, list):
+                raise ValueError(f"{path}: expected a JSON list of run records")
+        if label:
+            records = [{**r, "algo": label} if isinstance(r, dict) else r for r in records]
         for i, r in enumerate(records):
             if not isinstance(r, dict) or not r.get("curve") or "algo" not in r or "task" not in r:
                 continue

@@ -160,6 +160,8 @@ case "${1:-}" in
     echo "== all done at $(($(date +%s) - t0)) s"
     for s in ${SAC_SEEDS:-}; do
       quiet "/tmp/log_sac_s$s.txt" 3
+      # no JSON: show the log's end unfiltered (its "[brax_sac ...]" progress lines and any traceback)
+      [ -f "/tmp/sac_s$s.json" ] || { echo "-- SAC seed $s wrote no JSON; its log ends:"; tail -8 "/tmp/log_sac_s$s.txt"; }
       python3 -m benchmarks.results_csv "/tmp/sac_s$s.json" --card "$card" --commit "$commit" \
         --out "$out/sac_${lower}_1m_s$s.csv"
     done

@@ -72,7 +72,8 @@ def parse_per_algo(text: str, names: list[str], name: str, defaults: dict | None
 
 
 def aggregate_and_plot(paths: list[str], out: str, score_ranges: dict, num_points: int, reps: int,
-                       alpha: float, tasks: list[str] | None = None, algos: list[str] | None = None) -> dict:
+                       alpha: float, tasks: list[str] | None = None, algos: list[str] | None = None,
+                       at: list[float] | None = None) -> dict:
     """Loads runs, aggregates them, writes ``out`` (JSON) and ``<out>_curves.png`` / ``<out>_iqm.png``."""
     runs = agg.load_runs(paths)
     if tasks:
@@ -82,7 +83,7 @@ def aggregate_and_plot(paths: list[str], out: str, score_ranges: dict, num_point
     if not runs:
         raise ValueError(f"no runs with a curve in {', '.join(paths)}"
                          + (" after the --tasks/--algos filters" if tasks or algos else ""))
-    result = agg.aggregate(runs, score_ranges, num_points=num_points, reps=reps, alpha=alpha)
+    result = agg.aggregate(runs, score_ranges, num_points=num_points, reps=reps, alpha=alpha, at=at or ())
     result["sources"] = list(paths)
     stem = os.path.splitext(out)[0]
     result["plots"] = {"curves": stem + "_curves.png", "iqm": stem + "_iqm.png"}
@@ -209,12 +210,17 @@ def cmd_aggregate(args, p) -> dict:
     common.claim_out(p, args.out, args.overwrite, inputs=args.files)
     try:
         ranges = agg.parse_score_ranges(args.score_range)
-        missing = [f for f in args.files if not os.path.exists(f)]
+        missing = [f for f in args.files if not os.path.exists(agg.split_label(f)[0])]
         if missing:
             raise ValueError(f"no such file(s): {', '.join(missing)}")
         tasks = [t for t in (args.tasks or "").split(",") if t]
         algos = [a for a in (args.algos or "").split(",") if a]
-        return aggregate_and_plot(args.files, args.out, ranges, args.points, args.reps, args.alpha, tasks, algos)
+        try:
+            at = [float(x) for x in (args.at or "").split(",") if x]
+        except ValueError:
+            raise ValueError(f"--at takes comma-separated env steps (500000,1000000), got {args.at!r}") from None
+        return aggregate_and_plot(args.files, args.out, ranges, args.points, args.reps, args.alpha, tasks, algos,
+                                  at)
     except ValueError as e:
         p.error(str(e))
 
@@ -240,8 +246,9 @@ def main(argv=None):
     common.add_out_argument(r, "learn.json")
     r.add_argument("--agg-out", default=None, help="aggregate JSON (default: <out>_aggregate.json)")
     _add_aggregate_flags(r)
-    a = sub.add_parser("aggregate", help="aggregate JSON files of runs")
-    a.add_argument("files", nargs="+")
+    a = sub.add_parser("aggregate", help="aggregate JSON files of runs or benchmarks/results CSVs")
+    a.add_argument("files", nargs="+", help="JSON run files or results CSVs; FILE=LABEL renames its runs' algo")
+    a.add_argument("--at", default=None, help="also the IQM at these env steps (comma-separated, e.g. 500000,1000000)")
     a.add_argument("--tasks", default=None, help="only these tasks (comma-separated)")
     a.add_argument("--algos", default=None, help="only these algorithms (comma-separated)")
     common.add_out_argument(a, "learn_aggregate.json")

@@ -181,7 +181,8 @@ def on_grid(run: Mapping, grid: np.ndarray, axis: int = 0, keep_nonfinite: bool 
 
 
 def aggregate(runs: Sequence[Mapping], score_ranges: Mapping[str, tuple[float, float]] | None = None,
-              num_points: int = 10, reps: int = 2000, alpha: float = 0.05, seed: int = 0) -> dict:
+              num_points: int = 10, reps: int = 2000, alpha: float = 0.05, seed: int = 0,
+              at: Sequence[float] = ()) -> dict:
     """Per algorithm: IQM of normalised scores with a stratified bootstrap CI, against env steps
     and at the end of each run.
 
@@ -195,9 +196,16 @@ def aggregate(runs: Sequence[Mapping], score_ranges: Mapping[str, tuple[float, f
     last evaluations lie at very different env steps ("final" mixes them); ``warnings``
     lists them one by one.
 
+    ``at`` adds the IQM and CI at those env steps (returns interpolated between the two
+    evaluations around each; a step past the end of any of an algorithm's runs, or before
+    its first evaluation, is left out for that algorithm, with a warning), so two
+    algorithms can be compared at the same budgets (500k and 1M env steps) whatever
+    their grids.
+
     Returns:
       ``{"algos": {algo: {"tasks", "runs_per_task", "steps", "iqm", "ci_low", "ci_high",
-      "final": {"iqm", "ci_low", "ci_high"}}}, "alpha", "reps", "score_ranges", "warnings"}``.
+      "final": {"iqm", "ci_low", "ci_high"}, "at": {steps: {"iqm", "ci_low", "ci_high"}}}},
+      "alpha", "reps", "score_ranges", "warnings"}``.
     """
     out: dict = {"alpha": alpha, "reps": reps, "score_ranges": {}, "algos": {}}
     warnings: list[str] = []
@@ -223,6 +231,18 @@ def aggregate(runs: Sequence[Mapping], score_ranges: Mapping[str, tuple[float, f
                         for t in tasks]
             point, lo, hi = iqm_with_ci(per_task, reps, alpha, seed)
             entry.update(iqm=point.tolist(), ci_low=lo.tolist(), ci_high=hi.tolist())
+        entry["at"] = {}
+        for step in at:
+            spans = [curve_arrays(r, keep_nonfinite=True)[0] for r in all_runs]
+            short = sum(1 for c in spans if not c.size or not c[0] <= step <= c[-1])
+            if short:
+                warnings.append(f"{algo}: {short} of {len(all_runs)} runs do not reach {step:.0f} env steps "
+                                "(or start after it); left out there")
+                continue
+            per_task = [np.asarray([_scores(on_grid(r, np.asarray([step]), keep_nonfinite=True), *ranges[t])[0]
+                                    for r in by_task[t]]) for t in tasks]
+            a_point, a_lo, a_hi = iqm_with_ci(per_task, reps, alpha, seed)
+            entry["at"][f"{step:.0f}"] = {"iqm": float(a_point), "ci_low": float(a_lo), "ci_high": float(a_hi)}
         counts = set(entry["runs_per_task"].values())
         if len(counts) > 1:
             warnings.append(f"{algo}: unequal runs per task ({', '.join(f'{t} x{n}' for t, n in entry['runs_per_task'].items())}); "
@@ -249,7 +269,9 @@ def format_summary(agg: Mapping) -> str:
     for algo, e in agg["algos"].items():
         f = e["final"]
         runs = ", ".join(f"{t} x{n}" for t, n in e["runs_per_task"].items())
-        lines.append(f"  {algo:<10} {f['iqm']:.3f} [{f['ci_low']:.3f}, {f['ci_high']:.3f}]  ({runs})")
+        at = "".join(f"; at {int(k):,}: {v['iqm']:.3f} [{v['ci_low']:.3f}, {v['ci_high']:.3f}]"
+                     for k, v in e.get("at", {}).items())
+        lines.append(f"  {algo:<10} {f['iqm']:.3f} [{f['ci_low']:.3f}, {f['ci_high']:.3f}]  ({runs}){at}")
     if "warning" in agg:
         lines.append(f"  warning: {agg['warning']}")
     return "\n".join(lines)

@@ -184,3 +184,39 @@ def test_load_runs_reads_the_learn_vs_sac_format():
     assert len(runs) == 1 and runs[0]["algo"] == "mpo" and runs[0]["task"] == "dmc:CheetahRun"
     steps, returns, wall = agg.curve_arrays(runs[0])
     assert steps[0] == 8192 and np.all(np.diff(steps) > 0) and np.all(np.diff(wall) > 0)
+
+
+def test_iqm_at_env_steps_interpolates_between_evaluations():
+    # Returns on dmc's 0:1000 range; at 50 steps each run sits halfway between its evaluations.
+    runs = [_run("a", "dmc:T1", s, [(0, 0), (100, 200 * (s + 1)), (200, 1000)]) for s in range(4)]
+    runs.append(_run("b", "dmc:T1", 0, [(0, 0), (60, 300)]))
+    out = agg.aggregate(runs, reps=50, at=(50, 100, 150))
+    halfway = [100 * (s + 1) / 1000 for s in range(4)]  # 0.1, 0.2, 0.3, 0.4 -> IQM of the middle two
+    assert out["algos"]["a"]["at"]["50"]["iqm"] == pytest.approx(stats.trim_mean(halfway, 0.25))
+    assert out["algos"]["a"]["at"]["100"]["iqm"] == pytest.approx((0.4 + 0.6) / 2)
+    assert out["algos"]["a"]["at"]["150"]["iqm"] == pytest.approx(stats.trim_mean([0.6, 0.7, 0.8, 0.9], 0.25))
+    assert out["algos"]["b"]["at"] == {"50": {"iqm": pytest.approx(0.25), "ci_low": pytest.approx(0.25),
+                                              "ci_high": pytest.approx(0.25)}}
+    assert "b: 1 of 1 runs do not reach 100 env steps" in out["warning"]
+    assert "at 50: 0.250" in agg.format_summary(out)
+
+
+def test_load_runs_reads_results_csv_with_labels(tmp_path):
+    path = tmp_path / "r.csv"
+    path.write_text("algo,task,seed,env_steps,wall_s,return,card,commit\n"
+                    "mpo,dmc:T1,0,0,1.0,5.0,H200,abc\nmpo,dmc:T1,0,100,2.5,50.0,H200,abc\n"
+                    "mpo,dmc:T1,1,0,1.0,7.0,H200,abc\nsac,dmc:T1,0,0,3.0,1.0,H100,def\n")
+    runs = {(r["algo"], r["seed"]): r for r in agg.load_runs([str(path)])}
+    assert set(runs) == {("mpo", "0"), ("mpo", "1"), ("sac", "0")}
+    assert runs[("mpo", "0")]["curve"] == [(0, 5.0, 1.0), (100, 50.0, 2.5)]
+    assert runs[("sac", "0")]["device"] == "H100"
+    both = agg.load_runs([str(path), f"{path}=mpo_nstep"])  # one file twice: the label keeps them apart
+    assert sorted((r["algo"], r["seed"]) for r in both if r["algo"] == "mpo_nstep") == [
+        ("mpo_nstep", "0"), ("mpo_nstep", "1")]  # (sac seed 0 relabelled collides with mpo seed 0: later wins)
+    assert len(both) == 5
+    (tmp_path / "bad.csv").write_text("algo,task,return\nmpo,dmc:T1,3\n")
+    with pytest.raises(ValueError, match="not a results CSV"):
+        agg.load_runs([str(tmp_path / "bad.csv")])
+    (tmp_path / "nan.csv").write_text("algo,task,seed,env_steps,wall_s,return\nmpo,dmc:T1,0,x,1,2\n")
+    with pytest.raises(ValueError, match=r"nan.csv:2: env_steps"):
+        agg.load_runs([str(tmp_path / "nan.csv")])
