@@ -165,7 +165,8 @@ def cmd_run(args, p) -> list[dict]:
     runs: list[dict] = []
     if args.resume and os.path.exists(args.out):
         with open(args.out) as f:
-            runs = json.load(f)
+            # a run cut short (SIGTERM: terminated; killed: partial) trains again from the start
+            runs = [r for r in json.load(f) if not r.get("terminated") and not r.get("partial")]
     done = {(r["algo"], r["task"], r.get("seed")) for r in runs}
     stale = _resumed_with_another_config(runs, plans, seeds)
     if stale:
@@ -173,36 +174,44 @@ def cmd_run(args, p) -> list[dict]:
                 f"({'; '.join(stale[:3])}{'; ...' if len(stale) > 3 else ''}); give the same --set / --preset / "
                 "--num-envs, or another --out")
     device = common.device_name()
-
-    def record(r: dict) -> None:
-        r["device"] = device
-        runs.append(r)
-        common.write_json(args.out, runs)
-
-    for seed in seeds:
-        for task in envs:
-            for a in algos:
-                if (a, task, seed) in done:
-                    print(f"[skip] {a} {task} seed={seed}: in {args.out}")
-                    continue
-                n, config = plans[(a, task)]
-                r = common.run_ours(a, task, n, steps[a], seed=seed, config=config,
-                                    eval_every=max(steps[a] // args.evals, 1), eval_num_envs=args.eval_num_envs)
-                r["config"] = config_to_dict(config)
-                record(r)
-            for q in peers:
-                if (f"brax_{q}", task, seed) in done:
-                    print(f"[skip] brax_{q} {task} seed={seed}: in {args.out}")
-                    continue
-                over = {"num_evals": args.evals + 1, **peer_sets[q]}
-                if num_envs[f"brax_{q}"]:
-                    over["num_envs"] = num_envs[f"brax_{q}"]
-                if q == "ppo":
-                    over = common.ppo_epoch_overrides(task, steps["brax_ppo"], args.evals + 1, over)
-                record(common.run_brax_peer(q, task, steps[f"brax_{q}"], seed=seed, **over))
+    # `timeout` (SIGTERM) ends the run in progress at its next safe point: it is recorded with
+    # what it reached (terminated: true) and no further run starts; the run in progress is in
+    # the JSON after each of its evaluations (partial: true) in case the process dies outright.
+    partial = common.partial_writer(args.out, runs, device)
+    common.stop_on_sigterm()
+    try:
+        for seed in seeds:
+            for task in envs:
+                for a in algos:
+                    if (a, task, seed) in done:
+                        print(f"[skip] {a} {task} seed={seed}: in {args.out}")
+                        continue
+                    n, config = plans[(a, task)]
+                    r = common.run_ours(a, task, n, steps[a], seed=seed, config=config,
+                                        eval_every=max(steps[a] // args.evals, 1), eval_num_envs=args.eval_num_envs,
+                                        on_update=partial)
+                    r["config"] = config_to_dict(config)
+                    common.finish_run(args.out, runs, r, device)
+                for q in peers:
+                    if (f"brax_{q}", task, seed) in done:
+                        print(f"[skip] brax_{q} {task} seed={seed}: in {args.out}")
+                        continue
+                    over = {"num_evals": args.evals + 1, **peer_sets[q]}
+                    if num_envs[f"brax_{q}"]:
+                        over["num_envs"] = num_envs[f"brax_{q}"]
+                    if q == "ppo":
+                        over = common.ppo_epoch_overrides(task, steps["brax_ppo"], args.evals + 1, over)
+                    common.finish_run(args.out, runs,
+                                      common.run_brax_peer(q, task, steps[f"brax_{q}"], seed=seed, on_update=partial,
+                                                           **over), device)
+    except common.Terminated:
+        print(f"terminated (SIGTERM); the runs so far are in {args.out}", flush=True)
     print(f"runs JSON: {args.out}")
-    aggregate_and_plot([args.out], args.agg_out or os.path.splitext(args.out)[0] + "_aggregate.json",
-                       ranges, args.points, args.reps, args.alpha)
+    try:
+        aggregate_and_plot([args.out], args.agg_out or os.path.splitext(args.out)[0] + "_aggregate.json",
+                           ranges, args.points, args.reps, args.alpha)
+    except ValueError as e:  # e.g. stopped before any run had an evaluation
+        print(f"no aggregate: {e}", flush=True)
     return runs
 
 

@@ -92,6 +92,9 @@ class Algorithm:
         that depend on the env batch, without building a trainer.
       updates_per_iteration: ``config -> int``: gradient steps one iteration takes; None
         where there is no fixed count (TRPO's conjugate gradient).
+      advice: ``(config, metrics) -> str | None``: reads a logged point's training metrics
+        and names a setting that does not suit this run (e.g. a return support too narrow
+        for the env's rewards); the run loop shows each distinct message once per run.
     """
 
     name: str
@@ -106,13 +109,15 @@ class Algorithm:
     check_new_run: Callable[[Any], None] | None = None
     validate_for_env: Callable[[Any, int], None] | None = None
     updates_per_iteration: Callable[[Any], int] | None = None
+    advice: Callable[[Any, Mapping[str, float]], str | None] | None = None
 
     def __post_init__(self):
         if not self.name or not isinstance(self.name, str):
             raise ValueError(f"algorithm name must be a non-empty string, got {self.name!r}")
         if not (isinstance(self.config_cls, type) and dataclasses.is_dataclass(self.config_cls)):
             raise TypeError(f"config_cls of algorithm {self.name!r} must be a dataclass type, got {self.config_cls!r}")
-        for field in ("make_trainer", "prefill_note", "check_new_run", "validate_for_env", "updates_per_iteration"):
+        for field in ("make_trainer", "prefill_note", "check_new_run", "validate_for_env", "updates_per_iteration",
+                      "advice"):
             value = getattr(self, field)
             if not (callable(value) or (value is None and field != "make_trainer")):
                 raise TypeError(f"{field} of algorithm {self.name!r} must be callable, got {value!r}")

@@ -472,6 +472,7 @@ class _Member:
     stopped_at: tuple[int, int | None] | None = None  # (env_steps, iteration) where it stopped early
     write_error: RunWriteError | None = None
     result: TrainResult | None = None  # set when the member never started
+    advised: set[str] = dataclasses.field(default_factory=set)  # the algorithm's advice already shown
 
     @property
     def running(self) -> bool:
@@ -634,6 +635,17 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
         gif = video.write_video(path, frames, recorder.renderer.fps)
         m.writer.write_video(at, "video/eval", path, gif, frames[0].shape[:2])
         display.message(f"video {path} ({len(frames)} frames, return " + ", ".join(f"{r:.1f}" for r in returns) + ")")
+
+    def advise(i: int, record: Mapping[str, Any]) -> None:
+        """The algorithm's advice on member ``i``'s logged point, each message once per run."""
+        m = members[i]
+        advice = m.prepared.algorithm.advice
+        if advice is None:
+            return
+        text = advice(m.prepared.algo_config, record)
+        if text and text not in m.advised:
+            m.advised.add(text)
+            display.message(f"{m.prepared.paths.root.name}: note: {text}")
 
     def stop_non_finite(i: int, bad: tuple[str, float], iterations: tuple[int | None, int | None],
                         where: str = "metric") -> None:
@@ -839,6 +851,7 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
                         record.update(eval_metrics[i])
                         m.writer.write(record)
                         display.log_point(i, record)
+                        advise(i, record)
                         m.host["last_logged_env_steps"] = env_steps
                     every = m.prepared.video.settings.every_env_steps if m.prepared.video is not None else None
                     if every is not None and (final or crossed(before, env_steps, every)):

@@ -4,6 +4,7 @@ CPU run of each on a builtin task with the Brax peers skipped."""
 import json
 import math
 import os
+import signal
 
 import numpy as np
 import pytest
@@ -428,3 +429,32 @@ def test_sps_and_scaling_check_tasks_and_limits_first(script, argv, message, tmp
         main([*argv, "--out", str(tmp_path / "o.json")])
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_learn_records_a_run_cut_short_by_sigterm_and_starts_no_other(tmp_path, monkeypatch):
+    """``timeout`` ends ``learn run``: the run in progress is written with what it reached
+    (terminated) and the next seed never starts; ``--resume`` trains the cut run again."""
+    calls = []
+
+    def fake_run_ours(algo, task, num_envs, steps, seed=0, on_update=None, **kw):
+        calls.append(seed)
+        run = {"algo": algo, "task": task, "seed": seed, "num_envs": num_envs,
+               "curve": [[0, 1.0, 0.5], [100, 50.0, 1.0]]}
+        on_update(run)  # after an evaluation: the JSON holds it as partial
+        assert json.loads(out.read_text())[-1]["partial"] is True
+        return {**run, "terminated": True} if len(calls) == 1 else run
+
+    monkeypatch.setattr(common, "run_ours", fake_run_ours)
+    out = tmp_path / "learn.json"
+    argv = ["run", "--algos", "mpo", "--peers", "none", "--envs", "builtin:pendulum", "--seeds", "0,1",
+            "--steps", "200", "--num-envs", "8", "--evals", "1", "--score-range", "builtin:pendulum=0:200",
+            "--reps", "10", "--out", str(out)]
+    try:
+        learn.main(argv)
+        runs = json.loads(out.read_text())
+        assert calls == [0] and [(r["seed"], r.get("terminated")) for r in runs] == [(0, True)]
+        learn.main(argv + ["--resume"])
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    assert calls == [0, 0, 1]
+    assert [(r["seed"], r.get("terminated")) for r in json.loads(out.read_text())] == [(0, None), (1, None)]

@@ -749,3 +749,27 @@ def test_eval_at_start_evaluates_the_initial_policy_first(tmp_path):
     assert recs[0]["env_steps"] == 0 and "eval/return_mean" in recs[0] and "train/compile_s" in recs[0]
     assert "train/sps" not in recs[0]
     assert [r["env_steps"] for r in recs] == [0, 48, 96]
+
+
+def test_the_algorithms_advice_is_shown_once_per_run(tmp_path, capsys):
+    """An algorithm's ``advice`` reads every logged point; each distinct message shows once."""
+    from mpo_jax.agents import registry
+    from tests.cli.conftest import FakeConfig, make_fake_trainer
+
+    seen = []
+
+    def advice(config, metrics):
+        seen.append(metrics["env_steps"])
+        return f"learning_rate={config.learning_rate} looks odd" if "dual/fake" in metrics else None
+
+    registry.register_algorithm("fake_advised", FakeConfig, make_fake_trainer, advice=advice,
+                                default_run_overrides={"env": "builtin:point_mass", "num_envs": 4,
+                                                       "eval_num_envs": 3, "episode_length": 10})
+    try:
+        assert main(["train", "--algo", "fake_advised", "--steps", "96", "--out", str(tmp_path / "r"),
+                     "--no-progress", "--set", *INTERVALS]) == 0
+    finally:
+        registry.unregister_algorithm("fake_advised")
+    assert seen == [48, 96]  # every logged point
+    out = capsys.readouterr()
+    assert (out.out + out.err).count("note: learning_rate=") == 1

@@ -1,7 +1,8 @@
 """MPO (Abdolmaleki et al. 2018): Retrace critic, non-parametric E-step, decoupled M-step."""
 
 from mpo_jax.agents.base import Algorithm
-from mpo_jax.agents.mpo.config import PRESETS, VMAPPABLE_FIELDS, MPOConfig, default_run_overrides, prefill_note
+from mpo_jax.agents.mpo.config import (PRESETS, VMAPPABLE_FIELDS, MPOConfig, advice, default_run_overrides,
+                                     prefill_note)
 from mpo_jax.agents.mpo.train import TrainState, make_trainer
 
 Config = MPOConfig
@@ -17,6 +18,7 @@ ALGORITHM = Algorithm(
     prefill_note=prefill_note,
     validate_for_env=MPOConfig.validate_for_env,
     updates_per_iteration=lambda config: int(config.sgd_steps_per_iteration),
+    advice=advice,
 )
 
 __all__ = ["ALGORITHM", "PRESETS", "Config", "MPOConfig", "TrainState", "default_run_overrides", "make_trainer"]

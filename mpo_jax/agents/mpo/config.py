@@ -11,7 +11,7 @@ the same update-to-data ratio.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Mapping
 
 from mpo_jax import duals
 from mpo_jax.configs import require
@@ -221,6 +221,23 @@ VMAPPABLE_FIELDS: frozenset[str] = frozenset({
 })
 
 
+# Above this mean target mass on the categorical critic's outer atoms the run is told its
+# support is too narrow (returns inside the support put ~0 there).
+SUPPORT_EDGE_MASS_LIMIT = 0.01
+
+
+def advice(config: "MPOConfig", metrics: Mapping[str, float]) -> str | None:
+    """A note for the run loop when the categorical critic's support clips the targets."""
+    mass = metrics.get("critic/support_edge_mass")
+    if config.critic_type != "categorical" or mass is None or not mass > SUPPORT_EDGE_MASS_LIMIT:
+        return None
+    q = metrics.get("critic/q_mean")
+    seen = f" (mean Q {q:.1f})" if q is not None else ""
+    return (f"{100 * mass:.1f}% of the categorical critic's target mass lies on the outer atoms of "
+            f"[v_min, v_max] = [{config.v_min:g}, {config.v_max:g}]{seen}: the returns leave the support; "
+            "widen it (--set v_min=... v_max=...), scale the rewards (reward_scale) or use critic_type=scalar")
+
+
 def prefill_note(config: "MPOConfig", num_envs: int) -> str:
     """Why ``init`` collects env steps before the first update: the replay prefill."""
     per_env = -(-config.min_replay_size // num_envs)
@@ -246,8 +263,13 @@ def default_run_overrides() -> dict[str, Any]:
 # Named bundles of overrides, applied under the user's ``--set`` values. ``cpu``
 # shrinks networks and batches so one SGD step costs milliseconds on a laptop CPU
 # and raises the update-to-data ratio so learning is visible within minutes (the bare run's
-# figures: benchmarks/RESULTS.md); ``gpu`` keeps the paper-sized defaults at
-# Brax SAC's batch shape (128 envs, 8 SGD steps of 512 samples per env step).
+# figures: benchmarks/RESULTS.md); ``gpu`` keeps the paper-sized networks at Brax SAC's
+# batch shape (128 envs, 8 SGD steps of 512 samples per env step) with the critic and
+# trust region measured best on DM Control CheetahRun (benchmarks/RESULTS.md, "MPO against
+# Brax SAC"): a categorical critic (51 atoms on [-150, 150], which holds DM Control's
+# returns at discount 0.99) trained on uncorrected 5-step returns, critic lr 1e-3 and
+# epsilon_mean 0.05. On a task whose discounted returns leave [-150, 150] set v_min / v_max
+# (the run says so when the targets pile up on the outer atoms) or critic_type="scalar".
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cpu": {
         "run": {},
@@ -272,5 +294,14 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "tanh_mean": False,
         },
     },
-    "gpu": {"run": {"num_envs": 128}, "algo": {}},
+    "gpu": {
+        "run": {"num_envs": 128},
+        "algo": {
+            "critic_type": "categorical",
+            "critic_targets": "n_step",
+            "n_step": 5,
+            "critic_learning_rate": 1e-3,
+            "epsilon_mean": 0.05,
+        },
+    },
 }

@@ -333,6 +333,9 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             online_logits = critic_logits(params.critic, obs, batch.action)
             q_online = categorical.categorical_mean(online_logits, support)
             critic_loss = jnp.mean(categorical.categorical_cross_entropy(online_logits, target_probs))
+            # Target mass on the outer atoms: the projection puts every return beyond the support
+            # there, so a value well above 0 says [v_min, v_max] is too narrow for this env's returns.
+            support_edge_mass = jnp.mean(target_probs[..., 0] + target_probs[..., -1])
         else:
             q_all = jax.lax.stop_gradient(critic_apply(target_params.critic, q_obs, q_act))
             q_target_t, q_sampled = q_all[0], q_all[1:]  # [L, B], [N, L, B]
@@ -400,6 +403,8 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             "policy/mean_saturated": jnp.mean((jnp.abs(to_box(online_mean)) >= 0.99).astype(jnp.float32)),
             **e_metrics,
         }
+        if distributional:
+            metrics["critic/support_edge_mass"] = support_edge_mass
         if with_targets:
             return total, metrics, {"targets": targets, "log_rhos": log_rhos}
         # Means over this device's B / N sequences -> means over the global batch
