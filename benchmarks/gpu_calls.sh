@@ -20,8 +20,9 @@
 #   VARIANTS="base tanh" SAC_SEEDS="1" WALL=500 bash benchmarks/gpu_calls.sh mpo-par
 #                                           # the sweeps experiments/mpo_cheetah_1m_<variant>.toml and Brax SAC
 #                                           # seeds, all at once on the one GPU (1M steps, WALL s each);
-#                                           # TASK=WalkerWalk VARIANTS=mpo_walker_1m_nstep5_categorical: another task
-#                                           # (a variant names experiments/<variant>.toml when no cheetah file has it)
+#                                           # TASK=WalkerWalk VARIANTS=mpo_gpu_1m SAC_SEEDS="0 1 2": another task (the
+#                                           # sweep file's tasks line replaced; a variant names experiments/<variant>.toml
+#                                           # when no cheetah file has it)
 #   bash benchmarks/gpu_calls.sh vmpo-par   # V-MPO std-bound A/B (experiments/vmpo_cheetah_std_ab.toml) + Brax PPO
 #   bash benchmarks/gpu_calls.sh mpo-speed  # (~6 min) one process: MPO's train rate on dmc:CheetahRun at 128 envs with 64
 #                                           # sequences of 8 and with 512 single transitions, and Brax SAC's, same ratio
@@ -153,6 +154,9 @@ case "${1:-}" in
     for f in ${VARIANTS:-base tanh}; do
       file="experiments/mpo_cheetah_1m_$f.toml"; [ -f "$file" ] || file="experiments/mpo_cheetah_$f.toml"
       [ -f "$file" ] || file="experiments/$f.toml"
+      if [ -n "${TASK:-}" ]; then  # the same file on $TASK
+        sed "s/^tasks = .*/tasks = [\"dmc:$task\"]/" "$file" >"/tmp/sweepfile_$f.toml"; file="/tmp/sweepfile_$f.toml"
+      fi
       timeout --foreground "$wall" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$f" >"/tmp/log_$f.txt" 2>&1 &
       pids+=($!)
     done
