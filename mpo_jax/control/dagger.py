@@ -457,16 +457,6 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
     for name in ("plato_lambda", "plato_policy_std", "learning_rate"):
         if not getattr(config, name) > 0:
             raise ValueError(f"DAggerConfig.{name} must be > 0, got {getattr(config, name)}")
-    if config.expert == "mpc":
-        controller, us_init = mpc_expert(problem, config.mpc, warm_start=config.mpc_warm_start)
-        experts = solve_mpc_experts(problem, conditions, config.mpc, warm_start=config.mpc_warm_start)
-    else:
-        experts = solve_experts(problem, conditions, config.ilqr_iterations)
-    if config.method == "plato":  # the exact local models around the (fixed) expert trajectories
-        expert_models = jax.jit(jax.vmap(lambda xs, us: local_model(problem, xs, us)))(experts.xs, experts.us)
-    net = PolicyMean(tuple(config.hidden_sizes), U)
-    optimiser = optax.adam(config.learning_rate)
-
     angle_dims = tuple(int(d) for d in config.angle_dims)
     if any(not 0 <= d < X for d in angle_dims) or len(set(angle_dims)) != len(angle_dims):
         raise ValueError(f"DAggerConfig.angle_dims={config.angle_dims!r} must be distinct state dimensions in [0, {X})")
@@ -485,6 +475,17 @@ def make_dagger(problem: ControlProblem, conditions: jax.Array, config: DAggerCo
     if config.frame_interval is not None and not (config.frame_interval > 0 and config.stack > 1):
         raise ValueError(f"DAggerConfig.frame_interval={config.frame_interval!r} is invalid; allowed: None, or "
                          "> 0 with stack > 1")
+
+    # Every check above runs before the experts are solved (the first compilation).
+    if config.expert == "mpc":
+        controller, us_init = mpc_expert(problem, config.mpc, warm_start=config.mpc_warm_start)
+        experts = solve_mpc_experts(problem, conditions, config.mpc, warm_start=config.mpc_warm_start)
+    else:
+        experts = solve_experts(problem, conditions, config.ilqr_iterations)
+    if config.method == "plato":  # the exact local models around the (fixed) expert trajectories
+        expert_models = jax.jit(jax.vmap(lambda xs, us: local_model(problem, xs, us)))(experts.xs, experts.us)
+    net = PolicyMean(tuple(config.hidden_sizes), U)
+    optimiser = optax.adam(config.learning_rate)
 
     def frame_features(frames):  # [K, O] -> [K, F]: each frame's angles as (sin, cos)
         if not frame_angles:

@@ -79,9 +79,15 @@ def test_dagger_stores_the_learners_inputs_and_evaluates_through_the_observer():
     np.testing.assert_allclose(m.policy_cost, want, rtol=1e-5)
 
 
-def test_bad_observation_settings_are_refused():
+def test_bad_observation_settings_are_refused(monkeypatch):
     problem = tasks.pendulum_swingup(horizon=6)
     conditions = problem.x0[None]
+
+    def solved(*args, **kwargs):
+        raise AssertionError("the experts were solved (compiled) before the settings were checked")
+
+    monkeypatch.setattr(dagger, "solve_mpc_experts", solved)  # refused before anything compiles
+    monkeypatch.setattr(dagger, "solve_experts", solved)
     with pytest.raises(ValueError, match=r"^DAggerConfig.observed_dims=\(2,\) is invalid; allowed: distinct state "
                                          r"dimensions in \[0, 2\)$"):
         dagger.make_dagger(problem, conditions, dagger.DAggerConfig(expert="mpc", observed_dims=(2,)))
@@ -108,10 +114,11 @@ def test_a_cold_restart_replaces_a_warm_plan_that_costs_more():
     config = mpc.MPCConfig(horizon=5, iterations=1, initial_iterations=0, alphas=(1e-12,), restarts=1,
                            restart_iterations=1, restart_std=0.1)
     controller = mpc.make_ilqr_mpc(problem, config)
+    step = jax.jit(controller.step)  # one compilation for both calls, not two eager plans
     restart_us = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (1, 5, 1))[0]
     x = jnp.array([1.0, -0.5, 0.3])
     costly = jnp.full((5, 1), 3.0)
-    u, state, info = controller.step(mpc.PlanState(us=costly), x)
+    u, state, info = step(mpc.PlanState(us=costly), x)
     np.testing.assert_allclose(u, restart_us[0], rtol=1e-6)
     np.testing.assert_allclose(state.us[:4], restart_us[1:], rtol=1e-6)
     np.testing.assert_allclose(info.warm_cost, mpc.rollout_cost(problem, x, costly), rtol=1e-6)
@@ -120,7 +127,7 @@ def test_a_cold_restart_replaces_a_warm_plan_that_costs_more():
     cheap = make_ilqr(problem.dynamics, problem.cost, problem.final_cost, ILQRConfig(max_iterations=1))(
         x, jnp.zeros((5, 1))).us
     assert mpc.rollout_cost(problem, x, cheap) < mpc.rollout_cost(problem, x, restart_us)
-    u, _, info = controller.step(mpc.PlanState(us=cheap), x)
+    u, _, info = step(mpc.PlanState(us=cheap), x)
     np.testing.assert_allclose(u, cheap[0], rtol=1e-6)
     np.testing.assert_allclose(info.plan_cost, info.warm_cost, rtol=1e-6)
 
