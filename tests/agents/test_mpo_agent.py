@@ -455,18 +455,31 @@ def test_categorical_critic_trains_and_its_value_is_the_distribution_mean():
         MPOConfig(critic_type="categorical", num_critics=2)
 
 
-def test_categorical_critic_builds_inside_a_vmapped_sweep_program():
+def test_categorical_critic_builds_inside_a_vmapped_sweep_program_and_logs_its_support_edge_mass():
     """A sweep batch calls make_trainer under a trace: the support and its zero atom must not
-    need concrete arrays there."""
+    need concrete arrays there. point_mass's rewards are 1 / (1 + 10 |pos|^2) > 0: scaled by
+    1e4 every target lies above v_max = 5 and projects onto the top atom (edge mass 1); scaled
+    by 1e-3 the targets are about gamma d Z' of a critic started on the zero atom (mass ~ 0)."""
     from mpo_jax.agents import registry
+    from mpo_jax.agents.mpo import ALGORITHM
+    from mpo_jax.agents.mpo.config import SUPPORT_EDGE_MASS_LIMIT
     from mpo_jax.sweep.batched import BatchedTrainer
 
-    config = MPOConfig(**{**TINY, "critic_type": "categorical", "num_atoms": 11, "v_min": -5.0, "v_max": 5.0})
-    batched = BatchedTrainer(registry.get_algorithm("mpo"), [config, config], make_env("builtin:point_mass", 4),
+    base = {**TINY, "critic_type": "categorical", "num_atoms": 11, "v_min": -5.0, "v_max": 5.0}
+    configs = [MPOConfig(**{**base, "reward_scale": scale}) for scale in (1e-3, 1e4)]
+    batched = BatchedTrainer(registry.get_algorithm("mpo"), configs, make_env("builtin:point_mass", 4),
                              make_env("builtin:point_mass", 2))
     states = batched.init(jax.random.split(jax.random.PRNGKey(0), 2))
     states, metrics = batched.train_chunk(states)
     assert np.all(np.isfinite(np.asarray(metrics["loss/critic"])))
+    low, high = (float(m) for m in np.asarray(metrics["critic/support_edge_mass"]))
+    assert high > 0.99 and low < 0.05
+    config = MPOConfig(**base)
+    note = ALGORITHM.advice(config, {"critic/support_edge_mass": high, "critic/q_mean": 4.9})
+    assert "[v_min, v_max] = [-5, 5]" in note and "mean Q 4.9" in note and "v_max=" in note
+    assert ALGORITHM.advice(config, {"critic/support_edge_mass": SUPPORT_EDGE_MASS_LIMIT / 2}) is None
+    assert ALGORITHM.advice(MPOConfig(**TINY), {"critic/support_edge_mass": 0.5}) is None  # scalar critic
+    assert ALGORITHM.advice(config, {}) is None
 
 
 def test_tanh_squashed_actions_reach_the_critic_and_the_prefill_density_is_that_of_atanh_of_a_uniform():
@@ -548,26 +561,3 @@ def optax_norm(tree):
     import optax
 
     return float(optax.tree.norm(tree))
-
-
-def test_categorical_support_edge_mass_and_the_advice_it_gives():
-    """point_mass's rewards are 1 / (1 + 10 |pos|^2) > 0: scaled by 1e4 every target lies above
-    v_max = 5 and projects onto the top atom (edge mass 1); scaled by 1e-3 the targets are about
-    gamma d Z' of a critic started on the zero atom (edge mass ~ 0)."""
-    from mpo_jax.agents.mpo import ALGORITHM
-    from mpo_jax.agents.mpo.config import SUPPORT_EDGE_MASS_LIMIT
-
-    base = {**TINY, "critic_type": "categorical", "num_atoms": 11, "v_min": -5.0, "v_max": 5.0}
-    masses = {}
-    for scale in (1e-3, 1e4):
-        config = MPOConfig(**{**base, "reward_scale": scale})
-        trainer = _trainer(config)
-        _, metrics = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))
-        masses[scale] = float(metrics["critic/support_edge_mass"])
-    assert masses[1e4] > 0.99 and masses[1e-3] < 0.05
-    config = MPOConfig(**base)
-    note = ALGORITHM.advice(config, {"critic/support_edge_mass": masses[1e4], "critic/q_mean": 4.9})
-    assert "[v_min, v_max] = [-5, 5]" in note and "mean Q 4.9" in note and "v_max=" in note
-    assert ALGORITHM.advice(config, {"critic/support_edge_mass": SUPPORT_EDGE_MASS_LIMIT / 2}) is None
-    assert ALGORITHM.advice(MPOConfig(**TINY), {"critic/support_edge_mass": 0.5}) is None  # scalar critic
-    assert ALGORITHM.advice(config, {}) is None
