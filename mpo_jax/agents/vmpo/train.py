@@ -70,7 +70,7 @@ from mpo_jax import duals as duals_lib
 from mpo_jax import parallel
 from mpo_jax import rollout as rollout_lib
 from mpo_jax.agents.base import Trainer
-from mpo_jax.agents.policy_ops import evaluate_policy, evaluate_policy_pair, make_policy_ops
+from mpo_jax.agents.policy_ops import evaluate_policy, evaluate_policy_pair, make_policy_ops, mode_metrics
 from mpo_jax.agents.vmpo import recurrent
 from mpo_jax.agents.vmpo.config import VMPOConfig
 from mpo_jax.agents.vmpo.networks import VMPONet
@@ -669,9 +669,7 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
             returns.append(res["returns"])
             lengths.append(res["lengths"])
             prefix = f"eval/{task_labels[task]}/" if multi else "eval/"
-            out.update({prefix + "return_mean": res["return_mean"], prefix + "return_std": res["return_std"],
-                        prefix + "return_min": jnp.min(res["returns"]), prefix + "return_max": jnp.max(res["returns"]),
-                        prefix + "length_mean": res["length_mean"]})
+            out.update({prefix + name.removeprefix("eval/"): value for name, value in mode_metrics(res).items()})
             if config.sampled_eval:
                 out[prefix + "sampled_return_mean"] = both["return_mean"][1]
                 out[prefix + "sampled_return_std"] = both["return_std"][1]
