@@ -23,7 +23,8 @@
 #                                           # TASK=WalkerWalk VARIANTS=mpo_gpu_1m SAC_SEEDS="0 1 2": another task (the
 #                                           # sweep file's tasks line replaced; a variant names experiments/<variant>.toml
 #                                           # when no cheetah file has it)
-#   bash benchmarks/gpu_calls.sh vmpo-par   # V-MPO std-bound A/B (experiments/vmpo_cheetah_std_ab.toml) + Brax PPO
+#   bash benchmarks/gpu_calls.sh vmpo-par   # V-MPO std-bound A/B (experiments/vmpo_cheetah_std_ab.toml) + Brax PPO;
+#                                           # FILE=experiments/vmpo_cheetah_eta_ab.toml: the E-step bound A/B
 #   bash benchmarks/gpu_calls.sh mpo-speed  # (~6 min) one process: MPO's train rate on dmc:CheetahRun at 128 envs with 64
 #                                           # sequences of 8 and with 512 single transitions, and Brax SAC's, same ratio
 #   bash benchmarks/gpu_calls.sh startup    # (~6 min) seconds to the first evaluation, cold and warm caches, V-MPO
@@ -177,7 +178,7 @@ case "${1:-}" in
     python3 -m benchmarks.summarize_runs $(for f in ${VARIANTS:-base tanh}; do echo /tmp/sweep_$f; done) \
       | tee "$out/summary.txt"
     ;;
-  vmpo-par)  # experiments/vmpo_cheetah_std_ab.toml (4 V-MPO agents, 15M steps) and Brax PPO (30M steps) as two
+  vmpo-par)  # $FILE (default experiments/vmpo_cheetah_std_ab.toml: 4 V-MPO agents, 15M steps) and Brax PPO (30M steps) as two
     # parallel processes on the one GPU, each with its own wall limit ($WALL s, default 500).
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
     commit=${COMMIT:-unknown}; wall=${WALL:-500}
@@ -185,7 +186,7 @@ case "${1:-}" in
     timeout --foreground "$wall" python3 -m benchmarks.learn run --algos none --peers ppo --envs dmc:CheetahRun --seeds 0 \
       --steps 30000000 --evals 10 --out /tmp/ppo_s0.json >/tmp/log_ppo.txt 2>&1 &
     p1=$!
-    timeout --foreground "$wall" python3 -m mpo_jax sweep experiments/vmpo_cheetah_std_ab.toml --out /tmp/sweep_vmpo \
+    timeout --foreground "$wall" python3 -m mpo_jax sweep "${FILE:-experiments/vmpo_cheetah_std_ab.toml}" --out /tmp/sweep_vmpo \
       >/tmp/log_vmpo.txt 2>&1 &
     wait $p1 $!
     echo "== all done at $(($(date +%s) - t0)) s"
