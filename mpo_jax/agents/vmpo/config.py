@@ -154,6 +154,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "num_epochs": 4,
             "num_minibatches": 4,
             "learning_rate": 1e-3,
+            # A tighter E-step bound: 3 collapses instead of 9 on builtin:cartpole_swingup (3 seeds x
+            # 10M), as fast to the task's ceiling, no change on builtin:pendulum (benchmarks/RESULTS.md,
+            # "V-MPO's collapses ..."); the gpu preset keeps 0.1 until its own A/B.
+            "epsilon_eta": 0.02,
         },
     },
     # At 2048 envs a chunk is 655k env steps and takes about as long as one evaluation, whose
