@@ -265,8 +265,8 @@ def default_run_overrides() -> dict[str, Any]:
 # and raises the update-to-data ratio so learning is visible within minutes (the bare run's
 # figures: benchmarks/RESULTS.md); ``gpu`` keeps the paper-sized networks at Brax SAC's
 # batch shape (128 envs, 8 SGD steps of 512 samples per env step) with the critic and
-# trust region measured best on DM Control CheetahRun (benchmarks/RESULTS.md, "MPO against
-# Brax SAC"): a categorical critic (51 atoms on [-150, 150], which holds DM Control's
+# trust region measured best on DM Control CheetahRun (benchmarks/RESULTS.md, "MPO's gpu preset
+# ... and Brax SAC"): a categorical critic (51 atoms on [-150, 150], which holds DM Control's
 # returns at discount 0.99) trained on uncorrected 5-step returns, critic lr 1e-3 and
 # epsilon_mean 0.05. On a task whose discounted returns leave [-150, 150] set v_min / v_max
 # (the run says so when the targets pile up on the outer atoms) or critic_type="scalar".
