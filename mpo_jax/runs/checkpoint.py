@@ -38,6 +38,7 @@ import re
 import shutil
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -321,16 +322,30 @@ class CheckpointStore:
             # closed" tracebacks from then on, before the failure reaches this thread.
             _drop_closed_loop_noise()
         try:
-            self._manager = ocp.CheckpointManager(
-                self.directory,
-                options=options,
-                item_handlers={"state": ocp.StandardCheckpointHandler(), "host": ocp.JsonCheckpointHandler()},
-            )
+            self._manager = self._open_manager(options, read_only)
         except Exception as e:  # create=True makes the directory
             failure = None if read_only else write_failure(e, self.directory)
             if failure is not None:
                 raise failure from None
             raise
+
+    def _open_manager(self, options, read_only: bool, attempts: int = 5):
+        """orbax's manager over the directory. Opening it lists the steps and then reads each
+        one's metadata; read-only (``mpo-jax eval`` beside a training process) a step can be
+        deleted in between by the trainer's ``keep`` rotation, so a vanished step directory
+        means: list again."""
+        for attempt in range(attempts):
+            try:
+                return self._ocp.CheckpointManager(
+                    self.directory,
+                    options=options,
+                    item_handlers={"state": self._ocp.StandardCheckpointHandler(),
+                                   "host": self._ocp.JsonCheckpointHandler()},
+                )
+            except FileNotFoundError:
+                if not read_only or attempt == attempts - 1 or not self.directory.is_dir():
+                    raise
+                time.sleep(0.05 * (attempt + 1))
 
     def steps(self) -> list[int]:
         """Env steps of the checkpoints on disk, oldest first."""

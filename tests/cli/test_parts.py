@@ -158,6 +158,49 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
         store.restore(7, target)
 
 
+def test_a_read_only_store_lists_again_when_a_step_vanishes_while_it_opens(tmp_path, monkeypatch):
+    """``mpo-jax eval`` beside a training process: orbax lists the steps, then stats each one,
+    and the trainer's keep rotation can delete one in between (FileNotFoundError from orbax)."""
+    import shutil
+
+    import orbax.checkpoint as ocp
+
+    key = jax.random.PRNGKey(0)
+    store = CheckpointStore(tmp_path / "ck", keep=3)
+    for step in (1, 2, 3):
+        store.save(step, _init(key), {"eval_counter": step})
+    store.wait()
+    store.close()
+    real = ocp.CheckpointManager
+    calls = []
+
+    def racing(directory, *args, **kwargs):
+        calls.append(directory)
+        if len(calls) == 1:  # the rotation deletes step 1 after orbax listed it
+            shutil.rmtree(tmp_path / "ck" / "1")
+            raise FileNotFoundError(f"[Errno 2] No such file or directory: '{tmp_path / 'ck' / '1'}'")
+        return real(directory, *args, **kwargs)
+
+    monkeypatch.setattr(ocp, "CheckpointManager", racing)
+    reader = CheckpointStore(tmp_path / "ck", read_only=True)
+    assert len(calls) == 2 and reader.steps() == [2, 3]
+    reader.close()
+    calls.clear()
+
+    def always_missing(directory, *args, **kwargs):
+        calls.append(directory)
+        raise FileNotFoundError("gone")
+
+    monkeypatch.setattr(ocp, "CheckpointManager", always_missing)
+    with pytest.raises(FileNotFoundError):
+        CheckpointStore(tmp_path / "ck", read_only=True)
+    assert len(calls) == 5  # a bounded number of tries
+    calls.clear()
+    with pytest.raises(FileNotFoundError):
+        CheckpointStore(tmp_path / "ck", keep=3)  # a writer does not retry
+    assert len(calls) == 1
+
+
 def test_opening_for_writing_removes_torn_saves_and_exits_quietly(tmp_path):
     """A torn save's temporary directory is gone when the store's constructor returns, and
     a process that opens and closes a store at once (a refused resume) exits without an
