@@ -92,9 +92,10 @@ class Algorithm:
         that depend on the env batch, without building a trainer.
       updates_per_iteration: ``config -> int``: gradient steps one iteration takes; None
         where there is no fixed count (TRPO's conjugate gradient).
-      advice: ``(config, metrics) -> str | None``: reads a logged point's training metrics
-        and names a setting that does not suit this run (e.g. a return support too narrow
-        for the env's rewards); the run loop shows each distinct message once per run.
+      advice: ``(config, metrics) -> (topic, text) | None``: reads a logged point's training
+        metrics and names a setting that does not suit this run (e.g. a return support too
+        narrow for the env's rewards); the run loop shows the first text of each topic once
+        per run (the text may quote the metrics, which change from point to point).
     """
 
     name: str
@@ -109,7 +110,7 @@ class Algorithm:
     check_new_run: Callable[[Any], None] | None = None
     validate_for_env: Callable[[Any, int], None] | None = None
     updates_per_iteration: Callable[[Any], int] | None = None
-    advice: Callable[[Any, Mapping[str, float]], str | None] | None = None
+    advice: Callable[[Any, Mapping[str, float]], tuple[str, str] | None] | None = None
 
     def __post_init__(self):
         if not self.name or not isinstance(self.name, str):

@@ -232,8 +232,8 @@ def aggregate(runs: Sequence[Mapping], score_ranges: Mapping[str, tuple[float, f
             point, lo, hi = iqm_with_ci(per_task, reps, alpha, seed)
             entry.update(iqm=point.tolist(), ci_low=lo.tolist(), ci_high=hi.tolist())
         entry["at"] = {}
+        spans = [curve_arrays(r, keep_nonfinite=True)[0] for r in all_runs]
         for step in at:
-            spans = [curve_arrays(r, keep_nonfinite=True)[0] for r in all_runs]
             short = sum(1 for c in spans if not c.size or not c[0] <= step <= c[-1])
             if short:
                 warnings.append(f"{algo}: {short} of {len(all_runs)} runs do not reach {step:.0f} env steps "

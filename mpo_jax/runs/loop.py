@@ -472,7 +472,7 @@ class _Member:
     stopped_at: tuple[int, int | None] | None = None  # (env_steps, iteration) where it stopped early
     write_error: RunWriteError | None = None
     result: TrainResult | None = None  # set when the member never started
-    advised: set[str] = dataclasses.field(default_factory=set)  # the algorithm's advice already shown
+    advised: set[str] = dataclasses.field(default_factory=set)  # topics of the algorithm's advice already shown
 
     @property
     def running(self) -> bool:
@@ -637,15 +637,13 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
         display.message(f"video {path} ({len(frames)} frames, return " + ", ".join(f"{r:.1f}" for r in returns) + ")")
 
     def advise(i: int, record: Mapping[str, Any]) -> None:
-        """The algorithm's advice on member ``i``'s logged point, each message once per run."""
+        """The algorithm's advice on member ``i``'s logged point, each topic once per run."""
         m = members[i]
         advice = m.prepared.algorithm.advice
-        if advice is None:
-            return
-        text = advice(m.prepared.algo_config, record)
-        if text and text not in m.advised:
-            m.advised.add(text)
-            display.message(f"{m.prepared.paths.root.name}: note: {text}")
+        given = advice(m.prepared.algo_config, record) if advice is not None else None
+        if given is not None and given[0] not in m.advised:
+            m.advised.add(given[0])
+            display.message(f"{m.prepared.paths.root.name}: note: {given[1]}")
 
     def stop_non_finite(i: int, bad: tuple[str, float], iterations: tuple[int | None, int | None],
                         where: str = "metric") -> None:

@@ -475,7 +475,8 @@ def test_categorical_critic_builds_inside_a_vmapped_sweep_program_and_logs_its_s
     low, high = (float(m) for m in np.asarray(metrics["critic/support_edge_mass"]))
     assert high > 0.99 and low < 0.05
     config = MPOConfig(**base)
-    note = ALGORITHM.advice(config, {"critic/support_edge_mass": high, "critic/q_mean": 4.9})
+    topic, note = ALGORITHM.advice(config, {"critic/support_edge_mass": high, "critic/q_mean": 4.9})
+    assert topic == "critic_support"
     assert "[v_min, v_max] = [-5, 5]" in note and "mean Q 4.9" in note and "v_max=" in note
     assert ALGORITHM.advice(config, {"critic/support_edge_mass": SUPPORT_EDGE_MASS_LIMIT / 2}) is None
     assert ALGORITHM.advice(MPOConfig(**TINY), {"critic/support_edge_mass": 0.5}) is None  # scalar critic

@@ -752,7 +752,8 @@ def test_eval_at_start_evaluates_the_initial_policy_first(tmp_path):
 
 
 def test_the_algorithms_advice_is_shown_once_per_run(tmp_path, capsys):
-    """An algorithm's ``advice`` reads every logged point; each distinct message shows once."""
+    """An algorithm's ``advice`` reads every logged point; each topic shows once, though its
+    text (quoting the metrics) differs from point to point."""
     from mpo_jax.agents import registry
     from tests.cli.conftest import FakeConfig, make_fake_trainer
 
@@ -760,7 +761,9 @@ def test_the_algorithms_advice_is_shown_once_per_run(tmp_path, capsys):
 
     def advice(config, metrics):
         seen.append(metrics["env_steps"])
-        return f"learning_rate={config.learning_rate} looks odd" if "dual/fake" in metrics else None
+        if "dual/fake" not in metrics:
+            return None
+        return "rate", f"learning_rate={config.learning_rate} looks odd at {metrics['env_steps']} env steps"
 
     registry.register_algorithm("fake_advised", FakeConfig, make_fake_trainer, advice=advice,
                                 default_run_overrides={"env": "builtin:point_mass", "num_envs": 4,

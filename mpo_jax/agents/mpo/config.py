@@ -226,14 +226,14 @@ VMAPPABLE_FIELDS: frozenset[str] = frozenset({
 SUPPORT_EDGE_MASS_LIMIT = 0.01
 
 
-def advice(config: "MPOConfig", metrics: Mapping[str, float]) -> str | None:
-    """A note for the run loop when the categorical critic's support clips the targets."""
+def advice(config: "MPOConfig", metrics: Mapping[str, float]) -> tuple[str, str] | None:
+    """A note for the run loop (topic, text) when the categorical critic's support clips the targets."""
     mass = metrics.get("critic/support_edge_mass")
     if config.critic_type != "categorical" or mass is None or not mass > SUPPORT_EDGE_MASS_LIMIT:
         return None
     q = metrics.get("critic/q_mean")
     seen = f" (mean Q {q:.1f})" if q is not None else ""
-    return (f"{100 * mass:.1f}% of the categorical critic's target mass lies on the outer atoms of "
+    return "critic_support", (f"{100 * mass:.1f}% of the categorical critic's target mass lies on the outer atoms of "
             f"[v_min, v_max] = [{config.v_min:g}, {config.v_max:g}]{seen}: the returns leave the support; "
             "widen it (--set v_min=... v_max=...), scale the rewards (reward_scale) or use critic_type=scalar")
 
