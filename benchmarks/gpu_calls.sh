@@ -20,11 +20,15 @@
 #   VARIANTS="base tanh" SAC_SEEDS="1" WALL=500 bash benchmarks/gpu_calls.sh mpo-par
 #                                           # the sweeps experiments/mpo_cheetah_1m_<variant>.toml and Brax SAC
 #                                           # seeds, all at once on the one GPU (1M steps, WALL s each);
-#                                           # TASK=WalkerWalk VARIANTS=mpo_gpu_1m SAC_SEEDS="0 1 2": another task (the
+#                                           # TASK=WalkerWalk VARIANTS=mpo_gpu_1m SAC_SEEDS="0 1": another task (the
 #                                           # sweep file's tasks line replaced; a variant names experiments/<variant>.toml
-#                                           # when no cheetah file has it)
+#                                           # when no cheetah file has it). At most 2 SAC seeds beside one sweep: with 3
+#                                           # (4 processes) every process ran ~3x slower on an H200 (SAC 405k steps, MPO
+#                                           # 712k in 520 s). WALL <= 470 in a 590 s call: a first call's wheel install,
+#                                           # the last chunk after SIGTERM and the CSVs come after it.
 #   bash benchmarks/gpu_calls.sh vmpo-par   # V-MPO std-bound A/B (experiments/vmpo_cheetah_std_ab.toml) + Brax PPO;
-#                                           # FILE=experiments/vmpo_cheetah_eta_ab.toml: the E-step bound A/B
+#                                           # FILE=experiments/vmpo_cheetah_eta_ab.toml: the E-step bound A/B; PPO=none:
+#                                           # no PPO beside it
 #   bash benchmarks/gpu_calls.sh mpo-speed  # (~6 min) one process: MPO's train rate on dmc:CheetahRun at 128 envs with 64
 #                                           # sequences of 8 and with 512 single transitions, and Brax SAC's, same ratio
 #   bash benchmarks/gpu_calls.sh startup    # (~6 min) seconds to the first evaluation, cold and warm caches, V-MPO
@@ -183,15 +187,23 @@ case "${1:-}" in
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
     commit=${COMMIT:-unknown}; wall=${WALL:-500}
     export XLA_PYTHON_CLIENT_PREALLOCATE=false
-    timeout --foreground "$wall" python3 -m benchmarks.learn run --algos none --peers ppo --envs dmc:CheetahRun --seeds 0 \
-      --steps 30000000 --evals 10 --out /tmp/ppo_s0.json >/tmp/log_ppo.txt 2>&1 &
-    p1=$!
+    # PPO=none: the sweep alone (Brax PPO's curve of this task is in benchmarks/results already).
+    pids=()
+    if [ "${PPO:-0}" != none ]; then
+      timeout --foreground "$wall" python3 -m benchmarks.learn run --algos none --peers ppo --envs dmc:CheetahRun --seeds 0 \
+        --steps 30000000 --evals 10 --out /tmp/ppo_s0.json >/tmp/log_ppo.txt 2>&1 &
+      pids+=($!)
+    fi
     timeout --foreground "$wall" python3 -m mpo_jax sweep "${FILE:-experiments/vmpo_cheetah_std_ab.toml}" --out /tmp/sweep_vmpo \
       >/tmp/log_vmpo.txt 2>&1 &
-    wait $p1 $!
+    pids+=($!)
+    wait "${pids[@]}"
     echo "== all done at $(($(date +%s) - t0)) s"
-    quiet /tmp/log_ppo.txt 3; quiet /tmp/log_vmpo.txt 3
-    python3 -m benchmarks.results_csv /tmp/ppo_s0.json --card "$card" --commit "$commit" --out "$out/ppo_cheetahrun_s0.csv"
+    quiet /tmp/log_vmpo.txt 3
+    if [ "${PPO:-0}" != none ]; then
+      quiet /tmp/log_ppo.txt 3
+      python3 -m benchmarks.results_csv /tmp/ppo_s0.json --card "$card" --commit "$commit" --out "$out/ppo_cheetahrun_s0.csv"
+    fi
     python3 -m benchmarks.results_csv /tmp/sweep_vmpo --card "$card" --commit "$commit" --out "$out/vmpo_cheetahrun_{variant}.csv"
     python3 -m benchmarks.summarize_runs /tmp/sweep_vmpo | tee "$out/summary.txt"
     ;;
