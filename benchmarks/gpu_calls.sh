@@ -165,20 +165,29 @@ case "${1:-}" in
       timeout --foreground "$wall" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$f" >"/tmp/log_$f.txt" 2>&1 &
       pids+=($!)
     done
+    csvs() {  # the CSVs of every evaluation written so far (the JSONs and run dirs are rewritten as they go)
+      for s in ${SAC_SEEDS:-}; do
+        [ -f "/tmp/sac_s$s.json" ] && python3 -m benchmarks.results_csv "/tmp/sac_s$s.json" --card "$card" \
+          --commit "$commit" --out "$out/sac_${lower}_1m_s$s.csv" >/dev/null 2>&1
+      done
+      for f in ${VARIANTS:-base tanh}; do
+        [ -d "/tmp/sweep_$f" ] && python3 -m benchmarks.results_csv "/tmp/sweep_$f" --card "$card" --commit "$commit" \
+          --out "$out/mpo_${lower}_1m_$f.csv" >/dev/null 2>&1
+      done
+      return 0
+    }
+    # Every 60 s, so that a call cut short by the device's own limit still returns the rows so far.
+    ( while sleep 60; do csvs; done ) & snap=$!
     wait "${pids[@]}"
+    kill "$snap" 2>/dev/null
     echo "== all done at $(($(date +%s) - t0)) s"
     for s in ${SAC_SEEDS:-}; do
       quiet "/tmp/log_sac_s$s.txt" 3
       # no JSON: show the log's end unfiltered (its "[brax_sac ...]" progress lines and any traceback)
       [ -f "/tmp/sac_s$s.json" ] || { echo "-- SAC seed $s wrote no JSON; its log ends:"; tail -8 "/tmp/log_sac_s$s.txt"; }
-      python3 -m benchmarks.results_csv "/tmp/sac_s$s.json" --card "$card" --commit "$commit" \
-        --out "$out/sac_${lower}_1m_s$s.csv"
     done
-    for f in ${VARIANTS:-base tanh}; do
-      quiet "/tmp/log_$f.txt" 3
-      python3 -m benchmarks.results_csv "/tmp/sweep_$f" --card "$card" --commit "$commit" \
-        --out "$out/mpo_${lower}_1m_$f.csv"
-    done
+    for f in ${VARIANTS:-base tanh}; do quiet "/tmp/log_$f.txt" 3; done
+    csvs
     python3 -m benchmarks.summarize_runs $(for f in ${VARIANTS:-base tanh}; do echo /tmp/sweep_$f; done) \
       | tee "$out/summary.txt"
     ;;
@@ -197,14 +206,20 @@ case "${1:-}" in
     timeout --foreground "$wall" python3 -m mpo_jax sweep "${FILE:-experiments/vmpo_cheetah_std_ab.toml}" --out /tmp/sweep_vmpo \
       >/tmp/log_vmpo.txt 2>&1 &
     pids+=($!)
+    csvs() {  # as in mpo-par: the rows so far, every 60 s and at the end
+      [ -f /tmp/ppo_s0.json ] && python3 -m benchmarks.results_csv /tmp/ppo_s0.json --card "$card" --commit "$commit" \
+        --out "$out/ppo_cheetahrun_s0.csv" >/dev/null 2>&1
+      [ -d /tmp/sweep_vmpo ] && python3 -m benchmarks.results_csv /tmp/sweep_vmpo --card "$card" --commit "$commit" \
+        --out "$out/vmpo_cheetahrun_{variant}.csv" >/dev/null 2>&1
+      return 0
+    }
+    ( while sleep 60; do csvs; done ) & snap=$!
     wait "${pids[@]}"
+    kill "$snap" 2>/dev/null
     echo "== all done at $(($(date +%s) - t0)) s"
     quiet /tmp/log_vmpo.txt 3
-    if [ "${PPO:-0}" != none ]; then
-      quiet /tmp/log_ppo.txt 3
-      python3 -m benchmarks.results_csv /tmp/ppo_s0.json --card "$card" --commit "$commit" --out "$out/ppo_cheetahrun_s0.csv"
-    fi
-    python3 -m benchmarks.results_csv /tmp/sweep_vmpo --card "$card" --commit "$commit" --out "$out/vmpo_cheetahrun_{variant}.csv"
+    [ "${PPO:-0}" != none ] && quiet /tmp/log_ppo.txt 3
+    csvs
     python3 -m benchmarks.summarize_runs /tmp/sweep_vmpo | tee "$out/summary.txt"
     ;;
   mpo-speed)

@@ -156,7 +156,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "learning_rate": 1e-3,
             # A tighter E-step bound: 3 collapses instead of 9 on builtin:cartpole_swingup (3 seeds x
             # 10M), as fast to the task's ceiling, no change on builtin:pendulum (benchmarks/RESULTS.md,
-            # "V-MPO's collapses ..."); the gpu preset keeps 0.1 until its own A/B.
+            # "V-MPO's collapses ..."). The gpu preset keeps 0.1: on dmc:CheetahRun 0.02 did not drop
+            # less (RESULTS.md, "V-MPO's evaluation drops on dmc:CheetahRun").
             "epsilon_eta": 0.02,
         },
     },
