@@ -26,6 +26,8 @@
 #                                           # (4 processes) every process ran ~3x slower on an H200 (SAC 405k steps, MPO
 #                                           # 712k in 520 s). WALL <= 470 in a 590 s call: a first call's wheel install,
 #                                           # the last chunk after SIGTERM and the CSVs come after it.
+#   RUNS="WalkerWalk:2 WalkerRun:2" bash benchmarks/gpu_calls.sh sac-seeds
+#                                           # Brax SAC alone (1M steps), one process per task:seed
 #   bash benchmarks/gpu_calls.sh vmpo-par   # V-MPO std-bound A/B (experiments/vmpo_cheetah_std_ab.toml) + Brax PPO;
 #                                           # FILE=experiments/vmpo_cheetah_eta_ab.toml: the E-step bound A/B; PPO=none:
 #                                           # no PPO beside it
@@ -191,6 +193,34 @@ case "${1:-}" in
     python3 -m benchmarks.summarize_runs $(for f in ${VARIANTS:-base tanh}; do echo /tmp/sweep_$f; done) \
       | tee "$out/summary.txt"
     ;;
+  sac-seeds)  # Brax SAC alone, 1M steps, one process per TASK:SEED of $RUNS (e.g. RUNS="WalkerWalk:2 WalkerRun:2"):
+    # the seeds an mpo-par call had no room for (at most 2 SAC processes beside a sweep). CSV rows as mpo-par's.
+    card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
+    commit=${COMMIT:-unknown}; wall=${WALL:-470}
+    export XLA_PYTHON_CLIENT_PREALLOCATE=false
+    [ -n "${RUNS:-}" ] || { echo "sac-seeds: give RUNS=\"Task:seed ...\"" >&2; exit 2; }
+    pids=()
+    for r in $RUNS; do
+      t=${r%%:*}; s=${r##*:}
+      timeout --foreground "$wall" python3 -m benchmarks.learn run --algos none --peers sac --envs "dmc:$t" --seeds "$s" \
+        --steps 1000000 --evals 10 --out "/tmp/sac_${t}_s$s.json" >"/tmp/log_sac_${t}_s$s.txt" 2>&1 &
+      pids+=($!)
+    done
+    csvs() {
+      for r in $RUNS; do
+        t=${r%%:*}; s=${r##*:}; lower=$(echo "$t" | tr '[:upper:]' '[:lower:]')
+        [ -f "/tmp/sac_${t}_s$s.json" ] && python3 -m benchmarks.results_csv "/tmp/sac_${t}_s$s.json" --card "$card" \
+          --commit "$commit" --out "$out/sac_${lower}_1m_s$s.csv" >/dev/null 2>&1
+      done
+      return 0
+    }
+    ( while sleep 60; do csvs; done ) & snap=$!
+    wait "${pids[@]}"
+    kill "$snap" 2>/dev/null
+    echo "== all done at $(($(date +%s) - t0)) s"
+    for r in $RUNS; do t=${r%%:*}; s=${r##*:}; quiet "/tmp/log_sac_${t}_s$s.txt" 2; done
+    csvs
+    ;;
   vmpo-par)  # $FILE (default experiments/vmpo_cheetah_std_ab.toml: 4 V-MPO agents, 15M steps) and Brax PPO (30M steps) as two
     # parallel processes on the one GPU, each with its own wall limit ($WALL s, default 500).
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
@@ -234,6 +264,6 @@ case "${1:-}" in
     timeout 170 python3 -m benchmarks.startup --algo mpo --env dmc:CheetahRun --preset gpu --steps 40192 \
       --cases cold,warm --out "$out/startup_mpo_gpu.json" 2>&1 | grep -E '^(cold|warm)'
     ;;
-  *) echo "usage: $0 startup|mpo-speed|cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|vmpo-par" >&2; exit 2 ;;
+  *) echo "usage: $0 startup|mpo-speed|cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|sac-seeds|vmpo-par" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"
