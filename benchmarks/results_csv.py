@@ -5,7 +5,7 @@ file, so that every evaluation of every run can be re-plotted without this proje
 code:
 
 * a run directory of ``mpo-jax train`` or a sweep directory of ``mpo-jax sweep``
-  (``runs/*/``): every ``eval/return_mean`` of ``metrics.jsonl`` with its ``env_steps``
+  (``runs/*/``): every ``eval/return_mean`` (or ``--metric``) of ``metrics.jsonl`` with its ``env_steps``
   and ``train/wall_s`` (seconds since the run started, compilation included);
 * a JSON file of ``benchmarks.learn`` / ``learn_vs_sac`` / ``learn_vs_ppo``: each run's
   ``curve`` of ``(env_steps, return, wall_s)``; the Brax peers are named ``sac`` /
@@ -39,8 +39,12 @@ COLUMNS = ("algo", "task", "seed", "env_steps", "wall_s", "return", "card", "com
 PEER_NAMES = {"brax_sac": "sac", "brax_ppo": "ppo"}
 
 
-def run_dir_rows(run_dir: Path) -> Iterator[dict]:
-    """The evaluations of one run directory (``config.json`` + ``metrics.jsonl``)."""
+DEFAULT_METRIC = "eval/return_mean"
+
+
+def run_dir_rows(run_dir: Path, metric: str = DEFAULT_METRIC) -> Iterator[dict]:
+    """The evaluations of one run directory (``config.json`` + ``metrics.jsonl``): ``metric`` of
+    every record that has it (``eval/sampled_return_mean``: the evaluation of sampled actions)."""
     config = json.loads((run_dir / "config.json").read_text())
     run = config["run"]
     seen = set()
@@ -51,11 +55,11 @@ def run_dir_rows(run_dir: Path) -> Iterator[dict]:
             record = json.loads(line)
         except json.JSONDecodeError:  # a torn last line of an interrupted run
             continue
-        if "eval/return_mean" not in record or record["env_steps"] in seen:
+        if metric not in record or record["env_steps"] in seen:
             continue
         seen.add(record["env_steps"])  # a resumed run may log its last evaluation twice
         yield {"algo": config["algo"], "task": run["env"], "seed": run["seed"], "env_steps": record["env_steps"],
-               "wall_s": record.get("train/wall_s", math.nan), "return": record["eval/return_mean"],
+               "wall_s": record.get("train/wall_s", math.nan), "return": record[metric],
                "variant": variant_of(run_dir.name)}
 
 
@@ -90,14 +94,17 @@ def benchmark_rows(path: Path) -> Iterator[dict]:
                    "wall_s": wall, "return": ret}
 
 
-def collect(inputs: Iterable[str]) -> list[dict]:
+def collect(inputs: Iterable[str], metric: str = DEFAULT_METRIC) -> list[dict]:
     rows: list[dict] = []
     for item in inputs:
         path = Path(item)
         if path.is_dir():
             for d in run_dirs(path):
-                rows.extend(run_dir_rows(d))
+                rows.extend(run_dir_rows(d, metric))
         elif path.suffix == ".json":
+            if metric != DEFAULT_METRIC:
+                raise ValueError(f"{path}: --metric reads run directories only; a benchmark JSON file holds "
+                                 f"one return per evaluation (the peers' deterministic evaluation)")
             rows.extend(benchmark_rows(path))
         else:
             raise ValueError(f"{path}: expected a run or sweep directory or a benchmark .json file")
@@ -142,9 +149,12 @@ def main(argv=None) -> int:
     p.add_argument("--card", required=True, help="the accelerator the runs used, e.g. H100 or H200")
     p.add_argument("--commit", required=True, help="the code's commit")
     p.add_argument("--append", action="store_true", help="add to an existing file instead of replacing it")
+    p.add_argument("--metric", default=DEFAULT_METRIC,
+                   help="the run directories' metric written as the return column (default eval/return_mean, "
+                        "the policy mean's evaluation; eval/sampled_return_mean: sampled actions)")
     args = p.parse_args(argv)
     try:
-        rows = collect(args.inputs)
+        rows = collect(args.inputs, args.metric)
     except (ValueError, KeyError, OSError, json.JSONDecodeError) as e:
         print(f"results_csv: {e}", file=sys.stderr)
         return 2

@@ -44,3 +44,24 @@ def test_not_a_run_is_a_one_line_error(tmp_path, capsys):
     assert results_csv.main([str(tmp_path / "empty"), "--card", "x", "--commit", "y", "--out",
                              str(tmp_path / "o.csv")]) == 2
     assert "neither a run directory" in capsys.readouterr().err
+
+
+def test_metric_picks_another_evaluation_of_the_run_dirs(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"algo": "vmpo", "run": {"env": "builtin:pendulum", "seed": 3}}))
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in [
+        {"env_steps": 100, "train/wall_s": 1.0, "eval/return_mean": 30.0, "eval/sampled_return_mean": 140.0},
+        {"env_steps": 200, "train/wall_s": 2.0, "eval/return_mean": 160.0},  # no sampled evaluation here
+    ]) + "\n")
+    out = tmp_path / "sampled.csv"
+    assert results_csv.main([str(run), "--metric", "eval/sampled_return_mean", "--card", "CPU", "--commit", "c",
+                             "--out", str(out)]) == 0
+    assert [(r["env_steps"], r["return"]) for r in results_csv.read_rows(out)] == [(100, 140.0)]
+    assert results_csv.main([str(run), "--card", "CPU", "--commit", "c", "--out", str(out)]) == 0
+    assert [(r["env_steps"], r["return"]) for r in results_csv.read_rows(out)] == [(100, 30.0), (200, 160.0)]
+    peers = tmp_path / "ppo.json"
+    peers.write_text(json.dumps([{"algo": "brax_ppo", "task": "dmc:CheetahRun", "curve": [[0, 1.0, 1.0]]}]))
+    assert results_csv.main([str(peers), "--metric", "eval/sampled_return_mean", "--card", "x", "--commit", "y",
+                             "--out", str(out)]) == 2
+    assert "run directories only" in capsys.readouterr().err
