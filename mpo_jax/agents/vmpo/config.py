@@ -22,8 +22,8 @@ class VMPOConfig:
     value_hidden_sizes: tuple[int, ...] = (256, 256, 256)  # value MLP widths
     shared_torso: bool = False  # one torso with a policy and a value head
     activation: str = "elu"  # hidden activation: elu, relu, swish, tanh or gelu
-    init_std: float = 0.5  # Gaussian policies: std at initialisation (normalised action units)
-    min_std: float = 1e-3  # floor on the Gaussian policy's std
+    init_std: float = 0.5  # Gaussian policies: std at initialisation above min_std (normalised action units)
+    min_std: float = 1e-3  # floor on the Gaussian policy's std (the std starts at init_std + min_std)
     # Squash the Gaussian mean into the action box with tanh (False: a linear mean head; samples and the
     # mean are clipped to the box when they reach the env). A tanh mean pinned at +-1 has almost no
     # gradient (policy/mean_saturated tells how often it is there).
