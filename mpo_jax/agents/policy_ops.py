@@ -22,7 +22,7 @@ class PolicyOps(NamedTuple):
 
     Attributes:
       to_env_action: agent action (raw Gaussian sample or index) -> what ``env.step`` takes;
-        continuous samples are clipped to ``[-1, 1]`` and mapped to the env's bounds.
+        continuous samples are clipped (or tanh-squashed) to ``[-1, 1]`` and mapped to the env's bounds.
       sample: ``(policy_out, key) -> action``.
       log_prob: ``(policy_out, action) -> [...]``.
       mode: ``policy_out -> action`` (mean or argmax), for evaluation.
@@ -34,8 +34,19 @@ class PolicyOps(NamedTuple):
     mode: Callable[[Any], jax.Array]
 
 
-def make_policy_ops(spec) -> PolicyOps:
-    """:class:`PolicyOps` for an :class:`mpo_jax.envs.EnvSpec`."""
+SQUASHES = ("clip", "tanh")
+
+
+def make_policy_ops(spec, squash: str = "clip") -> PolicyOps:
+    """:class:`PolicyOps` for an :class:`mpo_jax.envs.EnvSpec`.
+
+    ``squash`` (continuous tasks) says how an agent action ``u`` (a Gaussian sample, or the
+    mean for evaluation) reaches the box: ``"clip"`` clips it to ``[-1, 1]``; ``"tanh"`` maps
+    it through ``tanh`` (a tanh-squashed Gaussian: the agent keeps ``u``, so its log-density
+    and KLs stay those of the Gaussian, and the evaluation action ``tanh(mean)`` is the
+    median of the squashed distribution that is trained)."""
+    if squash not in SQUASHES:
+        raise ValueError(f"squash={squash!r}: allowed {', '.join(SQUASHES)}")
     if spec.discrete:
         return PolicyOps(
             to_env_action=lambda a: a,
@@ -45,8 +56,9 @@ def make_policy_ops(spec) -> PolicyOps:
         )
     low = jnp.asarray(spec.action_low, jnp.float32)
     high = jnp.asarray(spec.action_high, jnp.float32)
+    to_box = jnp.tanh if squash == "tanh" else (lambda a: jnp.clip(a, -1.0, 1.0))
     return PolicyOps(
-        to_env_action=lambda a: low + (jnp.clip(a, -1.0, 1.0) + 1.0) * 0.5 * (high - low),
+        to_env_action=lambda a: low + (to_box(a) + 1.0) * 0.5 * (high - low),
         sample=lambda out, key: gaussian_sample(key, out[0], out[1]),
         log_prob=lambda out, a: gaussian_log_prob(a, out[0], out[1]),
         mode=lambda out: out[0],

@@ -216,3 +216,11 @@ def test_vmpo_learns_cartpole_with_terminations(learn_seeds):
     # of three runs, two of which start at 10-50, is what says it learnt.
     curves = _learn(learn_seeds, "builtin:cartpole", 450.0, max_chunks=15)
     assert curves.median_best > 450.0, curves
+
+
+def test_a_squashed_policy_needs_a_linear_mean_and_a_known_squash():
+    with pytest.raises(ValueError, match="tanh_mean.*False with action_squash='tanh'"):
+        VMPOConfig(action_squash="tanh")  # tanh_mean defaults to True
+    with pytest.raises(ValueError, match="action_squash.*clip, tanh"):
+        VMPOConfig(action_squash="sigmoid")
+    assert VMPOConfig(action_squash="tanh", tanh_mean=False).action_squash == "tanh"

@@ -119,17 +119,20 @@ def test_linear_mean_head_is_not_squashed():
         np.testing.assert_allclose(mean, expected, rtol=1e-6)
 
 
-@pytest.mark.parametrize("tanh_mean, saturated, clipped", [
+@pytest.mark.parametrize("tanh_mean, squash, bias, saturated, clipped", [
     # tanh(10) = 1 in float32, and tanh has no gradient left there: every mean stays at the edge,
     # and a Gaussian sample around 1 leaves the box half the time.
-    (True, 1.0, 0.5),
+    (True, "clip", 10.0, 1.0, 0.5),
     # A linear mean at 0 (zero kernel and bias) with std 0.5: P(|a| > 1) = 2 (1 - Phi(2)) = 0.0455.
-    (False, 0.0, 0.0455),
+    (False, "clip", 0.0, 0.0, 0.0455),
+    # Squashed: the box mean is tanh(3) = 0.995 (saturated), and a sample u ~ N(3, 0.501) lands within 1%
+    # of the edge when |u| >= atanh(0.99) = 2.647: P = Phi((3 - 2.647) / 0.501) = 0.759.
+    (False, "tanh", 3.0, 1.0, 0.759),
 ])
-def test_saturation_and_clipping_fractions_in_a_chunk(tanh_mean, saturated, clipped):
-    config = VMPOConfig(**{**TINY, "tanh_mean": tanh_mean, "iterations_per_chunk": 6})
+def test_saturation_and_clipping_fractions_in_a_chunk(tanh_mean, squash, bias, saturated, clipped):
+    config = VMPOConfig(**{**TINY, "tanh_mean": tanh_mean, "action_squash": squash, "iterations_per_chunk": 6})
     trainer = _trainer(config, num_envs=32)
-    state = _with_head(trainer.init(jax.random.PRNGKey(0)), "mean", 0.0, 10.0 if tanh_mean else 0.0)
+    state = _with_head(trainer.init(jax.random.PRNGKey(0)), "mean", 0.0, bias)
     _, metrics = trainer.train_chunk(state)
     # 6 iterations x 8 steps x 32 envs x 2 dims = 3,072 sampled components: binomial std <= 0.01.
     assert float(metrics["policy/mean_saturated"]) == pytest.approx(saturated, abs=1e-6)

@@ -14,6 +14,8 @@ from typing import Any, ClassVar
 from mpo_jax import duals
 from mpo_jax.configs import check_minibatch_split, require
 
+ACTION_SQUASHES = ("clip", "tanh")  # mpo_jax.agents.policy_ops.make_policy_ops(spec, squash)
+
 
 @dataclasses.dataclass(frozen=True)
 class VMPOConfig:
@@ -28,6 +30,11 @@ class VMPOConfig:
     # mean are clipped to the box when they reach the env). A tanh mean pinned at +-1 has almost no
     # gradient (policy/mean_saturated tells how often it is there).
     tanh_mean: bool = True
+    # How a Gaussian sample u reaches the action box: "clip" (clip(u, -1, 1)) or "tanh" (tanh(u): a
+    # tanh-squashed Gaussian; the evaluation plays tanh(mean), the median of what is trained, where a
+    # clipped policy's mean can part from the clipped samples it learns from). "tanh" needs
+    # tanh_mean=False (the mean lives in the pre-squash space).
+    action_squash: str = "clip"
     # "mlp": the heads read the torso's features of the observation alone. "lstm" (the paper's agent,
     # its Fig. 5b): the torso (policy_hidden_sizes) feeds an LSTM that also reads the previous action and
     # reward, and both heads read its output (needs shared_torso=True); the LSTM state is reset at
@@ -103,6 +110,10 @@ class VMPOConfig:
         if self.core == "lstm":
             need(self.shared_torso, "shared_torso",
                  "True with core='lstm' (one torso and LSTM feed the policy and the value heads)")
+        need(self.action_squash in ACTION_SQUASHES, "action_squash", ", ".join(ACTION_SQUASHES))
+        need(self.action_squash != "tanh" or not self.tanh_mean, "tanh_mean",
+             "False with action_squash='tanh' (the mean is squashed with the samples; a tanh mean would "
+             "keep it within tanh(+-1))")
         need(self.init_std > 0, "init_std", "> 0")
         need(0 <= self.min_std < self.init_std, "min_std", "0 <= min_std < init_std")
         for f in ("unroll_length", "num_epochs", "num_minibatches", "iterations_per_chunk", "target_update_period"):

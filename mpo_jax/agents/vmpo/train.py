@@ -20,9 +20,9 @@ Advantages are computed once per iteration with the value network of that
 moment (as PPO-style trainers do), so minibatch epochs reuse them.
 
 Diagnostics (a few reductions per iteration, one policy forward pass per chunk):
-``policy/mean_saturated`` (mean components with ``|mean| >= 0.99``, learner
-minibatches), ``policy/action_clipped`` (sampled action components outside the
-box, rollouts), ``value/explained_variance`` (``1 - Var(G - V) / Var(G)`` on each
+``policy/mean_saturated`` (mean components with ``|mean| >= 0.99`` in box units,
+learner minibatches), ``policy/action_clipped`` (sampled action components outside the
+box, or with ``action_squash="tanh"`` squashed to within 1% of its edge; rollouts), ``value/explained_variance`` (``1 - Var(G - V) / Var(G)`` on each
 iteration's batch, before its SGD steps), ``policy/kl_chunk`` (KL(pi at the
 chunk's start || pi at its end), mean over the chunk's last rollout's states,
 summed over action dimensions) and ``policy/mean_shift_chunk`` (the RMS change of
@@ -160,8 +160,17 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         )
     optimizer = optax.chain(optax.clip_by_global_norm(config.grad_norm_clip), optax.adam(config.learning_rate))
     dual_optimizer = duals_lib.make_dual_optimizer(config.dual_learning_rate, config.dual_parametrization)
-    ops = make_policy_ops(spec)
+    ops = make_policy_ops(spec, config.action_squash)
     to_env_action, log_prob, sample = ops.to_env_action, ops.log_prob, ops.sample
+    # The mean in box units (policy/mean_saturated): tanh-squashed policies act with tanh(mean).
+    box_mean = jnp.tanh if config.action_squash == "tanh" else (lambda m: m)
+
+    def at_box_edge(action):
+        """policy/action_clipped: sampled components the clip changed (tanh: squashed to within 1% of
+        the edge, where tanh's gradient is below 0.02)."""
+        if config.action_squash == "tanh":
+            return (jnp.abs(jnp.tanh(action)) >= 0.99).astype(jnp.float32)
+        return (jnp.abs(action) > 1.0).astype(jnp.float32)
 
     def project(raw):
         return duals_lib.project(raw, config.dual_floor, config.dual_parametrization)
@@ -358,7 +367,8 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
                 "dual/alpha_std": k.std.alpha, "policy/std_mean": dp.pmean(valid_mean(std, ids)),
                 # Mean components at the box's edge (tanh-squashed: almost no gradient left there).
                 "policy/mean_saturated": dp.pmean(
-                    saturated_fraction(mean) if ids is None else valid_mean((jnp.abs(mean) >= 0.99) * 1.0, ids)),
+                    saturated_fraction(box_mean(mean)) if ids is None
+                    else valid_mean((jnp.abs(box_mean(mean)) >= 0.99) * 1.0, ids)),
             })
         total = config.value_loss_scale * value_loss + temp_loss + policy_loss + kl_loss
         metrics.update({
@@ -431,7 +441,7 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         # variance the value explains, and (continuous) how often a sampled action left the box.
         metrics["value/explained_variance"] = explained_variance(values, targets)
         if not discrete:
-            metrics["policy/action_clipped"] = dp.pmean(jnp.mean((jnp.abs(data.action) > 1.0).astype(jnp.float32)))
+            metrics["policy/action_clipped"] = dp.pmean(jnp.mean(at_box_edge(data.action)))
         return state, (metrics, obs)
 
     def drift_generic(old_params, new_params, segment):
@@ -526,7 +536,7 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
                 rollout_lib.EpisodeStats(jnp.sum(return_sum), jnp.sum(episodes))))
         metrics["value/explained_variance"] = explained_variance(values, targets)
         if not discrete:
-            metrics["policy/action_clipped"] = valid_mean((jnp.abs(data.action) > 1.0).astype(jnp.float32), ids)
+            metrics["policy/action_clipped"] = valid_mean(at_box_edge(data.action), ids)
         return state, (metrics, segment)
 
     def task_chunk_metrics(metrics, previous):
