@@ -55,6 +55,20 @@ if ! python3 -c "import brax, mujoco_playground" 2>/dev/null; then
 fi
 t0=$(date +%s)
 quiet() { grep -v -i warn "$1" | grep -v '^\[' | tail -"${2:-14}"; }
+# to_csv INPUT NAME: the CSV rows of a run/sweep dir or benchmark JSON so far, as $out/NAME (quietly; no
+# INPUT yet: nothing). Uses $card and $commit of the step.
+to_csv() {
+  [ -e "$1" ] && python3 -m benchmarks.results_csv "$1" --card "$card" --commit "$commit" --out "$out/$2" >/dev/null 2>&1
+  return 0
+}
+# wait_with_csvs PID...: waits for the step's processes, running the step's csvs() every 60 s meanwhile (a
+# call cut short by the device's own limit still returns the rows so far) and once at the end.
+wait_with_csvs() {
+  ( while sleep 60; do csvs; done ) & local snap=$!
+  wait "$@"
+  kill "$snap" 2>/dev/null
+  echo "== all done at $(($(date +%s) - t0)) s"
+}
 MPO_SPS="python3 -m benchmarks.sps --algos mpo --envs dmc:CheetahRun --num-envs 128 --chunks 2 --peers none"
 ONPOLICY_SPS="python3 -m benchmarks.sps --envs dmc:CheetahRun --num-envs 2048 --chunks 2 --set unroll_length=30 --peers none"
 
@@ -168,21 +182,10 @@ case "${1:-}" in
       pids+=($!)
     done
     csvs() {  # the CSVs of every evaluation written so far (the JSONs and run dirs are rewritten as they go)
-      for s in ${SAC_SEEDS:-}; do
-        [ -f "/tmp/sac_s$s.json" ] && python3 -m benchmarks.results_csv "/tmp/sac_s$s.json" --card "$card" \
-          --commit "$commit" --out "$out/sac_${lower}_1m_s$s.csv" >/dev/null 2>&1
-      done
-      for f in ${VARIANTS:-base tanh}; do
-        [ -d "/tmp/sweep_$f" ] && python3 -m benchmarks.results_csv "/tmp/sweep_$f" --card "$card" --commit "$commit" \
-          --out "$out/mpo_${lower}_1m_$f.csv" >/dev/null 2>&1
-      done
-      return 0
+      for s in ${SAC_SEEDS:-}; do to_csv "/tmp/sac_s$s.json" "sac_${lower}_1m_s$s.csv"; done
+      for f in ${VARIANTS:-base tanh}; do to_csv "/tmp/sweep_$f" "mpo_${lower}_1m_$f.csv"; done
     }
-    # Every 60 s, so that a call cut short by the device's own limit still returns the rows so far.
-    ( while sleep 60; do csvs; done ) & snap=$!
-    wait "${pids[@]}"
-    kill "$snap" 2>/dev/null
-    echo "== all done at $(($(date +%s) - t0)) s"
+    wait_with_csvs "${pids[@]}"
     for s in ${SAC_SEEDS:-}; do
       quiet "/tmp/log_sac_s$s.txt" 3
       # no JSON: show the log's end unfiltered (its "[brax_sac ...]" progress lines and any traceback)
@@ -208,16 +211,11 @@ case "${1:-}" in
     done
     csvs() {
       for r in $RUNS; do
-        t=${r%%:*}; s=${r##*:}; lower=$(echo "$t" | tr '[:upper:]' '[:lower:]')
-        [ -f "/tmp/sac_${t}_s$s.json" ] && python3 -m benchmarks.results_csv "/tmp/sac_${t}_s$s.json" --card "$card" \
-          --commit "$commit" --out "$out/sac_${lower}_1m_s$s.csv" >/dev/null 2>&1
+        t=${r%%:*}; s=${r##*:}
+        to_csv "/tmp/sac_${t}_s$s.json" "sac_$(echo "$t" | tr '[:upper:]' '[:lower:]')_1m_s$s.csv"
       done
-      return 0
     }
-    ( while sleep 60; do csvs; done ) & snap=$!
-    wait "${pids[@]}"
-    kill "$snap" 2>/dev/null
-    echo "== all done at $(($(date +%s) - t0)) s"
+    wait_with_csvs "${pids[@]}"
     for r in $RUNS; do t=${r%%:*}; s=${r##*:}; quiet "/tmp/log_sac_${t}_s$s.txt" 2; done
     csvs
     ;;
@@ -236,17 +234,8 @@ case "${1:-}" in
     timeout --foreground "$wall" python3 -m mpo_jax sweep "${FILE:-experiments/vmpo_cheetah_std_ab.toml}" --out /tmp/sweep_vmpo \
       >/tmp/log_vmpo.txt 2>&1 &
     pids+=($!)
-    csvs() {  # as in mpo-par: the rows so far, every 60 s and at the end
-      [ -f /tmp/ppo_s0.json ] && python3 -m benchmarks.results_csv /tmp/ppo_s0.json --card "$card" --commit "$commit" \
-        --out "$out/ppo_cheetahrun_s0.csv" >/dev/null 2>&1
-      [ -d /tmp/sweep_vmpo ] && python3 -m benchmarks.results_csv /tmp/sweep_vmpo --card "$card" --commit "$commit" \
-        --out "$out/vmpo_cheetahrun_{variant}.csv" >/dev/null 2>&1
-      return 0
-    }
-    ( while sleep 60; do csvs; done ) & snap=$!
-    wait "${pids[@]}"
-    kill "$snap" 2>/dev/null
-    echo "== all done at $(($(date +%s) - t0)) s"
+    csvs() { to_csv /tmp/ppo_s0.json ppo_cheetahrun_s0.csv; to_csv /tmp/sweep_vmpo "vmpo_cheetahrun_{variant}.csv"; }
+    wait_with_csvs "${pids[@]}"
     quiet /tmp/log_vmpo.txt 3
     [ "${PPO:-0}" != none ] && quiet /tmp/log_ppo.txt 3
     csvs
