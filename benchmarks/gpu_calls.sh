@@ -30,7 +30,9 @@
 #                                           # Brax SAC alone (1M steps), one process per task:seed
 #   bash benchmarks/gpu_calls.sh vmpo-par   # V-MPO std-bound A/B (experiments/vmpo_cheetah_std_ab.toml) + Brax PPO;
 #                                           # FILE=experiments/vmpo_cheetah_eta_ab.toml: the E-step bound A/B; PPO=none:
-#                                           # no PPO beside it
+#                                           # no PPO beside it. Two files in one call: run the step twice
+#                                           # (FILE=a ... vmpo-par; FILE=b PPO=none ... vmpo-par): each has its
+#                                           # own sweep dir (/tmp/sweep_<stem>) and CSVs (<stem>_<variant>.csv)
 #   bash benchmarks/gpu_calls.sh mpo-speed  # (~6 min) one process: MPO's train rate on dmc:CheetahRun at 128 envs with 64
 #                                           # sequences of 8 and with 512 single transitions, and Brax SAC's, same ratio
 #   bash benchmarks/gpu_calls.sh startup    # (~6 min) seconds to the first evaluation, cold and warm caches, V-MPO
@@ -231,15 +233,16 @@ case "${1:-}" in
         --steps 30000000 --evals 10 --out /tmp/ppo_s0.json >/tmp/log_ppo.txt 2>&1 &
       pids+=($!)
     fi
-    timeout --foreground "$wall" python3 -m mpo_jax sweep "${FILE:-experiments/vmpo_cheetah_std_ab.toml}" --out /tmp/sweep_vmpo \
+    file=${FILE:-experiments/vmpo_cheetah_std_ab.toml}; stem=$(basename "$file" .toml)  # one dir and CSV name per file
+    timeout --foreground "$wall" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$stem" \
       >/tmp/log_vmpo.txt 2>&1 &
     pids+=($!)
-    csvs() { to_csv /tmp/ppo_s0.json ppo_cheetahrun_s0.csv; to_csv /tmp/sweep_vmpo "vmpo_cheetahrun_{variant}.csv"; }
+    csvs() { to_csv /tmp/ppo_s0.json ppo_cheetahrun_s0.csv; to_csv "/tmp/sweep_$stem" "${stem}_{variant}.csv"; }
     wait_with_csvs "${pids[@]}"
     quiet /tmp/log_vmpo.txt 3
     [ "${PPO:-0}" != none ] && quiet /tmp/log_ppo.txt 3
     csvs
-    python3 -m benchmarks.summarize_runs /tmp/sweep_vmpo | tee "$out/summary.txt"
+    python3 -m benchmarks.summarize_runs "/tmp/sweep_$stem" | tee "$out/summary_$stem.txt"
     ;;
   mpo-speed)
     timeout 330 $MPO_SPS --peers sac --skip-ceiling --out "$out/sps_mpo_sac.json" >"$out/log_speed.txt" 2>&1
