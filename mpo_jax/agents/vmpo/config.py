@@ -165,10 +165,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "num_epochs": 4,
             "num_minibatches": 4,
             "learning_rate": 1e-3,
-            # A tighter E-step bound: 3 collapses instead of 9 on builtin:cartpole_swingup (3 seeds x
-            # 10M), as fast to the task's ceiling, no change on builtin:pendulum (benchmarks/RESULTS.md,
-            # "V-MPO's collapses ..."). The gpu preset keeps 0.1: on dmc:CheetahRun 0.02 did not drop
-            # less (RESULTS.md, "V-MPO's evaluation drops on dmc:CheetahRun").
+            # A tighter E-step bound than the paper's 0.1: as fast to the ceiling of
+            # builtin:cartpole_swingup and builtin:pendulum; its fewer evaluation drops were within what
+            # chance gives 3 seeds (benchmarks/RESULTS.md, "V-MPO's collapses ..."). The gpu preset keeps
+            # 0.1 (on dmc:CheetahRun 0.02 did not drop less).
             "epsilon_eta": 0.02,
         },
     },

@@ -21,8 +21,9 @@ moment (as PPO-style trainers do), so minibatch epochs reuse them.
 
 Diagnostics (a few reductions per iteration, one policy forward pass per chunk):
 ``policy/mean_saturated`` (mean components with ``|mean| >= 0.99`` in box units,
-learner minibatches), ``policy/action_clipped`` (sampled action components outside the
-box, or with ``action_squash="tanh"`` squashed to within 1% of its edge; rollouts), ``value/explained_variance`` (``1 - Var(G - V) / Var(G)`` on each
+learner minibatches), ``policy/action_clipped`` (sampled action components outside
+the box, or with ``action_squash="tanh"`` squashed to within 1% of its edge;
+rollouts), ``value/explained_variance`` (``1 - Var(G - V) / Var(G)`` on each
 iteration's batch, before its SGD steps), ``policy/kl_chunk`` (KL(pi at the
 chunk's start || pi at its end), mean over the chunk's last rollout's states,
 summed over action dimensions) and ``policy/mean_shift_chunk`` (the RMS change of
