@@ -235,11 +235,14 @@ case "${1:-}" in
     fi
     file=${FILE:-experiments/vmpo_cheetah_std_ab.toml}; stem=$(basename "$file" .toml)  # one dir and CSV name per file
     timeout --foreground "$wall" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$stem" \
-      >/tmp/log_vmpo.txt 2>&1 &
+      >"/tmp/log_$stem.txt" 2>&1 &
     pids+=($!)
-    csvs() { to_csv /tmp/ppo_s0.json ppo_cheetahrun_s0.csv; to_csv "/tmp/sweep_$stem" "${stem}_{variant}.csv"; }
+    csvs() {
+      [ "${PPO:-0}" != none ] && to_csv /tmp/ppo_s0.json ppo_cheetahrun_s0.csv
+      to_csv "/tmp/sweep_$stem" "${stem}_{variant}.csv"
+    }
     wait_with_csvs "${pids[@]}"
-    quiet /tmp/log_vmpo.txt 3
+    quiet "/tmp/log_$stem.txt" 3
     [ "${PPO:-0}" != none ] && quiet /tmp/log_ppo.txt 3
     csvs
     python3 -m benchmarks.summarize_runs "/tmp/sweep_$stem" | tee "$out/summary_$stem.txt"
