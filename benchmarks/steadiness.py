@@ -54,8 +54,7 @@ def steadiness(runs: Sequence[Mapping], min_best: float | None = None, frac: flo
         per_run = []
         for r in sorted(members, key=lambda r: str(r.get("seed"))):
             d, w = run_drops(r["curve"], threshold, frac)
-            per_run.append({"seed": r.get("seed"), "drops": d, "worst_drawdown": w,
-                            "evaluations": len(r["curve"]), "last_step": max(p[0] for p in r["curve"])})
+            per_run.append({"seed": r.get("seed"), "drops": d, "worst_drawdown": w})
         rows.append({
             "algo": algo, "task": task, "min_best": threshold, "frac": frac, "runs": len(per_run),
             "drops": sum(p["drops"] for p in per_run),

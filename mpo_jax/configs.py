@@ -23,6 +23,7 @@ import typing
 from typing import Any, Iterable, Mapping, Sequence
 
 __all__ = [
+    "ACTION_SQUASHES",
     "ConfigError",
     "RunConfig",
     "resolve",
@@ -468,6 +469,11 @@ def require(cfg: Any, cond: bool, name: str, allowed: str) -> None:
     """
     if not cond:
         raise ValueError(f"{name}={getattr(cfg, name)!r} is invalid; allowed: {allowed}")
+
+
+# How a continuous agent's Gaussian sample reaches the action box (the agents' action_squash field;
+# mpo_jax.agents.policy_ops.make_policy_ops(spec, squash)): clipped to [-1, 1], or through tanh.
+ACTION_SQUASHES = ("clip", "tanh")
 
 
 def check_minibatch_split(num_envs: int, unroll_length: int, num_minibatches: int, name: str) -> None:

@@ -12,6 +12,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mpo_jax.configs import ACTION_SQUASHES
 from mpo_jax.distributions import categorical_log_prob, gaussian_log_prob, gaussian_sample
 from mpo_jax.envs import evaluate_episodes
 from mpo_jax.running_stats import normalize
@@ -26,15 +27,15 @@ class PolicyOps(NamedTuple):
       sample: ``(policy_out, key) -> action``.
       log_prob: ``(policy_out, action) -> [...]``.
       mode: ``policy_out -> action`` (mean or argmax), for evaluation.
+      to_box: continuous agent action -> the normalised box ``[-1, 1]`` (clip or tanh), before
+        the env's bounds; the identity for discrete tasks.
     """
 
     to_env_action: Callable[[jax.Array], jax.Array]
     sample: Callable[[Any, jax.Array], jax.Array]
     log_prob: Callable[[Any, jax.Array], jax.Array]
     mode: Callable[[Any], jax.Array]
-
-
-SQUASHES = ("clip", "tanh")
+    to_box: Callable[[jax.Array], jax.Array]
 
 
 def make_policy_ops(spec, squash: str = "clip") -> PolicyOps:
@@ -45,14 +46,15 @@ def make_policy_ops(spec, squash: str = "clip") -> PolicyOps:
     it through ``tanh`` (a tanh-squashed Gaussian: the agent keeps ``u``, so its log-density
     and KLs stay those of the Gaussian, and the evaluation action ``tanh(mean)`` is the
     median of the squashed distribution that is trained)."""
-    if squash not in SQUASHES:
-        raise ValueError(f"squash={squash!r}: allowed {', '.join(SQUASHES)}")
+    if squash not in ACTION_SQUASHES:
+        raise ValueError(f"squash={squash!r}: allowed {', '.join(ACTION_SQUASHES)}")
     if spec.discrete:
         return PolicyOps(
             to_env_action=lambda a: a,
             sample=lambda logits, key: jax.random.categorical(key, logits),
             log_prob=categorical_log_prob,
             mode=lambda logits: jnp.argmax(logits, axis=-1),
+            to_box=lambda a: a,
         )
     low = jnp.asarray(spec.action_low, jnp.float32)
     high = jnp.asarray(spec.action_high, jnp.float32)
@@ -62,6 +64,7 @@ def make_policy_ops(spec, squash: str = "clip") -> PolicyOps:
         sample=lambda out, key: gaussian_sample(key, out[0], out[1]),
         log_prob=lambda out, a: gaussian_log_prob(a, out[0], out[1]),
         mode=lambda out: out[0],
+        to_box=to_box,
     )
 
 

@@ -14,10 +14,9 @@ import dataclasses
 from typing import Any, ClassVar, Mapping
 
 from mpo_jax import duals
-from mpo_jax.configs import require
+from mpo_jax.configs import ACTION_SQUASHES, require
 from mpo_jax.networks import LAYER_NORMS
 
-ACTION_SQUASHES = ("clip", "tanh")
 E_STEPS = ("nonparametric", "parametric")
 CRITIC_TARGETS = ("retrace", "n_step")
 

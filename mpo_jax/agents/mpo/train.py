@@ -153,14 +153,11 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
     prefill_steps = config.prefill_steps(num_envs)
     num_samples = config.num_samples
 
-    ops = make_policy_ops(spec)
+    ops = make_policy_ops(spec)  # its to_env_action and mode take actions already in the box
     squash = config.action_squash == "tanh"
     parametric = config.e_step == "parametric"
-
-    def to_box(u):
-        """A Gaussian sample (normalised units) -> the action in [-1, 1] the env and the critic see."""
-        return jnp.tanh(u) if squash else jnp.clip(u, -1.0, 1.0)
-
+    # A Gaussian sample (normalised units) -> the action in [-1, 1] the env and the critic see.
+    to_box = make_policy_ops(spec, config.action_squash).to_box
     to_env_action = lambda u: ops.to_env_action(to_box(u))
 
     policy_net = GaussianPolicy(

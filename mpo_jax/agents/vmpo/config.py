@@ -12,9 +12,7 @@ import dataclasses
 from typing import Any, ClassVar
 
 from mpo_jax import duals
-from mpo_jax.configs import check_minibatch_split, require
-
-ACTION_SQUASHES = ("clip", "tanh")  # mpo_jax.agents.policy_ops.make_policy_ops(spec, squash)
+from mpo_jax.configs import ACTION_SQUASHES, check_minibatch_split, require
 
 
 @dataclasses.dataclass(frozen=True)

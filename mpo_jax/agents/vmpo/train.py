@@ -163,9 +163,6 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
     dual_optimizer = duals_lib.make_dual_optimizer(config.dual_learning_rate, config.dual_parametrization)
     ops = make_policy_ops(spec, config.action_squash)
     to_env_action, log_prob, sample = ops.to_env_action, ops.log_prob, ops.sample
-    # The mean in box units (policy/mean_saturated): tanh-squashed policies act with tanh(mean).
-    box_mean = jnp.tanh if config.action_squash == "tanh" else (lambda m: m)
-
     def at_box_edge(action):
         """policy/action_clipped: sampled components the clip changed (tanh: squashed to within 1% of
         the edge, where tanh's gradient is below 0.02)."""
@@ -366,10 +363,11 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
             metrics.update({
                 "kl/mean": k.mean.kl, "kl/std": k.std.kl, "dual/alpha_mean": k.mean.alpha,
                 "dual/alpha_std": k.std.alpha, "policy/std_mean": dp.pmean(valid_mean(std, ids)),
-                # Mean components at the box's edge (tanh-squashed: almost no gradient left there).
+                # Mean components at the box's edge, in box units (ops.to_box: a clip leaves |mean| >= 0.99
+                # as it is): a tanh mean or a tanh squash has almost no gradient left there.
                 "policy/mean_saturated": dp.pmean(
-                    saturated_fraction(box_mean(mean)) if ids is None
-                    else valid_mean((jnp.abs(box_mean(mean)) >= 0.99) * 1.0, ids)),
+                    saturated_fraction(ops.to_box(mean)) if ids is None
+                    else valid_mean((jnp.abs(ops.to_box(mean)) >= 0.99) * 1.0, ids)),
             })
         total = config.value_loss_scale * value_loss + temp_loss + policy_loss + kl_loss
         metrics.update({
