@@ -340,6 +340,16 @@ class CachedProgram:
         program, leaves = self._program(args)
         return self.fn(*args) if program is None else program(leaves)
 
+    def abstract_call(self, *args) -> Any:
+        """What a call with ``args`` returns, as ``jax.ShapeDtypeStruct`` leaves placed on the
+        device as the call places them: the exported program's jitted call commits its outputs
+        to the device (a plain jitted function's are uncommitted), and a program lowered for
+        these descriptions of its inputs compiles to the executable the later call uses."""
+        default = jax.config.jax_default_device
+        device = jax.sharding.SingleDeviceSharding(default if isinstance(default, jax.Device) else jax.devices()[0])
+        return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, weak_type=s.weak_type, sharding=device),
+                            jax.eval_shape(self, *args))
+
     def precompile(self, *args) -> float:
         """Loads or builds the program for ``args`` and compiles it (the executable lands in jit's
         cache, so the call that follows does not compile again); returns the seconds taken."""

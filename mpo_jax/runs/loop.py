@@ -152,6 +152,17 @@ def aot_compile(fn: Any, *args: Any) -> float | None:
     return time.perf_counter() - t0
 
 
+def abstract_call(fn: Any, *args: Any) -> Any:
+    """What ``fn(*args)`` returns, as ``jax.ShapeDtypeStruct`` leaves, without running it (its
+    trace is kept, so the call that follows does not trace again). A program lowered for these
+    compiles to the executable that a call with the concrete results then finds in jit's cache,
+    so the leaves carry a placement exactly where the call's arrays will be committed to a
+    device: a :class:`~mpo_jax.program_cache.CachedProgram` says so itself
+    (``abstract_call``); a jitted function's outputs are uncommitted, and so have none."""
+    describe = getattr(fn, "abstract_call", None)
+    return describe(*args) if describe is not None else jax.eval_shape(fn, *args)
+
+
 class _CompileAhead:
     """``compile_fn(*args)`` (seconds to compile, or None) in a daemon thread; :meth:`result`
     waits for it and returns what it returned or raises what it raised."""
@@ -166,6 +177,9 @@ class _CompileAhead:
             self._out.append((fn(*args), None))
         except BaseException as e:  # handed to the caller by result()
             self._out.append((None, e))
+
+    def done(self) -> bool:
+        return not self._thread.is_alive()
 
     def result(self) -> float | None:
         self._thread.join()
@@ -341,7 +355,12 @@ class OneRun:
     * ``member(tree, i)``: member ``i``'s part of a state, and ``stack(trees)`` its inverse;
       ``split(metrics)``: one metrics dict per member;
     * ``compile_chunk(state)`` / ``compile_evaluate(state, keys)``: seconds to compile
-      ahead of the first call (None when the function is not jitted);
+      ahead of the first call (None when the function is not jitted); ``state`` may be the
+      concrete state or :meth:`abstract_init`'s description of it;
+    * ``abstract_init(keys)``: what ``init(keys)`` returns as shapes, dtypes and shardings
+      (``jax.ShapeDtypeStruct`` leaves), without running it, or None where that cannot be
+      told ahead (a state sharded over several devices); the loop compiles the chunk and the
+      evaluation from it while ``init`` compiles and runs;
     * ``programs_loaded()``: how many traced programs came from the program cache (for the message).
 
     Here K = 1 and the state is the trainer's own (no member axis); the vmapped program
@@ -373,6 +392,11 @@ class OneRun:
 
     def split(self, metrics: Mapping[str, Any]) -> list[Mapping[str, Any]]:
         return [metrics]
+
+    def abstract_init(self, keys: Sequence[jax.Array]) -> Any:
+        if getattr(self.trainer, "state_sharding", None) is not None:  # data-parallel: laid out by the trainer
+            return None
+        return abstract_call(self.trainer.init, keys[0])
 
     def compile_chunk(self, state: Any) -> float | None:
         return aot_compile(self.trainer.train_chunk, state)
@@ -540,6 +564,7 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
 
     t_process = time.perf_counter()
     init_s: float | None = None
+    early_compile: tuple[_CompileAhead, _CompileAhead] | None = None
     if resumed:
         hosts = [dict(m.prepared.host or {}) for m in members]
         starts = {int(h.get("env_steps", read_counter(m.prepared.state, "env_steps") or 0))
@@ -553,9 +578,21 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
             m.host, m.last_checkpoint, m.saved_at = h, m.prepared.resume_checkpoint, env_steps
     else:
         try:
-            display.message("initialising (env reset, parameters, replay prefill where the algorithm has one) ...")
+            init_keys = [jax.random.PRNGKey(m.prepared.run_config.seed) for m in members]
+            # The chunk and the evaluation need only the state's shapes: they compile in two threads
+            # while init compiles and runs (XLA releases the GIL), so a first run waits for the
+            # longest of the three compilations rather than for init's and then the others'.
+            abstract = program.abstract_init(init_keys)
+            what = "env reset, parameters, replay prefill where the algorithm has one"
+            if abstract is not None:
+                first_keys = [eval_key(m.prepared.run_config.seed, 0) for m in members]
+                early_compile = (_CompileAhead(program.compile_chunk, abstract),
+                                 _CompileAhead(program.compile_evaluate, abstract, first_keys))
+                display.message(f"initialising ({what}) and compiling train_chunk and the evaluation beside it ...")
+            else:
+                display.message(f"initialising ({what}) ...")
             t_init = time.perf_counter()
-            state = program.init([jax.random.PRNGKey(m.prepared.run_config.seed) for m in members])
+            state = program.init(init_keys)
             init_s = time.perf_counter() - t_init
         except BaseException as e:  # e.g. the first env reset or replay prefill fails: say so in the run dir
             stopped = isinstance(e, KeyboardInterrupt)
@@ -743,18 +780,27 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
             for m in members:
                 for note in m.prepared.notes:
                     display.message(note if k == 1 else f"{m.prepared.paths.root.name}: {note}")
-            # The evaluation compiles in a second thread while this one compiles the chunk (XLA
-            # releases the GIL: on a multi-core host the two take about as long as the longer one);
-            # it finishes before the first chunk runs, which donates the state it was lowered with.
-            display.message("compiling train_chunk and the evaluation ...")
-            first_keys = [eval_key(m.prepared.run_config.seed, int(m.host["eval_counter"])) for m in members]
-            eval_compile = _CompileAhead(program.compile_evaluate, state, first_keys)
-            compile_s = program.compile_chunk(state)
-            eval_compile_s = eval_compile.result()
+            # A resumed run: the evaluation compiles in a second thread while this one compiles the
+            # chunk (XLA releases the GIL: on a multi-core host the two take about as long as the
+            # longer one); it finishes before the first chunk runs, which donates the state it was
+            # lowered with. A new run started both beside init.
+            if early_compile is not None:  # started beside init (a new run)
+                if not all(c.done() for c in early_compile):
+                    display.message("compiling train_chunk and the evaluation (begun beside init) ...")
+                compile_s, eval_compile_s = (c.result() for c in early_compile)
+                beside = " beside init"
+            else:
+                display.message("compiling train_chunk and the evaluation ...")
+                first_keys = [eval_key(m.prepared.run_config.seed, int(m.host["eval_counter"])) for m in members]
+                eval_compile = _CompileAhead(program.compile_evaluate, state, first_keys)
+                compile_s = program.compile_chunk(state)
+                eval_compile_s = eval_compile.result()
+                beside = ""
             if compile_s is not None:
                 loaded = program.programs_loaded()
                 display.message(f"compiled train_chunk in {compile_s:.1f}s"
                                 + (f", the evaluation in {eval_compile_s:.1f}s beside it" if eval_compile_s else "")
+                                + (f", both{beside}" if beside and eval_compile_s else beside)
                                 + (f" ({loaded} traced programs from the program cache)" if loaded else ""))
             first_chunk_is_compile = compile_s is None
             for m in members:

@@ -85,6 +85,10 @@ class BatchedTrainer:
         """One metrics dict per member, from ``{name: [K]}``."""
         return [{name: v[i] for name, v in metrics.items()} for i in range(self.size)]
 
+    def abstract_init(self, keys: jax.Array | Sequence[jax.Array]) -> Any:
+        """:meth:`init`'s result as shapes, dtypes and shardings, without running it."""
+        return loop.abstract_call(self.init, keys)
+
     def compile_chunk(self, state: Any) -> float:
         """Seconds to compile ``train_chunk`` for ``state`` (lands in jit's cache)."""
         return loop.aot_compile(self._chunk, self.hparams, state)

@@ -67,3 +67,67 @@ def test_cli_library_and_sweep_runs_are_the_same_run(tmp_path):
     np.testing.assert_allclose(vfinal["eval/return_mean"], final["eval/return_mean"], rtol=2e-3, atol=2e-4)
     other, _ = _curve(tmp_path / "vmap" / "runs" / "second")
     assert other != vrecords  # the other seed is another run
+
+
+def _backend_compiles():
+    """A context manager yielding a callable: XLA backend compilations since it was entered."""
+    import contextlib
+
+    from jax._src import dispatch, monitoring
+
+    @contextlib.contextmanager
+    def counting():
+        count = [0]
+
+        def listener(event, duration, **kw):
+            if event == dispatch.BACKEND_COMPILE_EVENT:
+                count[0] += 1
+
+        monitoring.register_event_duration_secs_listener(listener)
+        try:
+            yield lambda: count[0]
+        finally:
+            monitoring.unregister_event_duration_listener(listener)
+
+    return counting()
+
+
+@pytest.mark.parametrize("members,program_cache", [(1, False), (1, True), (2, False)])
+def test_programs_compiled_from_the_abstract_state_serve_the_first_calls(tmp_path, members, program_cache):
+    """A new run compiles its chunk and evaluation from ``abstract_init`` while init runs: the
+    executables must be the ones the calls with the concrete state then use. A plain jitted
+    init returns uncommitted arrays and the program cache's committed ones; described with the
+    other placement, the first calls would compile again."""
+    import jax
+
+    from mpo_jax import program_cache as pc
+    from mpo_jax.sweep.batched import BatchedTrainer
+
+    prepared = [prepare.prepare_new_run(algo="vmpo", env=TASK, steps=STEPS, seed=SEED + i, num_envs=ENVS,
+                                        out=tmp_path / f"r{i}", overrides=VMPO_TINY, preset="none")
+                for i in range(members)]
+    p = prepared[0]
+    if members == 1:
+        trainer = p.trainer
+        if program_cache:
+            trainer = pc.cached_trainer(trainer, tmp_path / "cache", {"test": "abstract"})
+            assert isinstance(trainer.init, pc.CachedProgram)
+        program = loop.OneRun(trainer)
+    else:
+        env = prepare.env_factory(TASK, ENVS)
+        eval_env = prepare.env_factory(TASK, p.run_config.eval_num_envs)
+        program = BatchedTrainer(p.algorithm, [q.algo_config for q in prepared], env, eval_env,
+                                 int(p.trainer.env_steps_per_chunk))
+    keys = [jax.random.PRNGKey(SEED + i) for i in range(members)]
+    eval_keys = [loop.eval_key(SEED + i, 0) for i in range(members)]
+    abstract = program.abstract_init(keys)
+    assert program.compile_chunk(abstract) is not None
+    assert program.compile_evaluate(abstract, eval_keys) is not None
+    state = program.init(keys)
+    assert [(a.shape, a.dtype) for a in jax.tree.leaves(abstract)] == [(x.shape, x.dtype)
+                                                                        for x in jax.tree.leaves(state)]
+    with _backend_compiles() as compiles:
+        jax.block_until_ready(program.evaluate(state, eval_keys))
+        state, metrics = program.train_chunk(state)
+        jax.block_until_ready(metrics)
+        assert compiles() == 0
