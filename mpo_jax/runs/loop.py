@@ -582,7 +582,10 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
             # The chunk and the evaluation need only the state's shapes: they compile in two threads
             # while init compiles and runs (XLA releases the GIL), so a first run waits for the
             # longest of the three compilations rather than for init's and then the others'.
-            abstract = program.abstract_init(init_keys)
+            try:
+                abstract = program.abstract_init(init_keys)
+            except Exception:  # an init that cannot be traced ahead (host-side steps): compile after it
+                abstract = None
             what = "env reset, parameters, replay prefill where the algorithm has one"
             if abstract is not None:
                 first_keys = [eval_key(m.prepared.run_config.seed, 0) for m in members]

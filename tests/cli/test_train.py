@@ -776,3 +776,23 @@ def test_the_algorithms_advice_is_shown_once_per_run(tmp_path, capsys):
     assert seen == [48, 96]  # every logged point
     out = capsys.readouterr()
     assert (out.out + out.err).count("note: learning_rate=") == 1
+
+
+def test_a_run_whose_state_cannot_be_described_ahead_compiles_after_init(tmp_path, monkeypatch, capsys):
+    """The chunk and the evaluation compile beside init from ``abstract_init``; where that
+    fails (an init that cannot be traced ahead), the run compiles them after init and gives
+    the same curve."""
+    from mpo_jax.runs import loop
+
+    ahead, after = tmp_path / "ahead", tmp_path / "after"
+    assert train(ahead, 4 * PER_CHUNK) == 0
+    assert "compiling train_chunk and the evaluation beside it" in capsys.readouterr().out
+
+    def refuse(self, keys):
+        raise RuntimeError("not traceable ahead")
+
+    monkeypatch.setattr(loop.OneRun, "abstract_init", refuse)
+    assert train(after, 4 * PER_CHUNK) == 0
+    out = capsys.readouterr().out
+    assert "beside it ..." not in out and "compiling train_chunk and the evaluation ..." in out
+    assert without_timing(records(after)) == without_timing(records(ahead))
