@@ -796,3 +796,69 @@ def test_a_run_whose_state_cannot_be_described_ahead_compiles_after_init(tmp_pat
     out = capsys.readouterr().out
     assert "beside it ..." not in out and "compiling train_chunk and the evaluation ..." in out
     assert without_timing(records(after)) == without_timing(records(ahead))
+
+
+def _backend_compiles():
+    """A context manager yielding a callable: XLA backend compilations since it was entered."""
+    import contextlib
+
+    from jax._src import dispatch, monitoring
+
+    @contextlib.contextmanager
+    def counting():
+        count = [0]
+
+        def listener(event, duration, **kw):
+            if event == dispatch.BACKEND_COMPILE_EVENT:
+                count[0] += 1
+
+        monitoring.register_event_duration_secs_listener(listener)
+        try:
+            yield lambda: count[0]
+        finally:
+            monitoring.unregister_event_duration_listener(listener)
+
+    return counting()
+
+
+@pytest.mark.parametrize("members,program_cache", [(1, False), (1, True), (2, False)])
+def test_programs_compiled_from_the_abstract_state_serve_the_first_calls(tmp_path, members, program_cache):
+    """A new run compiles its chunk and evaluation from ``abstract_init`` while init runs: the
+    executables must be the ones the calls with the concrete state then use. A plain jitted
+    init returns uncommitted arrays and the program cache's committed ones; described with the
+    other placement, the first calls would compile again."""
+    import jax
+
+    from mpo_jax import program_cache as pc
+    from mpo_jax.sweep.batched import BatchedTrainer
+
+    from mpo_jax.runs import loop, prepare
+
+    seed, task = 3, "builtin:point_mass"
+    prepared = [prepare.prepare_new_run(algo="fake", env=task, steps=4 * PER_CHUNK, seed=seed + i,
+                                        out=tmp_path / f"r{i}", overrides=INTERVALS) for i in range(members)]
+    p = prepared[0]
+    if members == 1:
+        trainer = p.trainer
+        if program_cache:
+            trainer = pc.cached_trainer(trainer, tmp_path / "cache", {"test": "abstract"})
+            assert isinstance(trainer.init, pc.CachedProgram)
+        program = loop.OneRun(trainer)
+    else:
+        env = prepare.env_factory(task, p.run_config.num_envs)
+        eval_env = prepare.env_factory(task, p.run_config.eval_num_envs)
+        program = BatchedTrainer(p.algorithm, [q.algo_config for q in prepared], env, eval_env,
+                                 int(p.trainer.env_steps_per_chunk))
+    keys = [jax.random.PRNGKey(seed + i) for i in range(members)]
+    eval_keys = [loop.eval_key(seed + i, 0) for i in range(members)]
+    abstract = program.abstract_init(keys)
+    assert program.compile_chunk(abstract) is not None
+    assert program.compile_evaluate(abstract, eval_keys) is not None
+    state = program.init(keys)
+    assert [(a.shape, a.dtype) for a in jax.tree.leaves(abstract)] == [(x.shape, x.dtype)
+                                                                        for x in jax.tree.leaves(state)]
+    with _backend_compiles() as compiles:
+        jax.block_until_ready(program.evaluate(state, eval_keys))
+        state, metrics = program.train_chunk(state)
+        jax.block_until_ready(metrics)
+        assert compiles() == 0
