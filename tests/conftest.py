@@ -42,6 +42,22 @@ def _persistent_cache(cache_dir: Path):
         _reset_cache()
 
 
+@pytest.fixture
+def compile_count():
+    """A callable returning how many XLA backend compilations happened since the test began."""
+    from jax._src import dispatch, monitoring
+
+    count = [0]
+
+    def listener(event, duration, **kw):
+        if event == dispatch.BACKEND_COMPILE_EVENT:
+            count[0] += 1
+
+    monitoring.register_event_duration_secs_listener(listener)
+    yield lambda: count[0]
+    monitoring.unregister_event_duration_listener(listener)
+
+
 @pytest.fixture(scope="session")
 def persistent_xla_cache():
     """``with persistent_xla_cache(dir):`` caches every compiled XLA program in ``dir``

@@ -791,19 +791,17 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
                 if not all(c.done() for c in early_compile):
                     display.message("compiling train_chunk and the evaluation (begun beside init) ...")
                 compile_s, eval_compile_s = (c.result() for c in early_compile)
-                beside = " beside init"
             else:
                 display.message("compiling train_chunk and the evaluation ...")
                 first_keys = [eval_key(m.prepared.run_config.seed, int(m.host["eval_counter"])) for m in members]
                 eval_compile = _CompileAhead(program.compile_evaluate, state, first_keys)
                 compile_s = program.compile_chunk(state)
                 eval_compile_s = eval_compile.result()
-                beside = ""
             if compile_s is not None:
                 loaded = program.programs_loaded()
                 display.message(f"compiled train_chunk in {compile_s:.1f}s"
                                 + (f", the evaluation in {eval_compile_s:.1f}s beside it" if eval_compile_s else "")
-                                + (f", both{beside}" if beside and eval_compile_s else beside)
+                                + ((", both beside init" if eval_compile_s else " beside init") if early_compile else "")
                                 + (f" ({loaded} traced programs from the program cache)" if loaded else ""))
             first_chunk_is_compile = compile_s is None
             for m in members:

@@ -798,31 +798,9 @@ def test_a_run_whose_state_cannot_be_described_ahead_compiles_after_init(tmp_pat
     assert without_timing(records(after)) == without_timing(records(ahead))
 
 
-def _backend_compiles():
-    """A context manager yielding a callable: XLA backend compilations since it was entered."""
-    import contextlib
-
-    from jax._src import dispatch, monitoring
-
-    @contextlib.contextmanager
-    def counting():
-        count = [0]
-
-        def listener(event, duration, **kw):
-            if event == dispatch.BACKEND_COMPILE_EVENT:
-                count[0] += 1
-
-        monitoring.register_event_duration_secs_listener(listener)
-        try:
-            yield lambda: count[0]
-        finally:
-            monitoring.unregister_event_duration_listener(listener)
-
-    return counting()
-
-
 @pytest.mark.parametrize("members,program_cache", [(1, False), (1, True), (2, False)])
-def test_programs_compiled_from_the_abstract_state_serve_the_first_calls(tmp_path, members, program_cache):
+def test_programs_compiled_from_the_abstract_state_serve_the_first_calls(tmp_path, members, program_cache,
+                                                                           compile_count):
     """A new run compiles its chunk and evaluation from ``abstract_init`` while init runs: the
     executables must be the ones the calls with the concrete state then use. A plain jitted
     init returns uncommitted arrays and the program cache's committed ones; described with the
@@ -830,9 +808,8 @@ def test_programs_compiled_from_the_abstract_state_serve_the_first_calls(tmp_pat
     import jax
 
     from mpo_jax import program_cache as pc
-    from mpo_jax.sweep.batched import BatchedTrainer
-
     from mpo_jax.runs import loop, prepare
+    from mpo_jax.sweep.batched import make_batched_trainer
 
     seed, task = 3, "builtin:point_mass"
     prepared = [prepare.prepare_new_run(algo="fake", env=task, steps=4 * PER_CHUNK, seed=seed + i,
@@ -845,10 +822,7 @@ def test_programs_compiled_from_the_abstract_state_serve_the_first_calls(tmp_pat
             assert isinstance(trainer.init, pc.CachedProgram)
         program = loop.OneRun(trainer)
     else:
-        env = prepare.env_factory(task, p.run_config.num_envs)
-        eval_env = prepare.env_factory(task, p.run_config.eval_num_envs)
-        program = BatchedTrainer(p.algorithm, [q.algo_config for q in prepared], env, eval_env,
-                                 int(p.trainer.env_steps_per_chunk))
+        program = make_batched_trainer(prepared)
     keys = [jax.random.PRNGKey(seed + i) for i in range(members)]
     eval_keys = [loop.eval_key(seed + i, 0) for i in range(members)]
     abstract = program.abstract_init(keys)
@@ -857,8 +831,8 @@ def test_programs_compiled_from_the_abstract_state_serve_the_first_calls(tmp_pat
     state = program.init(keys)
     assert [(a.shape, a.dtype) for a in jax.tree.leaves(abstract)] == [(x.shape, x.dtype)
                                                                         for x in jax.tree.leaves(state)]
-    with _backend_compiles() as compiles:
-        jax.block_until_ready(program.evaluate(state, eval_keys))
-        state, metrics = program.train_chunk(state)
-        jax.block_until_ready(metrics)
-        assert compiles() == 0
+    before = compile_count()
+    jax.block_until_ready(program.evaluate(state, eval_keys))
+    state, metrics = program.train_chunk(state)
+    jax.block_until_ready(metrics)
+    assert compile_count() == before

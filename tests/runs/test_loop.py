@@ -67,4 +67,3 @@ def test_cli_library_and_sweep_runs_are_the_same_run(tmp_path):
     np.testing.assert_allclose(vfinal["eval/return_mean"], final["eval/return_mean"], rtol=2e-3, atol=2e-4)
     other, _ = _curve(tmp_path / "vmap" / "runs" / "second")
     assert other != vrecords  # the other seed is another run
-
