@@ -167,8 +167,12 @@ case "${1:-}" in
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
     commit=${COMMIT:-unknown}; wall=${WALL:-500}; task=${TASK:-CheetahRun}
     lower=$(echo "$task" | tr '[:upper:]' '[:lower:]')
+    # One sweep dir per task (a TASK call on a warm machine resumes that task's runs, and its CSV holds only them).
+    sfx=${TASK:+_$lower}
     export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the card's memory
     pids=()
+    # A JSON left by an earlier call on this warm machine would be read as this call's rows.
+    for s in ${SAC_SEEDS:-}; do rm -f "/tmp/sac_s$s.json"; done
     for s in ${SAC_SEEDS:-}; do
       timeout --foreground "$wall" python3 -m benchmarks.learn run --algos none --peers sac --envs "dmc:$task" --seeds "$s" \
         --steps 1000000 --evals 10 --out "/tmp/sac_s$s.json" >"/tmp/log_sac_s$s.txt" 2>&1 &
@@ -180,22 +184,23 @@ case "${1:-}" in
       if [ -n "${TASK:-}" ]; then  # the same file on $TASK
         sed "s/^tasks = .*/tasks = [\"dmc:$task\"]/" "$file" >"/tmp/sweepfile_$f.toml"; file="/tmp/sweepfile_$f.toml"
       fi
-      timeout --foreground "$wall" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$f" >"/tmp/log_$f.txt" 2>&1 &
+      timeout --foreground "$wall" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$f$sfx" >"/tmp/log_$f.txt" 2>&1 &
       pids+=($!)
     done
     csvs() {  # the CSVs of every evaluation written so far (the JSONs and run dirs are rewritten as they go)
       for s in ${SAC_SEEDS:-}; do to_csv "/tmp/sac_s$s.json" "sac_${lower}_1m_s$s.csv"; done
-      for f in ${VARIANTS:-base tanh}; do to_csv "/tmp/sweep_$f" "mpo_${lower}_1m_$f.csv"; done
+      for f in ${VARIANTS:-base tanh}; do to_csv "/tmp/sweep_$f$sfx" "mpo_${lower}_1m_$f.csv"; done
     }
     wait_with_csvs "${pids[@]}"
     for s in ${SAC_SEEDS:-}; do
       quiet "/tmp/log_sac_s$s.txt" 3
       # no JSON: show the log's end unfiltered (its "[brax_sac ...]" progress lines and any traceback)
       [ -f "/tmp/sac_s$s.json" ] || { echo "-- SAC seed $s wrote no JSON; its log ends:"; tail -8 "/tmp/log_sac_s$s.txt"; }
+      { echo "== SAC seed $s, $task"; tail -20 "/tmp/log_sac_s$s.txt"; } >>"$out/sac_logs.txt"
     done
     for f in ${VARIANTS:-base tanh}; do quiet "/tmp/log_$f.txt" 3; done
     csvs
-    python3 -m benchmarks.summarize_runs $(for f in ${VARIANTS:-base tanh}; do echo /tmp/sweep_$f; done) \
+    python3 -m benchmarks.summarize_runs $(for f in ${VARIANTS:-base tanh}; do echo /tmp/sweep_$f$sfx; done) \
       | tee "$out/summary.txt"
     ;;
   sac-seeds)  # Brax SAC alone, 1M steps, one process per TASK:SEED of $RUNS (e.g. RUNS="WalkerWalk:2 WalkerRun:2"):
@@ -207,6 +212,7 @@ case "${1:-}" in
     pids=()
     for r in $RUNS; do
       t=${r%%:*}; s=${r##*:}
+      rm -f "/tmp/sac_${t}_s$s.json"  # not an earlier call's rows
       timeout --foreground "$wall" python3 -m benchmarks.learn run --algos none --peers sac --envs "dmc:$t" --seeds "$s" \
         --steps 1000000 --evals 10 --out "/tmp/sac_${t}_s$s.json" >"/tmp/log_sac_${t}_s$s.txt" 2>&1 &
       pids+=($!)
