@@ -33,8 +33,9 @@
 #                                           # no PPO beside it. Two files in one call: run the step twice
 #                                           # (FILE=a ... vmpo-par; FILE=b PPO=none ... vmpo-par): each has its
 #                                           # own sweep dir (/tmp/sweep_<stem>) and CSVs (<stem>_<variant>.csv)
-#   bash benchmarks/gpu_calls.sh mpo-speed  # (~6 min) one process: MPO's train rate on dmc:CheetahRun at 128 envs with 64
-#                                           # sequences of 8 and with 512 single transitions, and Brax SAC's, same ratio
+#   bash benchmarks/gpu_calls.sh mpo-speed  # (~9 min) MPO's train rate on dmc:CheetahRun at 128 envs: the gpu preset and
+#                                           # Brax SAC's at the same ratio in one process, then the gpu preset with
+#                                           # flat_optimizer=true, then MPOConfig's defaults
 #   bash benchmarks/gpu_calls.sh startup    # (~6 min) seconds to the first evaluation, cold and warm caches, V-MPO
 #                                           # and MPO on dmc:CheetahRun (gpu preset); carry a flatbuffers wheel in .whl
 #                                           # (../shared/device/wheels.sh flatbuffers) or the program cache stays off
@@ -253,10 +254,12 @@ case "${1:-}" in
     csvs
     python3 -m benchmarks.summarize_runs "/tmp/sweep_$stem" | tee "$out/summary_$stem.txt"
     ;;
-  mpo-speed)
-    timeout 330 $MPO_SPS --peers sac --skip-ceiling --out "$out/sps_mpo_sac.json" >"$out/log_speed.txt" 2>&1
-    timeout 120 $MPO_SPS --skip-ceiling --set sequence_length=1 --set batch_sequences=512 --out "$out/sps_mpo_seq1.json" \
+  mpo-speed)  # the gpu preset (the learning runs' config) beside SAC in one process, then with the flat
+    # optimiser, then MPOConfig's defaults (scalar Retrace critic)
+    timeout 330 $MPO_SPS --preset gpu --peers sac --skip-ceiling --out "$out/sps_mpo_gpu_sac.json" >"$out/log_speed.txt" 2>&1
+    timeout 90 $MPO_SPS --preset gpu --set flat_optimizer=true --skip-ceiling --out "$out/sps_mpo_gpu_flat.json" \
       >>"$out/log_speed.txt" 2>&1
+    timeout 90 $MPO_SPS --skip-ceiling --out "$out/sps_mpo_default.json" >>"$out/log_speed.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_speed.txt" || quiet "$out/log_speed.txt" 8
     ;;
   startup)

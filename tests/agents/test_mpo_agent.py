@@ -562,3 +562,26 @@ def optax_norm(tree):
     import optax
 
     return float(optax.tree.norm(tree))
+
+
+def test_flat_optimizer_takes_the_same_steps_in_fewer_kernels():
+    """optax.flatten around the clip + Adam of each network: the parameters after a chunk equal the
+    per-array optimiser's (the global norm sums in another order), the optimiser state is one vector
+    per network, and the compiled chunk holds fewer kernels."""
+    runs = {}
+    for flat in (False, True):
+        trainer = _trainer(MPOConfig(**TINY, flat_optimizer=flat))
+        state = trainer.init(jax.random.PRNGKey(3))
+        chunk = jax.jit(trainer.train_chunk).lower(state).compile()
+        hlo = chunk.as_text()
+        state, metrics = chunk(state)
+        runs[flat] = (state, metrics, hlo.count(" fusion(") + hlo.count(" dot("))  # the compiled kernels
+    (plain, m_plain, k_plain), (flat, m_flat, k_flat) = runs[False], runs[True]
+    for a, b in zip(jax.tree.leaves(flat.params), jax.tree.leaves(plain.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(m_flat["loss/critic"], m_plain["loss/critic"], rtol=1e-4)
+    n_policy = sum(x.size for x in jax.tree.leaves(plain.params.policy))
+    mu_sizes = [x.size for x in jax.tree.leaves(flat.opt_states.policy) if x.ndim == 1]
+    assert n_policy in mu_sizes  # Adam's moments over the whole policy as one vector
+    assert max(x.size for x in jax.tree.leaves(plain.opt_states.policy)) < n_policy
+    assert k_flat < k_plain, (k_flat, k_plain)

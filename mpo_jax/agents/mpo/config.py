@@ -121,6 +121,10 @@ class MPOConfig:
     # multipliers in MPO: docs/notes/2026-12-21-mpo-dual-defaults.md).
     dual_parametrization: str = "softplus"
     grad_norm_clip: float = 40.0  # global gradient-norm clip of the policy and critic updates (Acme: 40)
+    # Run the policy's and the critic's clip + Adam on one flat vector each (optax.flatten): the same
+    # maths (the norm's sum in another order) in fewer kernels per SGD step; the optimiser state is then
+    # one vector per network, so a run keeps the layout it started with.
+    flat_optimizer: bool = False
 
     # Evaluation.
     # Evaluation also acts greedily on the critic (the best of the mean and this many policy samples,

@@ -179,7 +179,8 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
                                config.critic_layer_norm)
 
     def clip_grads_adam(lr):
-        return optax.chain(optax.clip_by_global_norm(config.grad_norm_clip), optax.adam(lr))
+        opt = optax.chain(optax.clip_by_global_norm(config.grad_norm_clip), optax.adam(lr))
+        return optax.flatten(opt) if config.flat_optimizer else opt
 
     policy_opt = clip_grads_adam(config.policy_learning_rate)
     critic_opt = clip_grads_adam(config.critic_learning_rate)
