@@ -86,18 +86,15 @@ def test_the_ilqr_expert_gives_the_numbers_it_gave_before_the_mpc_expert():
     conditions = gps.default_conditions(problem, 3, 0.3, jax.random.PRNGKey(1))
     expected = {"dagger": [(28.566869735717773, 0.5689200758934021), (26.620819091796875, 0.3916528522968292)],
                 "plato": [(28.566869735717773, 0.5689200758934021), (27.34929656982422, 0.6684273481369019)]}
+    assert dagger.DAggerConfig().expert == "ilqr"  # the default expert is the one recorded
     for method, want in expected.items():
-        configs = [dagger.DAggerConfig(method=method, sgd_steps=50)]
-        if method == "dagger":
-            configs.append(dagger.DAggerConfig(method=method, sgd_steps=50, expert="ilqr"))
-        for config in configs:
-            init, step, _, _ = dagger.make_dagger(problem, conditions, config)
-            state, step = init(jax.random.PRNGKey(0)), jax.jit(step)
-            key = jax.random.PRNGKey(2)
-            for policy_cost, loss in want:
-                key, sub = jax.random.split(key)
-                state, m = step(sub, state)
-                np.testing.assert_allclose([float(m.policy_cost), float(m.loss)], [policy_cost, loss], rtol=1e-4)
+        init, step, _, _ = dagger.make_dagger(problem, conditions, dagger.DAggerConfig(method=method, sgd_steps=50))
+        state, step = init(jax.random.PRNGKey(0)), jax.jit(step)
+        key = jax.random.PRNGKey(2)
+        for policy_cost, loss in want:
+            key, sub = jax.random.split(key)
+            state, m = step(sub, state)
+            np.testing.assert_allclose([float(m.policy_cost), float(m.loss)], [policy_cost, loss], rtol=1e-4)
 
 
 def test_angle_inputs_feed_the_learner_sin_and_cos():
