@@ -17,6 +17,12 @@ A sweep file (TOML, or YAML when PyYAML is installed) names a base config and ax
     [config]                         # algorithm config overrides of every run
     policy_hidden_sizes = [64, 64]
 
+    [variants.linear]                # named bundles of overrides, one per variant
+    tanh_mean = false
+    [variants.squashed]
+    action_squash = "tanh"
+    tanh_mean = false
+
     [grid]                           # every combination of these values
     critic_learning_rate = [1e-4, 3e-4]
     [random]                         # `samples` independent draws of these
@@ -32,13 +38,16 @@ prefixes disambiguate); one field may be an axis only once, however it is spelle
 (``learning_rate`` and ``algo.learning_rate`` are the same axis). The fields the sweep
 itself sets (``seed``, ``env``, ``total_env_steps``, ``algo``) are not allowed as axes
 or in ``[run]`` / ``[config]``: give them as ``seeds``, ``tasks``, ``steps`` and
-``algo``. The runs are tasks x grid x random samples x seeds, in that order; each
+``algo``. ``[variants.<name>]`` tables bundle settings that belong together (keys
+that only make sense with each other, or that a grid would cross into invalid
+combinations); a field set by a variant may not also be a grid or random axis. The
+runs are tasks x variants x grid x random samples x seeds, in that order; each
 random sample is drawn once (from ``sweep_seed``) and paired with every grid point.
 Every value becomes the ``key=value`` string ``mpo-jax train --set`` would take, so
 the same parsing and validation apply.
 
 Run names are ``<task>__<axis values>__s<seed>``, the values printed short (4
-significant digits). When variants print alike, the first keeps that name and each
+significant digits), after the variant's name when the file has ``[variants]``. When variants print alike, the first keeps that name and each
 later one gets a suffix, a hash of its exact values (no position index), so appending
 grid values or raising ``samples`` never renames a run that is already there.
 
@@ -65,7 +74,7 @@ from mpo_jax.configs import unknown_key_message
 __all__ = ["RunSpec", "Sweep", "expand", "load_sweep", "parse_sweep", "value_to_text"]
 
 _TOP_KEYS = ("name", "algo", "preset", "tasks", "env", "steps", "seeds", "seed_start", "sweep_seed", "vmap",
-             "max_batch", "run", "config", "grid", "random", "description")
+             "max_batch", "run", "config", "variants", "grid", "random", "description")
 _DISTRIBUTIONS = ("uniform", "log_uniform", "int_uniform", "choice")
 # RunConfig fields the sweep sets for every run, and the sweep key that sets each.
 _SWEEP_CONTROLLED = {
@@ -91,6 +100,7 @@ class Sweep:
     max_batch: int = 0  # 0 = no limit
     run: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     algo_overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    variants: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
     grid: Mapping[str, Sequence[Any]] = dataclasses.field(default_factory=dict)
     random_samples: int = 0
     random_params: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
@@ -108,7 +118,7 @@ class RunSpec:
       name: directory name of the run (unique within the sweep).
       variant: the run's name without its seed: runs of one variant differ only in seed.
       task, seed: the run's env and seed.
-      hparams: the axis values of this run (grid and random keys -> values).
+      hparams: the axis values of this run (its variant's settings, grid and random keys -> values).
       overrides: ``key=value`` strings for ``prepare_new_run`` (base ``[run]`` and
         ``[config]`` tables first, then the axis values).
     """
@@ -237,6 +247,38 @@ def _check_distribution(key: str, dist: Any, where: str) -> None:
         _need(float(lo).is_integer() and float(hi).is_integer(), f"{where}.{key}", "int_uniform needs integer bounds")
 
 
+_VARIANT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
+
+
+def _parse_variants(raw: Any, where: str, canon_of: Any) -> dict[str, dict[str, Any]]:
+    """``[variants.<name>]`` tables: name -> {key: value}, in file order. Each name is a
+    plain word (it becomes part of run names); each key a ``--set`` key given once."""
+    _need(isinstance(raw, Mapping), f"{where}.variants",
+          "expected tables of settings, one per variant: [variants.<name>] key = value")
+    out: dict[str, dict[str, Any]] = {}
+    for vname, settings in raw.items():
+        at = f"{where}.variants.{vname}"
+        _need(isinstance(vname, str) and bool(_VARIANT_NAME.match(vname)), at,
+              "a variant name is letters, digits and . _ + - (it becomes part of the run names)")
+        _need(isinstance(settings, Mapping), at, f"expected a table of key = value, got {settings!r}")
+        seen: dict[str, str] = {}
+        for key, value in settings.items():
+            if isinstance(value, Mapping):  # TOML reads an unquoted a.b = .. as a nested table
+                first = next(iter(value), "key")
+                raise UsageError(f"{at}.{key}: is a table, not a value; a dotted key must be quoted in TOML: "
+                                 f"\"{key}.{first}\" = ...")
+            _check_not_controlled(key, f"{at}.{key}")
+            canon = canon_of(key, f"{at}.{key}")
+            _need(canon not in seen, f"{at}.{key}", f"names the same field as {seen.get(canon)!r} ({canon}); give it once")
+            seen[canon] = key
+            try:
+                value_to_text(value)
+            except UsageError as e:
+                raise UsageError(f"{at}.{key}: {e}") from None
+        out[vname] = dict(settings)
+    return out
+
+
 def parse_sweep(doc: Mapping[str, Any], name: str = "sweep", where: str = "sweep") -> Sweep:
     """Builds a :class:`Sweep` from a parsed TOML / YAML document.
 
@@ -304,6 +346,12 @@ def parse_sweep(doc: Mapping[str, Any], name: str = "sweep", where: str = "sweep
         _need(canon not in axes, f"{where}.grid.{key}",
               f"names the same field as {axes.get(canon)} ({canon}); give each axis once")
         axes[canon] = f"grid key {key!r}"
+    variants = _parse_variants(doc.get("variants", {}), where, canon_of)
+    for vname, settings in variants.items():
+        for key in settings:
+            canon = canon_of(key, f"{where}.variants.{vname}.{key}")
+            _need(canon not in axes, f"{where}.variants.{vname}.{key}",
+                  f"names the same field as {axes.get(canon)} ({canon}); a variant's field cannot also be an axis")
     random = doc.get("random", {})
     _need(isinstance(random, Mapping), f"{where}.random", "expected a table with 'samples' and 'params'")
     for key in random:
@@ -319,6 +367,10 @@ def parse_sweep(doc: Mapping[str, Any], name: str = "sweep", where: str = "sweep
         canon = canon_of(key, f"{where}.random.params.{key}")
         _need(canon not in axes, f"{where}.random.params.{key}",
               f"names the same field as {axes.get(canon)} ({canon}); give each axis in one place, once")
+        for vname, settings in variants.items():
+            _need(canon not in {canon_of(k, f"{where}.variants.{vname}.{k}") for k in settings},
+                  f"{where}.random.params.{key}",
+                  f"names a field that variant {vname!r} sets ({canon}); a variant's field cannot also be an axis")
         axes[canon] = f"random key {key!r}"
     vmap = doc.get("vmap", True)
     _need(isinstance(vmap, bool), f"{where}.vmap", "true or false")
@@ -326,7 +378,7 @@ def parse_sweep(doc: Mapping[str, Any], name: str = "sweep", where: str = "sweep
         name=str(doc.get("name", name)), algo=algo, preset=preset, tasks=tuple(tasks), steps=steps, seeds=seeds,
         sweep_seed=_as_int(doc.get("sweep_seed", 0), f"{where}.sweep_seed"), vmap=vmap,
         max_batch=_as_int(doc.get("max_batch", 0), f"{where}.max_batch"),
-        run=dict(doc.get("run", {})), algo_overrides=dict(doc.get("config", {})), grid=grid,
+        run=dict(doc.get("run", {})), algo_overrides=dict(doc.get("config", {})), variants=variants, grid=grid,
         random_samples=samples if params else 0, random_params=params,
         description=str(doc.get("description", "")),
     )
@@ -425,7 +477,7 @@ def _variant_labels(variants: Sequence[Mapping[str, Any]], draw_index: Sequence[
 
 
 def expand(sweep: Sweep) -> list[RunSpec]:
-    """All runs of ``sweep``: tasks x grid x random draws x seeds, in that order."""
+    """All runs of ``sweep``: tasks x variants x grid x random draws x seeds, in that order."""
     if not sweep.tasks:
         raise UsageError(f"sweep {sweep.name!r} names no task; give tasks = [...] or env = \"...\"")
     base = [f"run.{k}={value_to_text(v)}" for k, v in sweep.run.items()]
@@ -433,9 +485,14 @@ def expand(sweep: Sweep) -> list[RunSpec]:
     grid_keys = list(sweep.grid)
     grid_points = [dict(zip(grid_keys, combo)) for combo in itertools.product(*(sweep.grid[k] for k in grid_keys))]
     random_points = draw_random(sweep) or [{}]
-    variants = [{**g, **r} for g in grid_points for r in random_points]
+    points = [{**g, **r} for g in grid_points for r in random_points]
     draw_index = [j if sweep.random_samples else None for _ in grid_points for j in range(len(random_points))]
-    labels = _variant_labels(variants, draw_index)
+    point_labels = _variant_labels(points, draw_index)
+    variants, labels = [], []
+    for vname, settings in (sweep.variants or {None: {}}).items():
+        for hp, label in zip(points, point_labels):
+            variants.append({**settings, **hp})
+            labels.append(label if vname is None else vname if label == "base" else f"{vname},{label}")
     runs = []
     for task in sweep.tasks:
         for hp, label in zip(variants, labels):

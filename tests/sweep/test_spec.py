@@ -216,3 +216,56 @@ def test_yaml_exponent_literals_are_floats_as_in_toml(tmp_path):
     assert len(ra) == 6
     assert [(r.name, dict(r.hparams), r.overrides) for r in ra] == [(r.name, dict(r.hparams), r.overrides) for r in rb]
     assert "critic_learning_rate=0.0001" in rb[0].overrides
+
+
+def test_variants_bundle_settings_and_multiply_the_grid_in_file_order(tmp_path):
+    path = tmp_path / "v.toml"
+    path.write_text('algo = "mpo"\ntasks = ["builtin:pendulum", "builtin:point_mass"]\nseeds = 2\n'
+                    '[config]\ntanh_mean = true\nnum_samples = 8\n'
+                    '[variants.tanh_mean]\n'
+                    '[variants.squashed]\naction_squash = "tanh"\ntanh_mean = false\n'
+                    '[variants.penalty]\ntanh_mean = false\naction_penalization = true\n'
+                    '[grid]\ndiscount = [0.9, 0.99]\n')
+    runs = expand(load_sweep(path))
+    assert len(runs) == 2 * 3 * 2 * 2
+    settings = {"tanh_mean": {}, "squashed": {"action_squash": "tanh", "tanh_mean": False},
+                "penalty": {"tanh_mean": False, "action_penalization": True}}
+    expected = [(task, name, {**s, "discount": d}, seed) for task in ("builtin:pendulum", "builtin:point_mass")
+                for name, s in settings.items() for d in (0.9, 0.99) for seed in (0, 1)]
+    assert [(r.task, r.variant.split("__")[1].split("_discount")[0], dict(r.hparams), r.seed) for r in runs] == expected
+    assert runs[0].name == "builtin_pendulum__tanh_mean_discount=0.9__s0"
+    assert runs[4].name == "builtin_pendulum__squashed_discount=0.9__s0"
+    # The base tables come first, then the variant's settings (which override them), then the axes.
+    assert runs[4].overrides == ("algo.tanh_mean=true", "algo.num_samples=8", "action_squash=tanh", "tanh_mean=false",
+                                 "discount=0.9")
+    assert len({r.name for r in runs}) == len(runs) and len({r.variant for r in runs}) == len(runs) // 2
+    # Each run's config is what --set gives: the variant's value wins over [config].
+    from mpo_jax.sweep.runner import prepare_spec
+
+    prepared = prepare_spec(runs[4], tmp_path / runs[4].name)
+    assert prepared.algo_config.action_squash == "tanh" and prepared.algo_config.tanh_mean is False
+    assert prepare_spec(runs[0], tmp_path / runs[0].name).algo_config.tanh_mean is True
+
+
+def test_variants_without_axes_are_named_by_their_names():
+    runs = expand(parse_sweep({"env": "builtin:pendulum", "variants": {"a": {"discount": 0.9}, "b": {}}}))
+    assert [(r.name, dict(r.hparams)) for r in runs] == [("builtin_pendulum__a__s0", {"discount": 0.9}),
+                                                          ("builtin_pendulum__b__s0", {})]
+
+
+@pytest.mark.parametrize("variants, extra, match", [
+    ({"a b": {}}, {}, r"variants.a b: a variant name is letters, digits"),
+    ({"x": 5}, {}, r"variants.x: expected a table of key = value"),
+    ({"x": {"discount": 0.9}}, {"grid": {"algo.discount": [0.9, 0.99]}},
+     r"variants.x.discount: names the same field as grid key 'algo.discount'"),
+    ({"x": {"epsilon": 0.1}}, {"random": {"params": {"algo.epsilon": {"uniform": [0.1, 0.2]}}}},
+     r"random.params.algo.epsilon: names a field that variant 'x' sets"),
+    ({"x": {"discount": 0.9, "algo.discount": 0.8}}, {}, r"variants.x.algo.discount: names the same field as 'discount'"),
+    ({"x": {"run.seed": 1}}, {}, r"variants.x.run.seed: 'seed' is set by the sweep for every run"),
+    ({"x": {"epsilon_mu": 0.1}}, {}, r"variants.x.epsilon_mu: unknown config key 'epsilon_mu'"),
+    ({"x": {"algo": {"discount": 0.9}}}, {}, r'variants.x.algo: .*dotted key must be quoted in TOML: "algo.discount"'),
+    ({"x": {"discount": None}}, {}, r"variants.x.discount: sweep value None"),
+])
+def test_bad_variants_are_rejected_with_the_variant_and_key_named(variants, extra, match):
+    with pytest.raises(UsageError, match=match):
+        parse_sweep({"env": "x", "variants": variants, **extra})
