@@ -30,7 +30,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["default_dir", "enable", "active_dir", "DISABLE_ENV", "DIR_ENV", "MAX_BYTES"]
+__all__ = ["default_dir", "enable", "active_dir", "add_missing_access_times", "DISABLE_ENV", "DIR_ENV", "MAX_BYTES"]
 
 DISABLE_ENV = "MPO_JAX_NO_COMPILE_CACHE"
 DIR_ENV = "MPO_JAX_COMPILE_CACHE_DIR"
@@ -78,8 +78,40 @@ def enable(disabled: bool = False) -> tuple[Path | None, str]:
     jax.config.update("jax_compilation_cache_dir", str(path))
     if "JAX_COMPILATION_CACHE_MAX_SIZE" not in os.environ and jax.config.jax_compilation_cache_max_size == -1:
         jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
+    if jax.config.jax_compilation_cache_max_size != -1:
+        add_missing_access_times(path)
     _active = path
     return path, "on"
+
+
+# JAX's size-capped cache (jax._src.lru_cache) keeps beside each ``<key>-cache`` entry a ``<key>-atime``
+# file, 8 bytes little-endian of nanoseconds since the epoch, and reads every one of them before each write.
+_CACHE_SUFFIX, _ATIME_SUFFIX = "-cache", "-atime"
+
+
+def add_missing_access_times(path: Path) -> int:
+    """Gives each entry of the cache directory ``path`` that has no access-time file one (the entry's
+    modification time) and returns how many it wrote.
+
+    An entry written without a size cap (an older mpo_jax, or another JAX program with the same
+    directory and no ``jax_compilation_cache_max_size``) has none, and a capped writer then fails on
+    it at every write: JAX warns "Error writing persistent compilation cache entry" and the cache stops
+    growing. Entries that vanish meanwhile, or files that cannot be written, are skipped."""
+    written = 0
+    try:
+        entries = list(Path(path).glob(f"*{_CACHE_SUFFIX}"))
+    except OSError:
+        return 0
+    for entry in entries:
+        atime = entry.with_name(entry.name[: -len(_CACHE_SUFFIX)] + _ATIME_SUFFIX)
+        try:
+            if atime.exists():
+                continue
+            atime.write_bytes(entry.stat().st_mtime_ns.to_bytes(8, "little"))
+            written += 1
+        except OSError:
+            continue
+    return written
 
 
 def active_dir() -> Path | None:
