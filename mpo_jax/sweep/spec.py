@@ -47,9 +47,10 @@ Every value becomes the ``key=value`` string ``mpo-jax train --set`` would take,
 the same parsing and validation apply.
 
 Run names are ``<task>__<axis values>__s<seed>``, the values printed short (4
-significant digits), after the variant's name when the file has ``[variants]``. When variants print alike, the first keeps that name and each
-later one gets a suffix, a hash of its exact values (no position index), so appending
-grid values or raising ``samples`` never renames a run that is already there.
+significant digits), after the variant's name when the file has ``[variants]``. When
+two grid / random points print alike, the first keeps that name and each later one
+gets a suffix, a hash of its exact values (no position index), so appending grid
+values or raising ``samples`` never renames a run that is already there.
 
 YAML files are read with one change to YAML 1.1: a number with an exponent and no
 dot (``1e-3``) is a float, as in TOML and YAML 1.2 (PyYAML would read a string).
@@ -120,7 +121,7 @@ class RunSpec:
       task, seed: the run's env and seed.
       hparams: the axis values of this run (its variant's settings, grid and random keys -> values).
       overrides: ``key=value`` strings for ``prepare_new_run`` (base ``[run]`` and
-        ``[config]`` tables first, then the axis values).
+        ``[config]`` tables first, then the variant's settings, then the axis values).
     """
 
     name: str
