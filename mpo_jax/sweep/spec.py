@@ -248,15 +248,26 @@ def _check_distribution(key: str, dist: Any, where: str) -> None:
         _need(float(lo).is_integer() and float(hi).is_integer(), f"{where}.{key}", "int_uniform needs integer bounds")
 
 
+def _refuse_nested_table(key: str, value: Any, where: str, expected: str, example: str) -> None:
+    """TOML reads an unquoted ``a.b = ...`` as a nested table: say to quote the key."""
+    if isinstance(value, Mapping):
+        first = next(iter(value), "key")
+        raise UsageError(f"{where}: is a table, not {expected}; a dotted key must be quoted in TOML: "
+                         f"\"{key}.{first}\" = {example}")
+
+
 _VARIANT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 
 
-def _parse_variants(raw: Any, where: str, canon_of: Any) -> dict[str, dict[str, Any]]:
-    """``[variants.<name>]`` tables: name -> {key: value}, in file order. Each name is a
-    plain word (it becomes part of run names); each key a ``--set`` key given once."""
+def _parse_variants(raw: Any, where: str,
+                    canon_of: Any) -> tuple[dict[str, dict[str, Any]], dict[str, tuple[str, str]]]:
+    """``[variants.<name>]`` tables: name -> {key: value}, in file order, and the canonical key
+    of every field a variant sets -> (the first variant setting it, its key there). Each name is
+    a plain word (it becomes part of run names); each key a ``--set`` key given once per variant."""
     _need(isinstance(raw, Mapping), f"{where}.variants",
           "expected tables of settings, one per variant: [variants.<name>] key = value")
     out: dict[str, dict[str, Any]] = {}
+    fields: dict[str, tuple[str, str]] = {}
     for vname, settings in raw.items():
         at = f"{where}.variants.{vname}"
         _need(isinstance(vname, str) and bool(_VARIANT_NAME.match(vname)), at,
@@ -264,20 +275,18 @@ def _parse_variants(raw: Any, where: str, canon_of: Any) -> dict[str, dict[str, 
         _need(isinstance(settings, Mapping), at, f"expected a table of key = value, got {settings!r}")
         seen: dict[str, str] = {}
         for key, value in settings.items():
-            if isinstance(value, Mapping):  # TOML reads an unquoted a.b = .. as a nested table
-                first = next(iter(value), "key")
-                raise UsageError(f"{at}.{key}: is a table, not a value; a dotted key must be quoted in TOML: "
-                                 f"\"{key}.{first}\" = ...")
+            _refuse_nested_table(key, value, f"{at}.{key}", "a value", "...")
             _check_not_controlled(key, f"{at}.{key}")
             canon = canon_of(key, f"{at}.{key}")
             _need(canon not in seen, f"{at}.{key}", f"names the same field as {seen.get(canon)!r} ({canon}); give it once")
             seen[canon] = key
+            fields.setdefault(canon, (vname, key))
             try:
                 value_to_text(value)
             except UsageError as e:
                 raise UsageError(f"{at}.{key}: {e}") from None
         out[vname] = dict(settings)
-    return out
+    return out, fields
 
 
 def parse_sweep(doc: Mapping[str, Any], name: str = "sweep", where: str = "sweep") -> Sweep:
@@ -327,10 +336,7 @@ def parse_sweep(doc: Mapping[str, Any], name: str = "sweep", where: str = "sweep
     grid = dict(doc.get("grid", {}))
     axes: dict[str, str] = {}  # canonical key -> where it was given
     for key, values in grid.items():
-        if isinstance(values, Mapping):  # TOML reads an unquoted a.b = [...] as nested tables
-            first = next(iter(values), "key")
-            raise UsageError(f"{where}.grid.{key}: is a table, not a list of values; a dotted key must be "
-                             f"quoted in TOML: \"{key}.{first}\" = [...]")
+        _refuse_nested_table(key, values, f"{where}.grid.{key}", "a list of values", "[...]")
         _check_not_controlled(key, f"{where}.grid.{key}")
         _need(isinstance(values, (list, tuple)) and len(values) >= 1, f"{where}.grid.{key}",
               f"expected a non-empty list of values, got {values!r}")
@@ -347,12 +353,10 @@ def parse_sweep(doc: Mapping[str, Any], name: str = "sweep", where: str = "sweep
         _need(canon not in axes, f"{where}.grid.{key}",
               f"names the same field as {axes.get(canon)} ({canon}); give each axis once")
         axes[canon] = f"grid key {key!r}"
-    variants = _parse_variants(doc.get("variants", {}), where, canon_of)
-    for vname, settings in variants.items():
-        for key in settings:
-            canon = canon_of(key, f"{where}.variants.{vname}.{key}")
-            _need(canon not in axes, f"{where}.variants.{vname}.{key}",
-                  f"names the same field as {axes.get(canon)} ({canon}); a variant's field cannot also be an axis")
+    variants, variant_fields = _parse_variants(doc.get("variants", {}), where, canon_of)
+    for canon, (vname, key) in variant_fields.items():
+        _need(canon not in axes, f"{where}.variants.{vname}.{key}",
+              f"names the same field as {axes.get(canon)} ({canon}); a variant's field cannot also be an axis")
     random = doc.get("random", {})
     _need(isinstance(random, Mapping), f"{where}.random", "expected a table with 'samples' and 'params'")
     for key in random:
@@ -368,10 +372,9 @@ def parse_sweep(doc: Mapping[str, Any], name: str = "sweep", where: str = "sweep
         canon = canon_of(key, f"{where}.random.params.{key}")
         _need(canon not in axes, f"{where}.random.params.{key}",
               f"names the same field as {axes.get(canon)} ({canon}); give each axis in one place, once")
-        for vname, settings in variants.items():
-            _need(canon not in {canon_of(k, f"{where}.variants.{vname}.{k}") for k in settings},
-                  f"{where}.random.params.{key}",
-                  f"names a field that variant {vname!r} sets ({canon}); a variant's field cannot also be an axis")
+        if canon in variant_fields:
+            raise UsageError(f"{where}.random.params.{key}: names a field that variant {variant_fields[canon][0]!r} "
+                             f"sets ({canon}); a variant's field cannot also be an axis")
         axes[canon] = f"random key {key!r}"
     vmap = doc.get("vmap", True)
     _need(isinstance(vmap, bool), f"{where}.vmap", "true or false")
