@@ -107,11 +107,6 @@ def test_a_second_real_run_loads_its_traced_programs_and_learns_the_same(tmp_pat
     assert any("eval/return_mean" in r for r in first) and first == second
 
 
-def _fresh_jax_cache():
-    from jax._src import compilation_cache
-
-    compilation_cache.reset_cache()
-
 
 def _compile(n: int) -> None:
     import jax.numpy as jnp
@@ -120,19 +115,16 @@ def _compile(n: int) -> None:
 
 
 def test_entries_written_without_a_size_cap_get_access_times_so_capped_writes_go_on(tmp_path, monkeypatch,
-                                                                                      no_cache_dir):
+                                                                                      no_cache_dir,
+                                                                                      persistent_xla_cache):
     cache = tmp_path / "cache"
     monkeypatch.delenv(compile_cache.DISABLE_ENV, raising=False)
     monkeypatch.delenv("JAX_COMPILATION_CACHE_MAX_SIZE", raising=False)
-    saved_min = jax.config.jax_persistent_cache_min_compile_time_secs
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    try:
-        # A program cached by a writer without a cap: an entry and no access-time file.
-        jax.config.update("jax_compilation_cache_dir", str(cache))
-        _fresh_jax_cache()
+    with persistent_xla_cache(cache):  # a writer without a cap: an entry and no access-time file
         _compile(7)
-        old = {p.name for p in cache.glob("*-cache")}
-        assert old and not list(cache.glob("*-atime"))
+    old = {p.name for p in cache.glob("*-cache")}
+    assert old and not list(cache.glob("*-atime"))
+    with persistent_xla_cache(cache):  # every program stored; the directory and the cap from enable()
         # mpo_jax turns the cache on with its cap: every old entry gets an access time (its mtime) ...
         jax.config.update("jax_compilation_cache_dir", None)
         monkeypatch.setenv(compile_cache.DIR_ENV, str(cache))
@@ -144,11 +136,6 @@ def test_entries_written_without_a_size_cap_get_access_times_so_capped_writes_go
             assert int.from_bytes(stamp, "little") == entry.stat().st_mtime_ns
         assert compile_cache.add_missing_access_times(cache) == 0  # nothing left to add
         # ... so JAX's capped cache, which reads them all before each write, stores the next program.
-        _fresh_jax_cache()
         _compile(11)
-        new = {p.name for p in cache.glob("*-cache")} - old
-        assert new and all((cache / n.replace("-cache", "-atime")).exists() for n in new)
-    finally:
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", saved_min)
-        jax.config.update("jax_compilation_cache_dir", None)
-        _fresh_jax_cache()
+    new = {p.name for p in cache.glob("*-cache")} - old
+    assert new and all((cache / n.replace("-cache", "-atime")).exists() for n in new)
