@@ -1,0 +1,121 @@
+"""Model-based RL (learned observation-and-reward ensemble + MPPI, :mod:`mpo_jax.control.model_based_rl`)
+on an env task: return against env steps, one CSV row per round and seed.
+
+    python -m benchmarks.mbrl --env dmc:CartpoleSwingup --seeds 0,1 --rounds 15 \\
+        --out benchmarks/results/cartpoleswingup_mbrl.csv
+
+Each round runs ``--num-envs`` episodes side by side; the first ``--random-rounds`` act at
+random, every later one plans with MPPI on a model refitted to all transitions so far. A
+round's row holds the mean return of its episodes (the task's reward over each whole episode),
+the env steps so far and the seconds since the seed's run started (compilation included). Rows
+are written as each round ends (``--out`` rewritten), so a run cut short keeps what it
+reached. ``algo`` is ``mbrl``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+from benchmarks.results_csv import COLUMNS
+
+
+def _card() -> str:
+    import jax
+
+    kind = jax.devices()[0].device_kind
+    for name in ("H100", "H200", "A100"):
+        if name in kind:
+            return name
+    return "CPU" if jax.devices()[0].platform == "cpu" else kind
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _ints(text: str, flag: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise SystemExit(f"mbrl: {flag} takes comma-separated integers, got {text!r}")
+    if not values:
+        raise SystemExit(f"mbrl: {flag} is empty")
+    return values
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.mbrl", description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default="dmc:CartpoleSwingup")
+    p.add_argument("--seeds", default="0")
+    p.add_argument("--rounds", type=int, default=15)
+    p.add_argument("--random-rounds", type=int, default=1)
+    p.add_argument("--num-envs", type=int, default=4)
+    p.add_argument("--action-repeat", type=int, default=8)
+    p.add_argument("--horizon", type=int, default=15, help="planning steps (of --action-repeat env steps each)")
+    p.add_argument("--samples", type=int, default=256, help="MPPI samples per update")
+    p.add_argument("--temperature", type=float, default=0.5)
+    p.add_argument("--noise-std", type=float, default=0.5)
+    p.add_argument("--iterations", type=int, default=2, help="MPPI updates per planning step")
+    p.add_argument("--ensemble", type=int, default=3)
+    p.add_argument("--hidden", default="128,128")
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--min-sgd-steps", type=int, default=2000, help="floor on each fit's minibatch steps")
+    p.add_argument("--card", default=None, help="the card column (default: from the JAX device)")
+    p.add_argument("--commit", default=None, help="the commit column (default: git rev-parse --short HEAD)")
+    p.add_argument("--out", default=None, help="CSV file of the rows (rewritten after every round)")
+    args = p.parse_args(argv)
+
+    from mpo_jax.control import dynamics_model as dm
+    from mpo_jax.control import model_based_rl as mbrl
+    from mpo_jax.control import mpc
+
+    seeds = _ints(args.seeds, "--seeds")
+    try:
+        config = mbrl.ModelBasedRLConfig(
+            rounds=args.rounds, random_rounds=args.random_rounds, num_envs=args.num_envs,
+            action_repeat=args.action_repeat,
+            planner=mpc.MPPIConfig(horizon=args.horizon, num_samples=args.samples, temperature=args.temperature,
+                                   noise_std=args.noise_std, iterations=args.iterations),
+            model=dm.ModelConfig(ensemble_size=args.ensemble, hidden_sizes=_ints(args.hidden, "--hidden"),
+                                 epochs=args.epochs),
+            min_sgd_steps=args.min_sgd_steps)
+    except ValueError as e:
+        raise SystemExit(f"mbrl: {e}")
+    card, commit = args.card or _card(), args.commit or _commit()
+    rows: list[dict] = []
+
+    def write() -> None:
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            with open(args.out, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=COLUMNS)
+                w.writeheader()
+                w.writerows(rows)
+
+    for seed in seeds:
+        def on_round(r, seed=seed):
+            ret = float(r.returns.mean())
+            rows.append({"algo": "mbrl", "task": args.env, "seed": seed, "env_steps": r.env_steps,
+                         "wall_s": round(r.wall_s, 1), "return": round(ret, 2), "card": card, "commit": commit})
+            write()
+            print(f"{args.env} seed {seed} round {r.round}: {r.env_steps} env steps, {r.wall_s:.0f} s, return "
+                  f"{ret:.1f} (episodes {', '.join(f'{x:.0f}' for x in r.returns)}), model loss {r.model_loss:.4f}, "
+                  f"plan cost {r.plan_cost:.2f}", flush=True)
+
+        try:
+            mbrl.run(args.env, config, seed=seed, on_round=on_round)
+        except ValueError as e:
+            raise SystemExit(f"mbrl: {e}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

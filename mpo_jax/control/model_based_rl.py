@@ -1,0 +1,300 @@
+"""Model-based RL on an environment task: a learned model of observations and rewards, MPPI on it.
+
+Shape legend:
+  E  envs run side by side (episodes per round);  P  planning steps per episode
+  R  env steps per planning step (``action_repeat``);  H  planning horizon
+  O  observation size;  A  action size;  M  transitions
+
+The loop of seed 004's global-model recipe, on any task of :func:`mpo_jax.envs.make_env`
+(``builtin:``, ``brax:``, ``dmc:``), with the reward learnt beside the dynamics:
+
+1. ``random_rounds`` rounds of ``E`` episodes under uniform random actions;
+2. fit a fresh ensemble (:mod:`mpo_jax.control.dynamics_model`) on all transitions
+   so far. A transition is one planning step: the observation, the action held for
+   ``R`` env steps, the observation after them and the ``R`` rewards summed. The
+   model's state is ``[obs, r]`` with ``r`` fed as 0, so the member that predicts
+   the state change predicts ``[obs' - obs, r]``: one network gives both;
+3. run ``E`` episodes in which every planning step plans ``H`` steps ahead with
+   MPPI (:func:`mpo_jax.control.mpc.make_mppi`) on the ensemble mean, cost = minus
+   the predicted reward, and applies the first action for ``R`` env steps;
+4. add those transitions (aggregation: the model is refitted where the planner
+   goes) and go to 2.
+
+Each round's episodes are its evaluation: their return is the task's own reward
+summed over the episode (all ``E x P x R`` env steps). An episode is one jitted
+program (planning and env steps fused; the model is an argument, so every round
+reuses it). A task that terminates stops collecting at termination (the rest of the
+episode earns nothing and adds no transitions); the model does not learn
+termination, so the planner does not avoid it: DM Control tasks never terminate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from mpo_jax.control import dynamics_model as dm
+from mpo_jax.control import mpc
+from mpo_jax.control.tasks import ControlProblem
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelBasedRLConfig:
+    """Settings of :func:`run` (all static).
+
+    Attributes:
+      rounds: rounds in all, the random ones included.
+      random_rounds: leading rounds of uniform random actions (>= 1: the first fit needs data).
+      num_envs: ``E`` episodes side by side per round.
+      action_repeat: ``R`` env steps each planned action is held for.
+      episode_length: env steps per episode; None = the task's own time limit.
+      planner: MPPI settings (``horizon`` in planning steps, ``temperature`` in
+        units of summed reward).
+      model: the ensemble's settings; its ``epochs`` is a floor: a fit runs at least
+        ``min_sgd_steps`` minibatch steps (an epoch of few rows is a few steps, and an
+        undertrained model is one the planner exploits).
+      min_sgd_steps: the floor on each fit's minibatch steps per member.
+    """
+
+    rounds: int = 10
+    random_rounds: int = 1
+    num_envs: int = 4
+    action_repeat: int = 4
+    episode_length: int | None = None
+    planner: mpc.MPPIConfig = mpc.MPPIConfig(horizon=25, num_samples=256, temperature=0.5, noise_std=0.5,
+                                             iterations=2, initial_iterations=6)
+    model: dm.ModelConfig = dm.ModelConfig(ensemble_size=3, hidden_sizes=(128, 128), epochs=40)
+    min_sgd_steps: int = 2000
+
+    def __post_init__(self):
+        for name in ("rounds", "random_rounds", "num_envs", "action_repeat", "min_sgd_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"ModelBasedRLConfig.{name}={value!r} is invalid; allowed: an integer >= 1")
+        if self.random_rounds > self.rounds:
+            raise ValueError(f"ModelBasedRLConfig.random_rounds={self.random_rounds} exceeds rounds={self.rounds}; "
+                             "allowed: 1 <= random_rounds <= rounds")
+        if self.episode_length is not None and (isinstance(self.episode_length, bool)
+                                                or not isinstance(self.episode_length, int)
+                                                or self.episode_length < self.action_repeat):
+            raise ValueError(f"ModelBasedRLConfig.episode_length={self.episode_length!r} is invalid; allowed: None "
+                             f"or an integer >= action_repeat ({self.action_repeat})")
+        if not isinstance(self.planner, mpc.MPPIConfig) or self.planner.horizon is None:
+            raise ValueError("ModelBasedRLConfig.planner must be an MPPIConfig with a horizon (planning steps)")
+        if not isinstance(self.model, dm.ModelConfig):
+            raise ValueError(f"ModelBasedRLConfig.model must be a ModelConfig, got {type(self.model).__name__}")
+        if self.model.angle_dims:
+            raise ValueError("ModelBasedRLConfig.model.angle_dims must be empty: the model sees observations, "
+                             "whose angles the tasks already give as (cos, sin)")
+
+
+class Episodes(NamedTuple):
+    """One round's episodes (host arrays).
+
+    Attributes:
+      obs, actions, next_obs, rewards: ``[M, O]``, ``[M, A]``, ``[M, O]``, ``[M]``:
+        the valid planning-step transitions (rewards summed over ``R`` env steps).
+      returns: ``[E]`` each episode's return (the task's reward over all its env steps).
+      env_steps: env steps the round ran (``E x P x R``).
+      plan_cost: ``[E]`` the model's mean plan cost per planning step (NaN for random rounds).
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    next_obs: np.ndarray
+    rewards: np.ndarray
+    returns: np.ndarray
+    env_steps: int
+    plan_cost: np.ndarray
+
+
+class RoundRecord(NamedTuple):
+    """What :func:`run` reports after each round (``on_round``'s argument)."""
+
+    round: int
+    env_steps: int  # cumulative
+    wall_s: float  # since run started (compilation included)
+    returns: np.ndarray  # [E]
+    transitions: int  # model data after this round
+    model_loss: float  # last epoch's normalised squared error of the fit this round used (NaN: random round)
+    plan_cost: float  # mean over envs (NaN: random round)
+
+
+def model_problem(model: dm.DynamicsModel, obs_size: int, action_size: int, low: jax.Array, high: jax.Array,
+                  horizon: int) -> ControlProblem:
+    """The planning problem on a fitted model: state ``[obs, r]`` (``r`` the reward of the step
+    that led there), ``dynamics`` the ensemble mean fed ``[obs, 0]`` and the clipped action,
+    ``cost = -r`` (running and terminal: the plan pays for its ``H`` predicted rewards, the
+    first one from the state it starts in being a constant)."""
+    O = obs_size
+
+    def action(u):
+        return jnp.clip(u, low, high)
+
+    def dynamics(x, u, t):
+        del t
+        z = jnp.concatenate([x[:O], jnp.zeros((1,), x.dtype)])
+        return dm.predict(model, z, action(u))
+
+    return ControlProblem(dynamics=dynamics, cost=lambda x, u, t: -x[O], final_cost=lambda x: -x[O],
+                          x0=jnp.zeros((O + 1,), jnp.float32), horizon=horizon, state_size=O + 1,
+                          action_size=action_size, action=action)
+
+
+def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np.ndarray, high: np.ndarray,
+                  plan: bool) -> Callable:
+    """Builds the jitted ``episodes(model, key) -> (obs, actions, next_obs, rewards, valid, returns,
+    plan_cost)`` of ``E`` envs (leading axes ``[E, P]`` on the transitions).
+
+    ``plan=False``: uniform random actions in the box (``model`` is ignored; pass None).
+    """
+    E, R = config.num_envs, config.action_repeat
+    P = episode_length // R
+    H = int(config.planner.horizon)
+    O, A = int(task.obs_size), int(task.action_size)
+    low_j, high_j = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
+
+    def hold(carry, a):
+        """``R`` env steps under action ``a``; the episode ends (no more reward or data) at termination."""
+        def body(c, _):
+            state, obs, done, total = c
+            new_state, new_obs, r, terminated = task.step(state, a)
+            keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
+            state = jax.tree_util.tree_map(keep, new_state, state)
+            obs = keep(new_obs, obs)
+            total = total + jnp.where(done, 0.0, r)
+            return (state, obs, done | terminated, total), None
+
+        state, obs, done = carry
+        (state, obs, done_after, total), _ = lax.scan(body, (state, obs, done, jnp.zeros((), jnp.float32)), None,
+                                                      length=R)
+        return (state, obs, done_after), total
+
+    def one_env(model, key):
+        k_reset, k_init, k_steps = jax.random.split(key, 3)
+        state, obs = task.reset(k_reset)
+        obs = obs.astype(jnp.float32)
+        keys = jax.random.split(k_steps, P)
+        if plan:
+            problem = model_problem(model, O, A, low_j, high_j, H)
+            controller = mpc.make_mppi(problem, config.planner)
+            x0 = jnp.concatenate([obs, jnp.zeros((1,), jnp.float32)])
+            plan_state = controller.init(x0, jnp.zeros((H, A), jnp.float32), k_init)
+        else:
+            plan_state = None
+
+        def body(carry, k):
+            state, obs, done, plan_state = carry
+            if plan:
+                x = jnp.concatenate([obs, jnp.zeros((1,), jnp.float32)])
+                u, plan_state, info = controller.step(plan_state, x, k)
+                a = jnp.clip(u, low_j, high_j)
+                cost = info.plan_cost
+            else:
+                a = jax.random.uniform(k, (A,), jnp.float32, low_j, high_j)
+                cost = jnp.asarray(jnp.nan, jnp.float32)
+            (state, next_obs, done_after), total = hold((state, obs, done), a)
+            out = (obs, a, next_obs.astype(jnp.float32), total, ~done, cost)
+            return (state, next_obs.astype(jnp.float32), done_after, plan_state), out
+
+        _, (obs_t, a_t, next_t, r_t, valid, costs) = lax.scan(body, (state, obs, jnp.array(False), plan_state), keys)
+        return obs_t, a_t, next_t, r_t, valid, jnp.sum(r_t), jnp.mean(costs)
+
+    @jax.jit
+    def episodes(model, key):
+        return jax.vmap(one_env, in_axes=(None, 0))(model, jax.random.split(key, E))
+
+    return episodes
+
+
+def _collect(episodes_fn, model, key, config: ModelBasedRLConfig, P: int) -> Episodes:
+    obs, a, nxt, r, valid, returns, cost = jax.device_get(episodes_fn(model, key))
+    v = np.asarray(valid, bool).reshape(-1)
+    flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[2:])[v]  # noqa: E731
+    rewards = np.asarray(r, np.float32)
+    if not (np.all(np.isfinite(rewards)) and np.all(np.isfinite(obs)) and np.all(np.isfinite(nxt))):
+        raise FloatingPointError("model-based RL: the task returned a non-finite observation or reward")
+    return Episodes(obs=flat(obs), actions=flat(a), next_obs=flat(nxt), rewards=flat(rewards),
+                    returns=np.asarray(returns, np.float64), env_steps=config.num_envs * P * config.action_repeat,
+                    plan_cost=np.asarray(cost, np.float64))
+
+
+def fit_epochs(config: dm.ModelConfig, rows: int, min_sgd_steps: int) -> int:
+    """The epochs of a fit on ``rows`` transitions: ``config.epochs``, or more where that is
+    fewer than ``min_sgd_steps`` minibatch steps (:func:`dm.fit` pads the rows to a power of
+    two, at least one batch, and makes an epoch of ``padded rows / batch_size`` steps)."""
+    padded = max(config.batch_size, 1 << (rows - 1).bit_length())
+    batches = padded // config.batch_size
+    return max(config.epochs, -(-min_sgd_steps // batches))
+
+
+def fit_model(key: jax.Array, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray,
+              config: dm.ModelConfig) -> tuple[dm.DynamicsModel, dm.FitInfo]:
+    """Fits the ensemble on the augmented states ``[obs, 0] -> [next_obs, reward]``."""
+    zeros = np.zeros((obs.shape[0], 1), np.float32)
+    xs = np.concatenate([obs, zeros], axis=1)
+    next_xs = np.concatenate([next_obs, rewards.reshape(-1, 1)], axis=1)
+    return dm.fit(key, xs, actions, next_xs, config)
+
+
+def run(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), seed: int = 0,
+        on_round: Callable[[RoundRecord], None] | None = None, **task_kwargs) -> list[RoundRecord]:
+    """Runs ``config.rounds`` rounds on ``task_name`` (a :func:`mpo_jax.envs.make_env` name).
+
+    Returns one :class:`RoundRecord` per round (also passed to ``on_round`` as it ends).
+
+    Raises:
+      ValueError: a bad config, an unknown or discrete task, or an episode shorter than
+        ``action_repeat`` (before anything compiles).
+      FloatingPointError: a non-finite observation, reward or model loss.
+    """
+    from mpo_jax.envs import make_env
+
+    if not isinstance(config, ModelBasedRLConfig):
+        raise ValueError(f"config must be a ModelBasedRLConfig, got {type(config).__name__}")
+    env = make_env(task_name, 1, **task_kwargs)
+    if env.spec.discrete:
+        raise ValueError(f"model-based RL plans continuous actions; {task_name} is discrete")
+    task = env.task
+    episode_length = config.episode_length or int(task.default_episode_length)
+    P = episode_length // config.action_repeat
+    if P < 1:
+        raise ValueError(f"episode_length {episode_length} is shorter than action_repeat {config.action_repeat}")
+    low, high = env.spec.action_low, env.spec.action_high
+    random_episodes = make_episodes(task, config, episode_length, low, high, plan=False)
+    planned_episodes = make_episodes(task, config, episode_length, low, high, plan=True)
+
+    start = time.perf_counter()
+    key = jax.random.PRNGKey(seed)
+    data: list[Episodes] = []
+    records: list[RoundRecord] = []
+    env_steps = 0
+    for i in range(config.rounds):
+        key, k_fit, k_run = jax.random.split(key, 3)
+        if i < config.random_rounds:
+            episodes, loss = _collect(random_episodes, None, k_run, config, P), float("nan")
+        else:
+            cat = lambda f: np.concatenate([getattr(d, f) for d in data])  # noqa: E731
+            obs = cat("obs")
+            model_config = dataclasses.replace(
+                config.model, epochs=fit_epochs(config.model, obs.shape[0], config.min_sgd_steps))
+            model, info = fit_model(k_fit, obs, cat("actions"), cat("next_obs"), cat("rewards"), model_config)
+            loss = float(info.losses[-1])
+            if not np.isfinite(loss):
+                raise FloatingPointError(f"model-based RL: the model's fit loss is {loss} in round {i}")
+            episodes = _collect(planned_episodes, model, k_run, config, P)
+        data.append(episodes)
+        env_steps += episodes.env_steps
+        record = RoundRecord(round=i, env_steps=env_steps, wall_s=time.perf_counter() - start,
+                             returns=episodes.returns, transitions=sum(d.obs.shape[0] for d in data),
+                             model_loss=loss, plan_cost=float(np.mean(episodes.plan_cost)))
+        records.append(record)
+        if on_round is not None:
+            on_round(record)
+    return records

@@ -1,0 +1,149 @@
+"""Model-based RL on an env task (learned observation-and-reward model, MPPI): the episode
+bookkeeping against a hand-stepped task, termination, the reward head against the task's own
+reward, learning the builtin pendulum, bad input."""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpo_jax.control import dynamics_model as dm
+from mpo_jax.control import model_based_rl as mbrl
+from mpo_jax.control import mpc
+from mpo_jax.envs import builtin
+
+SMALL = mbrl.ModelBasedRLConfig(rounds=2, num_envs=2, action_repeat=2,
+                                planner=mpc.MPPIConfig(horizon=5, num_samples=8, iterations=1, initial_iterations=1),
+                                model=dm.ModelConfig(ensemble_size=2, hidden_sizes=(16,), epochs=2))
+
+
+def test_random_episodes_match_the_task_stepped_by_hand():
+    task = builtin.Pendulum(episode_length=10)
+    low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
+    episodes = mbrl.make_episodes(task, SMALL, 10, low, high, plan=False)
+    key = jax.random.PRNGKey(3)
+    obs, actions, next_obs, rewards, valid, returns, _ = jax.device_get(episodes(None, key))
+    assert obs.shape == (2, 5, 3) and actions.shape == (2, 5, 1) and valid.all()
+    for e, k in enumerate(jax.random.split(key, 2)):
+        k_reset, _, _ = jax.random.split(k, 3)
+        state, o = task.reset(k_reset)
+        total = 0.0
+        for p in range(5):
+            np.testing.assert_allclose(obs[e, p], o, atol=1e-6)
+            step_reward = 0.0
+            for _ in range(2):  # the action is held for action_repeat env steps
+                state, o, r, _ = task.step(state, jnp.asarray(actions[e, p]))
+                step_reward += float(r)
+            np.testing.assert_allclose(next_obs[e, p], o, atol=1e-6)
+            np.testing.assert_allclose(rewards[e, p], step_reward, rtol=1e-5)
+            total += step_reward
+        np.testing.assert_allclose(returns[e], total, rtol=1e-5)
+    assert np.all(np.abs(actions) <= 1.0)
+
+
+class _LineState(NamedTuple):
+    x: jax.Array
+
+
+class _Line:
+    """x <- x + a, reward 1 a step, terminates once x > 2.5; the action box is {1} (so x = 1, 2, 3, ...)."""
+
+    name, obs_size, action_size = "test:line", 1, 1
+
+    def reset(self, key):
+        return _LineState(jnp.zeros(())), jnp.zeros((1,))
+
+    def step(self, state, action):
+        x = state.x + action[0]
+        return _LineState(x), x[None], jnp.ones(()), x > 2.5
+
+
+def test_an_episode_stops_collecting_at_termination():
+    config = SMALL
+    one = np.array([1.0], np.float32)
+    episodes = mbrl.make_episodes(_Line(), config, 6, one, one, plan=False)
+    obs, actions, next_obs, rewards, valid, returns, _ = jax.device_get(episodes(None, jax.random.PRNGKey(0)))
+    # planning step 0: x 1, 2 (reward 2); step 1: x = 3 terminates (its reward counts, the held
+    # action's second env step does not); step 2: nothing.
+    np.testing.assert_array_equal(valid[0], [True, True, False])
+    np.testing.assert_allclose(rewards[0], [2.0, 1.0, 0.0])
+    np.testing.assert_allclose(next_obs[0, :2, 0], [2.0, 3.0])
+    np.testing.assert_allclose(returns, [3.0, 3.0])
+
+
+def test_the_fitted_model_predicts_the_tasks_reward_and_next_observation():
+    task = builtin.Pendulum()
+    low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
+    config = mbrl.ModelBasedRLConfig(num_envs=16, action_repeat=1)
+    obs, actions, next_obs, rewards, valid, _, _ = jax.device_get(
+        mbrl.make_episodes(task, config, 200, low, high, plan=False)(None, jax.random.PRNGKey(0)))
+    flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
+    model, info = mbrl.fit_model(jax.random.PRNGKey(1), flat(obs), flat(actions), flat(next_obs), flat(rewards),
+                                 dm.ModelConfig(hidden_sizes=(64, 64), epochs=30))
+    problem = mbrl.model_problem(model, 3, 1, jnp.asarray(low), jnp.asarray(high), horizon=5)
+    # Held-out states inside what random actions visit (they tilt it at most ~50 degrees from
+    # hanging down); the task's own step is the reference (reward in [0, 1]).
+    state = builtin.PendulumState(theta=jnp.linspace(2.6, 3.7, 32), theta_dot=jnp.linspace(-1.0, 1.0, 32))
+    us = jnp.linspace(-1.0, 1.0, 32)[:, None]
+    _, true_next, true_r, _ = jax.vmap(task.step)(state, us)
+    x = jnp.concatenate([jax.vmap(task.observe)(state), jnp.zeros((32, 1))], axis=1)
+    pred = jax.vmap(lambda x, u: problem.dynamics(x, u, 0))(x, us)
+    assert float(jnp.max(jnp.abs(pred[:, 3] - true_r))) < 0.01  # measured 0.002
+    assert float(jnp.max(jnp.abs(pred[:, :3] - true_next))) < 0.05  # measured 0.026
+    # The cost of a state is minus the reward that led there.
+    np.testing.assert_allclose(jax.vmap(lambda x, u: problem.cost(x, u, 0))(pred, us), -pred[:, 3])
+
+
+@pytest.mark.slow
+def test_planning_on_the_learnt_model_swings_the_pendulum_up():
+    config = mbrl.ModelBasedRLConfig(
+        rounds=4, num_envs=4, action_repeat=2,
+        planner=mpc.MPPIConfig(horizon=25, num_samples=64, temperature=0.5, noise_std=0.5, iterations=2,
+                               initial_iterations=6),
+        model=dm.ModelConfig(ensemble_size=2, hidden_sizes=(64, 64), epochs=40))
+    records = mbrl.run("builtin:pendulum", config, seed=0)
+    assert [r.env_steps for r in records] == [800, 1600, 2400, 3200]
+    assert [r.transitions for r in records] == [400, 800, 1200, 1600]
+    assert np.isnan(records[0].model_loss) and all(np.isfinite(r.model_loss) for r in records[1:])
+    # Uniform random actions score 2.8 +- 1.9 a 200-step episode, the energy-pumping + PD hand
+    # controller 147 (tests/envs/test_builtin_tasks.py). Measured: round means 6, 80, 122, 87
+    # (seeds 1, 2: best rounds 130, 101).
+    means = [float(np.mean(r.returns)) for r in records]
+    assert means[0] < 15, means
+    assert max(means[1:]) > 90, means
+
+
+def test_a_fit_of_few_rows_gets_more_epochs():
+    config = dm.ModelConfig(batch_size=256, epochs=40)
+    # dm.fit pads 400 rows to 512: 2 minibatches an epoch, so 1000 epochs for 2000 steps.
+    assert mbrl.fit_epochs(config, 400, 2000) == 1000
+    assert mbrl.fit_epochs(config, 100, 2000) == 2000  # one (padded) batch an epoch
+    assert mbrl.fit_epochs(config, 100_000, 2000) == 40  # 512 batches an epoch: the floor does not bind
+
+
+def test_bad_input_is_refused_before_anything_compiles():
+    with pytest.raises(ValueError, match="random_rounds=3 exceeds rounds=2"):
+        mbrl.ModelBasedRLConfig(rounds=2, random_rounds=3)
+    with pytest.raises(ValueError, match="episode_length=2 is invalid"):
+        mbrl.ModelBasedRLConfig(action_repeat=4, episode_length=2)
+    with pytest.raises(ValueError, match="planner must be an MPPIConfig with a horizon"):
+        mbrl.ModelBasedRLConfig(planner=mpc.MPPIConfig())
+    with pytest.raises(ValueError, match="builtin:catch is discrete"):
+        mbrl.run("builtin:catch", SMALL)
+    with pytest.raises(ValueError, match="unknown"):
+        mbrl.run("builtin:no_such_task", SMALL)
+
+
+class _Broken(_Line):
+    def step(self, state, action):
+        s, o, r, t = super().step(state, action)
+        return s, o, jnp.where(s.x > 1.5, jnp.nan, r), jnp.zeros((), bool)
+
+
+def test_a_non_finite_reward_is_reported():
+    one = np.array([1.0], np.float32)
+    episodes = mbrl.make_episodes(_Broken(), SMALL, 6, one, one, plan=False)
+    with pytest.raises(FloatingPointError, match="non-finite observation or reward"):
+        mbrl._collect(episodes, None, jax.random.PRNGKey(0), SMALL, 3)
