@@ -1,6 +1,7 @@
 """``mpo-jax control``: trajectory optimisation runs (iLQR, LQR with fitted local models,
 guided policy search, DAgger and PLATO with iLQR experts, DAgger with an MPC expert) and receding-horizon control
-(iLQR-MPC, MPPI), and iLQR-MPC on a learned dynamics model (mbmpc).
+(iLQR-MPC, MPPI), iLQR-MPC on a learned dynamics model (mbmpc), and model-based RL on any
+environment task (mbrl).
 
 A run directory holds ``config.json``, ``metrics.jsonl`` (one record per
 iteration: ``control/cost`` and the method's own diagnostics), ``cost_curve.png``
@@ -36,6 +37,15 @@ runs iLQR-MPC planning ``--horizon`` steps on the model against the task from
 ``--conditions`` starts and refits on all transitions so far; one record per round
 (``control/cost`` the mean total cost of the round's closed loops, ``env_steps`` the
 transitions the model was fitted on plus the round's own).
+
+``mbrl`` (:mod:`mpo_jax.control.model_based_rl`) runs on any ``--env`` of ``mpo-jax
+list-envs`` with continuous actions (``dmc:CartpoleSwingup``, ``brax:...``, ``builtin:...``):
+for ``--iterations`` rounds, ``--conditions`` episodes side by side, the first round at
+random and every later one planning ``--plan-horizon`` steps of ``--action-repeat`` env steps
+with MPPI (``--samples`` plans an update) on an ensemble model of observations and rewards
+refitted to all transitions so far. One record per round: ``eval/return_mean`` (and min / max)
+of the round's episodes, ``control/cost`` its negative, ``env_steps`` so far and
+``train/wall_s``, the model's ``control/model_loss`` and ``control/plan_cost`` once it plans.
 """
 
 from __future__ import annotations
@@ -51,7 +61,8 @@ from mpo_jax.runs.errors import EXIT_NAN, EXIT_OK, UsageError
 from mpo_jax.runs.metrics import MetricsWriter, first_non_finite
 from mpo_jax.runs.run_dir import RunPaths, check_new_run_dir, claim_run_dir, default_run_dir, versions, write_json
 
-METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato", "mpc", "mppi", "mbmpc")
+METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato", "mpc", "mppi", "mbmpc", "mbrl")
+ENV_METHODS = ("mbrl",)  # methods on an environment task of mpo_jax.envs (any make_env name), not a control problem
 FRESH_STARTS = 8  # dagger: starts besides the conditions its summary compares learner and expert on
 VALIDATION_STARTS = 8  # dagger --keep best: starts (neither conditions nor fresh) the kept iteration is chosen on
 KEEPS = ("last", "best")
@@ -123,12 +134,29 @@ class ControlRunConfig:
     sgd_steps: int = 300  # dagger, plato: Adam steps per iteration
     beta_decay: float = 0.5  # dagger: the expert's probability in iteration k is beta_decay^k
     initial_state_std: float = 0.05  # dagger, plato: std of each rollout's start around its condition
+    action_repeat: int = 8  # mbrl: env steps each planned action is held for
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise UsageError(f"unknown method {self.method!r}; allowed: {', '.join(METHODS)}")
-        if self.env not in TASKS:
-            raise UsageError(f"control task {self.env!r} is not available; allowed: {', '.join(TASKS)}")
+        if self.method in ENV_METHODS:
+            from mpo_jax.envs import check_task
+
+            if "," in self.env:
+                raise UsageError(f"--method {self.method} runs one task, got {self.env!r}")
+
+            try:
+                check_task(self.env)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
+            from mpo_jax.envs.builtin import BUILTIN_TASKS
+
+            name = self.env.split(":", 1)[1] if self.env.startswith("builtin:") else None
+            if name in BUILTIN_TASKS and getattr(BUILTIN_TASKS[name], "discrete", False):
+                raise UsageError(f"model-based RL plans continuous actions; {self.env} is discrete")
+        elif self.env not in TASKS:
+            raise UsageError(f"control task {self.env!r} is not available; allowed: {', '.join(TASKS)}"
+                             f" (--method mbrl: any task of mpo-jax list-envs)")
         if self.num_samples is None:
             object.__setattr__(self, "num_samples", default_num_samples(self.method))
         if self.conditions is None:
@@ -190,6 +218,11 @@ class ControlRunConfig:
                 model_based_config(self)
             except ValueError as e:
                 raise UsageError(str(e)) from None
+        if self.method == "mbrl":
+            try:
+                model_based_rl_config(self)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
 
 
 def default_num_samples(method: str) -> int:
@@ -215,6 +248,10 @@ def default_num_samples(method: str) -> int:
         from mpo_jax.control.model_based_mpc import ModelBasedMPCConfig
 
         return ModelBasedMPCConfig().random_rollouts
+    if method == "mbrl":
+        from mpo_jax.control.model_based_rl import ModelBasedRLConfig
+
+        return ModelBasedRLConfig().planner.num_samples
     return 1
 
 
@@ -228,6 +265,43 @@ def model_based_config(config: ControlRunConfig):
         rounds=config.iterations, random_rollouts=config.num_samples, starts=config.conditions,
         initial_state_std=config.condition_spread, mpc=mpc.MPCConfig(horizon=config.horizon),
         model=dynamics_model.ModelConfig(angle_dims=ANGLE_DIMS.get(config.env, ())))
+
+
+def model_based_rl_config(config: ControlRunConfig):
+    """The :class:`mpo_jax.control.model_based_rl.ModelBasedRLConfig` of an ``mbrl`` run: its library
+    defaults but for the rounds (``--iterations``), episodes per round (``--conditions``), action
+    repeat, MPPI samples (``--samples``) and planning horizon (``--plan-horizon``)."""
+    from mpo_jax.control import model_based_rl
+
+    default = model_based_rl.ModelBasedRLConfig()
+    planner = dataclasses.replace(default.planner, num_samples=config.num_samples,
+                                  horizon=config.plan_horizon or default.planner.horizon)
+    return dataclasses.replace(default, rounds=config.iterations, num_envs=config.conditions,
+                               action_repeat=config.action_repeat, planner=planner)
+
+
+def _mbrl_records(config: ControlRunConfig):
+    import numpy as np
+
+    from mpo_jax.control import model_based_rl
+
+    last = None
+    try:
+        for r in model_based_rl.iterate(config.env, model_based_rl_config(config), seed=config.seed):
+            last = r
+            mean = float(np.mean(r.returns))
+            record = {"env_steps": r.env_steps, "iteration": r.round + 1, "control/cost": -mean,
+                      "eval/return_mean": mean, "eval/return_min": float(np.min(r.returns)),
+                      "eval/return_max": float(np.max(r.returns)), "train/wall_s": r.wall_s,
+                      "control/dataset_size": float(r.transitions)}
+            if r.round >= model_based_rl_config(config).random_rounds:  # a round that planned on a model
+                record.update({"control/model_loss": r.model_loss, "control/plan_cost": r.plan_cost})
+            yield record
+    except ValueError as e:  # the task (discrete, too short an episode): refused before compiling
+        raise UsageError(str(e)) from None
+    if last is not None:
+        yield {"summary": {"rounds": config.iterations, "wall_s_including_compile": last.wall_s,
+                           "env_steps": last.env_steps, "returns_last_round": [float(x) for x in last.returns]}}
 
 
 def dagger_config(config: ControlRunConfig):
@@ -560,7 +634,7 @@ def run_control(config: ControlRunConfig, out: str | None = None, quiet: bool = 
     summary: dict[str, Any] = {"status": "done"}
     generator = {"ilqr": _ilqr_records, "lqr-flm": _lqr_flm_records, "gps": _gps_records,
                  "dagger": _dagger_records, "plato": _dagger_records, "mpc": _receding_records,
-                 "mppi": _receding_records, "mbmpc": _mbmpc_records}[config.method](config)
+                 "mppi": _receding_records, "mbmpc": _mbmpc_records, "mbrl": _mbrl_records}[config.method](config)
     # The closed loop has a record per control step: print about 20 of them.
     print_every = max(1, config.iterations // 20) if config.method in RECEDING else 1
     exit_code = EXIT_OK

@@ -152,31 +152,38 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("control", help="trajectory optimisation: iLQR, LQR with fitted local models (LQR-FLM), "
                        "guided policy search (GPS: a neural policy trained from LQR-FLM's local controllers), "
                        "DAgger or PLATO (a neural policy imitating iLQR experts), iLQR-MPC or MPPI, iLQR-MPC on a "
-                       "learned dynamics model (mbmpc)")
-    c.add_argument("--method", default="ilqr", help="ilqr, lqr-flm, gps, dagger, plato, mpc, mppi or mbmpc")
+                       "learned dynamics model (mbmpc), model-based RL with MPPI on a learned model of an env "
+                       "task (mbrl)")
+    c.add_argument("--method", default="ilqr", help="ilqr, lqr-flm, gps, dagger, plato, mpc, mppi, mbmpc or mbrl")
     c.add_argument("--env", default="builtin:pendulum",
                    help="builtin:pendulum, builtin:cartpole_swingup, builtin:point_mass, "
-                        "mjx:pendulum or mjx:cartpole_swingup (MuJoCo MJX dynamics)")
-    c.add_argument("--iterations", type=_count, default=50, metavar="N")
-    c.add_argument("--horizon", type=_count, default=100, metavar="T")
+                        "mjx:pendulum or mjx:cartpole_swingup (MuJoCo MJX dynamics); mbrl: any continuous-action "
+                        "task of list-envs (e.g. dmc:CartpoleSwingup)")
+    c.add_argument("--iterations", type=_count, default=50, metavar="N", help="iterations; mbrl: rounds")
+    c.add_argument("--horizon", type=_count, default=None, metavar="T",
+                   help="the problem's horizon (default 100; not for mbrl, whose episodes are the task's own)")
+    c.add_argument("--action-repeat", type=_count, default=None, metavar="R",
+                   help="mbrl: env steps each planned action is held for (default 8)")
     c.add_argument("--seed", type=_count, default=0, metavar="S")
     # None = not given: a method's options are refused with another method rather than ignored.
     c.add_argument("--epsilon", type=float, default=None,
                    help="lqr-flm, gps: KL bound per iteration and local controller (default 1.0)")
     c.add_argument("--samples", type=_count, default=None, metavar="N",
                    help="lqr-flm, gps, dagger, plato: rollouts per iteration (per condition but for lqr-flm); "
-                        "mppi: sampled plans per control step; mbmpc: random rollouts before the first model fit "
-                        "(default: the method's config, lqr-flm 8, gps 5, dagger/plato 4, mppi 128, mbmpc 16)")
+                        "mppi, mbrl: sampled plans per update; mbmpc: random rollouts before the first model fit "
+                        "(default: the method's config, lqr-flm 8, gps 5, dagger/plato 4, mppi 128, mbmpc 16, "
+                        "mbrl 256)")
     c.add_argument("--fixed-epsilon", action="store_true", default=None, help="lqr-flm: do not adapt the KL bound")
     c.add_argument("--conditions", type=_count, default=None, metavar="M",
                    help="gps, dagger, plato: initial states the policy is trained from (default 4); mpc, mppi: "
                         "starts controlled as one vmapped batch (default 1); mbmpc: closed-loop starts per round "
-                        "(default 4)")
+                        "(default 4); mbrl: episodes side by side per round (default 4)")
     c.add_argument("--expert", default=None, choices=("ilqr", "mpc"),
                    help="dagger: the expert labelling the visited states: ilqr (one iLQR controller per "
                         "condition, the default) or mpc (receding-horizon iLQR re-planning from every state)")
     c.add_argument("--plan-horizon", type=_count, default=None, metavar="H",
-                   help="dagger --expert mpc: the MPC expert's planning horizon (default: --horizon)")
+                   help="dagger --expert mpc: the MPC expert's planning horizon (default: --horizon); mbrl: "
+                        "MPPI's horizon in planning steps of --action-repeat env steps (default 15)")
     c.add_argument("--plan-iterations", type=_count, default=None, metavar="N",
                    help="dagger --expert mpc: iLQR iterations per control step (default 2)")
     c.add_argument("--plan-restarts", type=_count, default=None, metavar="R",
@@ -453,13 +460,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             # left to ControlRunConfig, which lists the methods).
             options = [("--epsilon", "epsilon", args.epsilon, ("lqr-flm", "gps")),
                        ("--samples", "num_samples", args.samples,
-                        ("lqr-flm", "gps", "dagger", "plato", "mppi", "mbmpc")),
+                        ("lqr-flm", "gps", "dagger", "plato", "mppi", "mbmpc", "mbrl")),
                        ("--fixed-epsilon", "adapt_epsilon", None if args.fixed_epsilon is None else False,
                         ("lqr-flm",)),
                        ("--conditions", "conditions", args.conditions,
-                        ("gps", "dagger", "plato", "mpc", "mppi", "mbmpc")),
+                        ("gps", "dagger", "plato", "mpc", "mppi", "mbmpc", "mbrl")),
+                       ("--horizon", "horizon", args.horizon, tuple(m for m in METHODS if m != "mbrl")),
+                       ("--action-repeat", "action_repeat", args.action_repeat, ("mbrl",)),
                        ("--expert", "expert", args.expert, ("dagger",)),
-                       ("--plan-horizon", "plan_horizon", args.plan_horizon, ("dagger",)),
+                       ("--plan-horizon", "plan_horizon", args.plan_horizon, ("dagger", "mbrl")),
                        ("--plan-iterations", "plan_iterations", args.plan_iterations, ("dagger",)),
                        ("--plan-restarts", "plan_restarts", args.plan_restarts, ("dagger", "mpc")),
                        ("--cold-plans", "warm_start", None if args.cold_plans is None else False, ("dagger",)),
@@ -480,8 +489,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if refused:
                 flags = ", ".join(f"{flag} ({'/'.join(methods)} only)" for flag, _, _, methods in refused)
                 raise UsageError(f"{flags}: not an option of --method {args.method}")
-            config = ControlRunConfig(method=args.method, env=args.env, iterations=args.iterations,
-                                      horizon=args.horizon, seed=args.seed,
+            config = ControlRunConfig(method=args.method, env=args.env, iterations=args.iterations, seed=args.seed,
                                       **{field: value for _, field, value, _ in given})
             return run_control(config, out=args.out)
         if args.command == "sweep":

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Callable, NamedTuple
+from typing import Callable, Iterator, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -254,6 +254,15 @@ def run(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), seed:
         ``action_repeat`` (before anything compiles).
       FloatingPointError: a non-finite observation, reward or model loss.
     """
+    records = []
+    for record in iterate(task_name, config, seed, **task_kwargs):
+        yield record
+
+
+def iterate(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), seed: int = 0,
+            **task_kwargs) -> Iterator[RoundRecord]:
+    """:func:`run` as a generator: yields each round's :class:`RoundRecord` as it ends (the
+    checks run at the first ``next``, before anything compiles)."""
     from mpo_jax.envs import make_env
 
     if not isinstance(config, ModelBasedRLConfig):
@@ -273,7 +282,6 @@ def run(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), seed:
     start = time.perf_counter()
     key = jax.random.PRNGKey(seed)
     data: list[Episodes] = []
-    records: list[RoundRecord] = []
     env_steps = 0
     for i in range(config.rounds):
         key, k_fit, k_run = jax.random.split(key, 3)
@@ -294,7 +302,4 @@ def run(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), seed:
         record = RoundRecord(round=i, env_steps=env_steps, wall_s=time.perf_counter() - start,
                              returns=episodes.returns, transitions=sum(d.obs.shape[0] for d in data),
                              model_loss=loss, plan_cost=float(np.mean(episodes.plan_cost)))
-        records.append(record)
-        if on_round is not None:
-            on_round(record)
-    return records
+        yield record

@@ -164,6 +164,23 @@ def test_model_based_mpc_through_the_cli(tmp_path, capsys):
     assert config["method"] == "mbmpc" and config["num_samples"] == 3 and config["conditions"] == 1
 
 
+def test_model_based_rl_through_the_cli(tmp_path, capsys):
+    run = tmp_path / "mbrl"
+    assert main(["control", "--method", "mbrl", "--env", "builtin:pendulum", "--iterations", "2", "--conditions", "2",
+                 "--action-repeat", "4", "--plan-horizon", "5", "--samples", "8", "--out", str(run)]) == 0
+    records = _records(run)
+    # 2 episodes of the pendulum's 200 env steps a round; 50 planning steps of 4 env steps each.
+    assert [r["env_steps"] for r in records] == [400, 800]
+    assert [r["control/dataset_size"] for r in records] == [100, 200]
+    for r in records:
+        assert r["control/cost"] == -r["eval/return_mean"]
+        assert r["eval/return_min"] <= r["eval/return_mean"] <= r["eval/return_max"]
+    assert "control/model_loss" not in records[0] and math.isfinite(records[1]["control/model_loss"])
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "done" and summary["env_steps"] == 800
+    assert len(summary["returns_last_round"]) == 2
+
+
 def test_receding_horizon_options_are_checked_before_compiling():
     from mpo_jax.cli.control import ControlRunConfig
     from mpo_jax.runs.errors import UsageError
@@ -194,15 +211,15 @@ def test_receding_horizon_options_are_checked_before_compiling():
     (["control", "--method", "lqr-flm", "--horizon", "1", "--samples", "2"],
      "samples x horizon = 2 x 1 transitions are fewer than the 4 mixture components"),
     (["control", "--samples", "4", "--fixed-epsilon"],
-     "--samples (lqr-flm/gps/dagger/plato/mppi/mbmpc only), --fixed-epsilon (lqr-flm only): not an option of "
+     "--samples (lqr-flm/gps/dagger/plato/mppi/mbmpc/mbrl only), --fixed-epsilon (lqr-flm only): not an option of "
      "--method ilqr"),
     (["control", "--method", "lqr-flm", "--conditions", "3"],
-     "--conditions (gps/dagger/plato/mpc/mppi/mbmpc only): not an option of --method lqr-flm"),
+     "--conditions (gps/dagger/plato/mpc/mppi/mbmpc/mbrl only): not an option of --method lqr-flm"),
     (["control", "--method", "dagger", "--epsilon", "0.5"],
      "--epsilon (lqr-flm/gps only): not an option of --method dagger"),
     (["control", "--method", "plato", "--expert", "mpc"], "--expert (dagger only): not an option of --method plato"),
     (["control", "--method", "mpc", "--plan-horizon", "10"],
-     "--plan-horizon (dagger only): not an option of --method mpc"),
+     "--plan-horizon (dagger/mbrl only): not an option of --method mpc"),
     (["control", "--method", "gps", "--angle-inputs"], "--angle-inputs (dagger/plato only): not an option of"),
     (["control", "--method", "dagger", "--beta-decay", "2"], "beta_decay must be in [0, 1]"),
     (["control", "--method", "dagger", "--expert", "mpc", "--compare-plans"],
@@ -233,6 +250,15 @@ def test_receding_horizon_options_are_checked_before_compiling():
     (["control", "--method", "mpc", "--plan-restarts", "-1"], "plan_restarts=-1 is invalid; allowed: an integer >= 0"),
     (["control", "--method", "dagger", "--plan-restarts", "1"],
      "--plan-restarts is for --method mpc and --method dagger --expert mpc only"),
+    (["control", "--method", "mbrl", "--horizon", "30"],
+     "--horizon (ilqr/lqr-flm/gps/dagger/plato/mpc/mppi/mbmpc only): not an option of --method mbrl"),
+    (["control", "--method", "ilqr", "--action-repeat", "2"], "--action-repeat (mbrl only): not an option of"),
+    (["control", "--method", "mbrl", "--env", "builtin:catch"],
+     "model-based RL plans continuous actions; builtin:catch is discrete"),
+    (["control", "--method", "mbrl", "--env", "dmc:NoSuchTask"], "unknown dmc task 'NoSuchTask'"),
+    (["control", "--method", "mbrl", "--samples", "1"], "MPPIConfig"),
+    (["control", "--method", "ilqr", "--env", "dmc:CartpoleSwingup"],
+     "control task 'dmc:CartpoleSwingup' is not available"),
 ])
 def test_bad_control_input_exits_2(argv, message, capsys, tmp_path):
     out = tmp_path / "run"
