@@ -68,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hidden", default="128,128")
     p.add_argument("--epochs", type=int, default=40)
     p.add_argument("--min-sgd-steps", type=int, default=2000, help="floor on each fit's minibatch steps")
+    p.add_argument("--disagreement-penalty", type=float, default=0.0,
+                   help="reward units off a planned step per unit of the ensemble's disagreement")
     p.add_argument("--card", default=None, help="the card column (default: from the JAX device)")
     p.add_argument("--commit", default=None, help="the commit column (default: git rev-parse --short HEAD)")
     p.add_argument("--out", default=None, help="CSV file of the rows (rewritten after every round)")
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
                                    noise_std=args.noise_std, iterations=args.iterations),
             model=dm.ModelConfig(ensemble_size=args.ensemble, hidden_sizes=_ints(args.hidden, "--hidden"),
                                  epochs=args.epochs),
-            min_sgd_steps=args.min_sgd_steps)
+            min_sgd_steps=args.min_sgd_steps, disagreement_penalty=args.disagreement_penalty)
     except ValueError as e:
         raise SystemExit(f"mbrl: {e}")
     card, commit = args.card or _card(), args.commit or _commit()

@@ -60,6 +60,8 @@ class ModelBasedRLConfig:
         ``min_sgd_steps`` minibatch steps (an epoch of few rows is a few steps, and an
         undertrained model is one the planner exploits).
       min_sgd_steps: the floor on each fit's minibatch steps per member.
+      disagreement_penalty: reward units taken off a predicted step per unit of the members'
+        disagreement (:func:`model_problem`); 0 plans on the ensemble mean alone.
     """
 
     rounds: int = 10
@@ -71,6 +73,7 @@ class ModelBasedRLConfig:
                                              iterations=2, initial_iterations=6)
     model: dm.ModelConfig = dm.ModelConfig(ensemble_size=3, hidden_sizes=(128, 128), epochs=40)
     min_sgd_steps: int = 2000
+    disagreement_penalty: float = 0.0
 
     def __post_init__(self):
         for name in ("rounds", "random_rounds", "num_envs", "action_repeat", "min_sgd_steps"):
@@ -85,6 +88,10 @@ class ModelBasedRLConfig:
                                                 or self.episode_length < self.action_repeat):
             raise ValueError(f"ModelBasedRLConfig.episode_length={self.episode_length!r} is invalid; allowed: None "
                              f"or an integer >= action_repeat ({self.action_repeat})")
+        if not (isinstance(self.disagreement_penalty, (int, float)) and np.isfinite(self.disagreement_penalty)
+                and self.disagreement_penalty >= 0):
+            raise ValueError(f"ModelBasedRLConfig.disagreement_penalty={self.disagreement_penalty!r} is invalid; "
+                             "allowed: finite and >= 0")
         if not isinstance(self.planner, mpc.MPPIConfig) or self.planner.horizon is None:
             raise ValueError("ModelBasedRLConfig.planner must be an MPPIConfig with a horizon (planning steps)")
         if not isinstance(self.model, dm.ModelConfig):
@@ -127,12 +134,18 @@ class RoundRecord(NamedTuple):
 
 
 def model_problem(model: dm.DynamicsModel, obs_size: int, action_size: int, low: jax.Array, high: jax.Array,
-                  horizon: int) -> ControlProblem:
+                  horizon: int, disagreement_penalty: float = 0.0) -> ControlProblem:
     """The planning problem on a fitted model: state ``[obs, r]`` (``r`` the reward of the step
     that led there), ``dynamics`` the ensemble mean fed ``[obs, 0]`` and the clipped action,
     ``cost = -r`` (running and terminal: the plan pays for its ``H`` predicted rewards, the
-    first one from the state it starts in being a constant)."""
+    first one from the state it starts in being a constant).
+
+    ``disagreement_penalty`` ``k > 0`` plans pessimistically: ``r`` is the mean predicted reward
+    minus ``k`` times the members' disagreement on the next observation (the root mean over
+    observation dimensions of the members' variance, each in units of the data's std of that
+    dimension's change), so plans avoid where the model does not know."""
     O = obs_size
+    k = float(disagreement_penalty)
 
     def action(u):
         return jnp.clip(u, low, high)
@@ -140,7 +153,12 @@ def model_problem(model: dm.DynamicsModel, obs_size: int, action_size: int, low:
     def dynamics(x, u, t):
         del t
         z = jnp.concatenate([x[:O], jnp.zeros((1,), x.dtype)])
-        return dm.predict(model, z, action(u))
+        if k == 0.0:
+            return dm.predict(model, z, action(u))
+        members = dm.predict_members(model, z, action(u))
+        mean = jnp.mean(members, axis=0)
+        spread = jnp.sqrt(jnp.mean(jnp.var(members[:, :O], axis=0) / jnp.square(model.out_std[:O])))
+        return mean.at[O].add(-k * spread)
 
     return ControlProblem(dynamics=dynamics, cost=lambda x, u, t: -x[O], final_cost=lambda x: -x[O],
                           x0=jnp.zeros((O + 1,), jnp.float32), horizon=horizon, state_size=O + 1,
@@ -182,7 +200,7 @@ def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np
         obs = obs.astype(jnp.float32)
         keys = jax.random.split(k_steps, P)
         if plan:
-            problem = model_problem(model, O, A, low_j, high_j, H)
+            problem = model_problem(model, O, A, low_j, high_j, H, config.disagreement_penalty)
             controller = mpc.make_mppi(problem, config.planner)
             x0 = jnp.concatenate([obs, jnp.zeros((1,), jnp.float32)])
             plan_state = controller.init(x0, jnp.zeros((H, A), jnp.float32), k_init)
@@ -256,7 +274,10 @@ def run(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), seed:
     """
     records = []
     for record in iterate(task_name, config, seed, **task_kwargs):
-        yield record
+        records.append(record)
+        if on_round is not None:
+            on_round(record)
+    return records
 
 
 def iterate(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), seed: int = 0,

@@ -96,6 +96,26 @@ def test_the_fitted_model_predicts_the_tasks_reward_and_next_observation():
     np.testing.assert_allclose(jax.vmap(lambda x, u: problem.cost(x, u, 0))(pred, us), -pred[:, 3])
 
 
+def test_the_disagreement_penalty_takes_the_members_spread_off_the_predicted_reward():
+    # Two members without weights: each predicts x + out_std * b_e (no hidden layer, zero output and
+    # skip weights), so the numbers below are the whole model.
+    b = np.array([[0.1, -0.2, 0.5], [0.3, 0.2, 0.1]], np.float32)  # [members, obs 2 + reward]
+    out_std = np.array([1.0, 2.0, 1.0], np.float32)
+    params = [(jnp.zeros((2, 4, 3)), jnp.asarray(b)), (jnp.zeros((2, 4, 3)), jnp.zeros((2, 0)))]
+    model = dm.DynamicsModel(params=params, in_mean=jnp.zeros(4), in_std=jnp.ones(4), out_mean=jnp.zeros(3),
+                             out_std=jnp.asarray(out_std), residual_cov=jnp.zeros((3, 3)))
+    x, u = jnp.array([0.5, -1.0, 7.0]), jnp.array([0.2])  # the reward slot (7) is not an input
+    members = np.array([0.5, -1.0, 0.0]) + out_std * b
+    spread = np.sqrt(np.mean(np.var(members[:, :2], axis=0) / out_std[:2] ** 2))  # 0.1 and 0.2: sqrt(0.025)
+    for k in (0.0, 3.0):
+        problem = mbrl.model_problem(model, 2, 1, jnp.array([-1.0]), jnp.array([1.0]), 5, disagreement_penalty=k)
+        pred = np.asarray(problem.dynamics(x, u, 0))
+        np.testing.assert_allclose(pred[:2], members[:, :2].mean(axis=0), rtol=1e-6)
+        np.testing.assert_allclose(pred[2], members[:, 2].mean() - k * spread, rtol=1e-6)
+    with pytest.raises(ValueError, match="disagreement_penalty=-1 is invalid"):
+        mbrl.ModelBasedRLConfig(disagreement_penalty=-1)
+
+
 @pytest.mark.slow
 def test_planning_on_the_learnt_model_swings_the_pendulum_up():
     config = mbrl.ModelBasedRLConfig(
