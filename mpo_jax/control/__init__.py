@@ -22,12 +22,14 @@ Modules:
                        all transitions, usable as a problem's differentiable dynamics.
   ``model_based_mpc``  iLQR-MPC planning on that model against the plant, the visited
                        transitions aggregated and the model refitted each round.
+  ``model_based_rl``   model-based RL on an env task of ``mpo_jax.envs``: an ensemble
+                       model of observations and rewards, MPPI on it, data aggregation.
 """
 
 import importlib as _importlib
 
 _SUBMODULES = ("lqr", "ilqr", "linear_gaussian", "kl_lqr", "lqr_flm", "gps", "dagger", "tasks", "mjx_tasks", "mpc",
-               "dynamics_model", "model_based_mpc")
+               "dynamics_model", "model_based_mpc", "model_based_rl")
 __all__ = list(_SUBMODULES)
 
 
