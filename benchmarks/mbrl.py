@@ -10,6 +10,11 @@ round's row holds the mean return of its episodes (the task's reward over each w
 the env steps so far and the seconds since the seed's run started (compilation included). Rows
 are written as each round ends (``--out`` rewritten), so a run cut short keeps what it
 reached. ``algo`` is ``mbrl``.
+
+``--distill N`` then runs N DAgger iterations with the planner (on the last round's model) as the expert
+(:func:`mpo_jax.control.model_based_rl.distill`): a policy network fitted to the planner's actions acts, the
+planner labels the states it visits. Those rows have ``algo`` ``mbrl_policy`` and count the policy's episodes
+after the rounds' env steps.
 """
 
 from __future__ import annotations
@@ -70,6 +75,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-sgd-steps", type=int, default=2000, help="floor on each fit's minibatch steps")
     p.add_argument("--disagreement-penalty", type=float, default=0.0,
                    help="reward units off a planned step per unit of the ensemble's disagreement")
+    p.add_argument("--distill", type=int, default=0, metavar="N",
+                   help="DAgger iterations distilling the planner into a policy after the rounds (default 0)")
+    p.add_argument("--distill-rounds", type=int, default=2,
+                   help="planned rounds whose (state, planner action) pairs start the distillation")
     p.add_argument("--card", default=None, help="the card column (default: from the JAX device)")
     p.add_argument("--commit", default=None, help="the commit column (default: git rev-parse --short HEAD)")
     p.add_argument("--out", default=None, help="CSV file of the rows (rewritten after every round)")
@@ -113,7 +122,21 @@ def main(argv: list[str] | None = None) -> int:
                   f"plan cost {r.plan_cost:.2f}", flush=True)
 
         try:
-            mbrl.run(args.env, config, seed=seed, on_round=on_round)
+            records = mbrl.run(args.env, config, seed=seed, on_round=on_round)
+            if args.distill:
+                planned = [r.episodes for r in records if r.model is not None][-args.distill_rounds:]
+                for d in mbrl.distill(args.env, config, mbrl.DistillConfig(iterations=args.distill),
+                                      records[-1].model, planned, seed=seed):
+                    ret = float(d.returns.mean())
+                    rows.append({"algo": "mbrl_policy", "task": args.env, "seed": seed,
+                                 "env_steps": records[-1].env_steps + d.env_steps,
+                                 "wall_s": round(records[-1].wall_s + d.wall_s, 1), "return": round(ret, 2),
+                                 "card": card, "commit": commit})
+                    write()
+                    print(f"{args.env} seed {seed} distill {d.iteration}: policy return {ret:.1f} (episodes "
+                          f"{', '.join(f'{x:.0f}' for x in d.returns)}), fitted on {d.labels} labels, fit loss "
+                          f"{d.fit_loss:.4f}, squared gap to the planner on its states {d.label_error:.4f}",
+                          flush=True)
         except ValueError as e:
             raise SystemExit(f"mbrl: {e}")
     return 0

@@ -144,7 +144,6 @@ class ControlRunConfig:
 
             if "," in self.env:
                 raise UsageError(f"--method {self.method} runs one task, got {self.env!r}")
-
             try:
                 check_task(self.env)
             except ValueError as e:
@@ -285,16 +284,17 @@ def _mbrl_records(config: ControlRunConfig):
 
     from mpo_jax.control import model_based_rl
 
+    run_config = model_based_rl_config(config)
     last = None
     try:
-        for r in model_based_rl.iterate(config.env, model_based_rl_config(config), seed=config.seed):
+        for r in model_based_rl.iterate(config.env, run_config, seed=config.seed):
             last = r
             mean = float(np.mean(r.returns))
             record = {"env_steps": r.env_steps, "iteration": r.round + 1, "control/cost": -mean,
                       "eval/return_mean": mean, "eval/return_min": float(np.min(r.returns)),
                       "eval/return_max": float(np.max(r.returns)), "train/wall_s": r.wall_s,
                       "control/dataset_size": float(r.transitions)}
-            if r.round >= model_based_rl_config(config).random_rounds:  # a round that planned on a model
+            if r.round >= run_config.random_rounds:  # a round that planned on a model
                 record.update({"control/model_loss": r.model_loss, "control/plan_cost": r.plan_cost})
             yield record
     except ValueError as e:  # the task (discrete, too short an episode): refused before compiling

@@ -37,6 +37,7 @@ from typing import Callable, Iterator, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from jax import lax
 
 from mpo_jax.control import dynamics_model as dm
@@ -110,6 +111,7 @@ class Episodes(NamedTuple):
       returns: ``[E]`` each episode's return (the task's reward over all its env steps).
       env_steps: env steps the round ran (``E x P x R``).
       plan_cost: ``[E]`` the model's mean plan cost per planning step (NaN for random rounds).
+      labels: ``[M, A]`` the planner's action at each state (NaN for random rounds).
     """
 
     obs: np.ndarray
@@ -119,6 +121,7 @@ class Episodes(NamedTuple):
     returns: np.ndarray
     env_steps: int
     plan_cost: np.ndarray
+    labels: np.ndarray
 
 
 class RoundRecord(NamedTuple):
@@ -131,6 +134,8 @@ class RoundRecord(NamedTuple):
     transitions: int  # model data after this round
     model_loss: float  # last epoch's normalised squared error of the fit this round used (NaN: random round)
     plan_cost: float  # mean over envs (NaN: random round)
+    model: dm.DynamicsModel | None = None  # the model this round planned on (None: random round)
+    episodes: Episodes | None = None  # the round's transitions
 
 
 def model_problem(model: dm.DynamicsModel, obs_size: int, action_size: int, low: jax.Array, high: jax.Array,
@@ -165,13 +170,24 @@ def model_problem(model: dm.DynamicsModel, obs_size: int, action_size: int, low:
                           action_size=action_size, action=action)
 
 
-def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np.ndarray, high: np.ndarray,
-                  plan: bool) -> Callable:
-    """Builds the jitted ``episodes(model, key) -> (obs, actions, next_obs, rewards, valid, returns,
-    plan_cost)`` of ``E`` envs (leading axes ``[E, P]`` on the transitions).
+ACTORS = ("random", "plan", "policy")
 
-    ``plan=False``: uniform random actions in the box (``model`` is ignored; pass None).
+
+def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np.ndarray, high: np.ndarray,
+                  plan: bool | str) -> Callable:
+    """Builds the jitted ``episodes(model, key, policy=None) -> (obs, actions, next_obs, rewards, valid,
+    returns, plan_cost, labels)`` of ``E`` envs (leading axes ``[E, P]`` on the transitions).
+
+    ``plan``: who acts. ``"random"`` (or False): uniform random actions in the box (``model`` is
+    ignored; pass None). ``"plan"`` (or True): MPPI on ``model``. ``"policy"``: the deterministic
+    policy ``policy`` (a :class:`Policy`) acts while MPPI plans in its shadow from every state
+    visited (warm-started from its own shifted plan), its actions the ``labels`` (DAgger's expert).
+    ``labels`` are the planner's actions (equal to ``actions`` with ``"plan"``; NaN for random).
     """
+    actor = {False: "random", True: "plan"}.get(plan, plan)
+    if actor not in ACTORS:
+        raise ValueError(f"make_episodes: plan={plan!r} is invalid; allowed: {', '.join(ACTORS)} (or a bool)")
+    plans = actor != "random"
     E, R = config.num_envs, config.action_repeat
     P = episode_length // R
     H = int(config.planner.horizon)
@@ -194,12 +210,12 @@ def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np
                                                       length=R)
         return (state, obs, done_after), total
 
-    def one_env(model, key):
+    def one_env(model, key, policy):
         k_reset, k_init, k_steps = jax.random.split(key, 3)
         state, obs = task.reset(k_reset)
         obs = obs.astype(jnp.float32)
         keys = jax.random.split(k_steps, P)
-        if plan:
+        if plans:
             problem = model_problem(model, O, A, low_j, high_j, H, config.disagreement_penalty)
             controller = mpc.make_mppi(problem, config.planner)
             x0 = jnp.concatenate([obs, jnp.zeros((1,), jnp.float32)])
@@ -209,30 +225,33 @@ def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np
 
         def body(carry, k):
             state, obs, done, plan_state = carry
-            if plan:
+            if plans:
                 x = jnp.concatenate([obs, jnp.zeros((1,), jnp.float32)])
                 u, plan_state, info = controller.step(plan_state, x, k)
-                a = jnp.clip(u, low_j, high_j)
+                label = jnp.clip(u, low_j, high_j)
+                a = policy_action(policy, obs, low_j, high_j) if actor == "policy" else label
                 cost = info.plan_cost
             else:
                 a = jax.random.uniform(k, (A,), jnp.float32, low_j, high_j)
+                label = jnp.full((A,), jnp.nan, jnp.float32)
                 cost = jnp.asarray(jnp.nan, jnp.float32)
             (state, next_obs, done_after), total = hold((state, obs, done), a)
-            out = (obs, a, next_obs.astype(jnp.float32), total, ~done, cost)
+            out = (obs, a, next_obs.astype(jnp.float32), total, ~done, cost, label)
             return (state, next_obs.astype(jnp.float32), done_after, plan_state), out
 
-        _, (obs_t, a_t, next_t, r_t, valid, costs) = lax.scan(body, (state, obs, jnp.array(False), plan_state), keys)
-        return obs_t, a_t, next_t, r_t, valid, jnp.sum(r_t), jnp.mean(costs)
+        _, (obs_t, a_t, next_t, r_t, valid, costs, labels) = lax.scan(
+            body, (state, obs, jnp.array(False), plan_state), keys)
+        return obs_t, a_t, next_t, r_t, valid, jnp.sum(r_t), jnp.mean(costs), labels
 
     @jax.jit
-    def episodes(model, key):
-        return jax.vmap(one_env, in_axes=(None, 0))(model, jax.random.split(key, E))
+    def episodes(model, key, policy=None):
+        return jax.vmap(one_env, in_axes=(None, 0, None))(model, jax.random.split(key, E), policy)
 
     return episodes
 
 
-def _collect(episodes_fn, model, key, config: ModelBasedRLConfig, P: int) -> Episodes:
-    obs, a, nxt, r, valid, returns, cost = jax.device_get(episodes_fn(model, key))
+def _collect(episodes_fn, model, key, config: ModelBasedRLConfig, P: int, policy=None) -> Episodes:
+    obs, a, nxt, r, valid, returns, cost, labels = jax.device_get(episodes_fn(model, key, policy))
     v = np.asarray(valid, bool).reshape(-1)
     flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[2:])[v]  # noqa: E731
     rewards = np.asarray(r, np.float32)
@@ -240,7 +259,7 @@ def _collect(episodes_fn, model, key, config: ModelBasedRLConfig, P: int) -> Epi
         raise FloatingPointError("model-based RL: the task returned a non-finite observation or reward")
     return Episodes(obs=flat(obs), actions=flat(a), next_obs=flat(nxt), rewards=flat(rewards),
                     returns=np.asarray(returns, np.float64), env_steps=config.num_envs * P * config.action_repeat,
-                    plan_cost=np.asarray(cost, np.float64))
+                    plan_cost=np.asarray(cost, np.float64), labels=flat(labels))
 
 
 def fit_epochs(config: dm.ModelConfig, rows: int, min_sgd_steps: int) -> int:
@@ -322,5 +341,173 @@ def iterate(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), s
         env_steps += episodes.env_steps
         record = RoundRecord(round=i, env_steps=env_steps, wall_s=time.perf_counter() - start,
                              returns=episodes.returns, transitions=sum(d.obs.shape[0] for d in data),
-                             model_loss=loss, plan_cost=float(np.mean(episodes.plan_cost)))
+                             model_loss=loss, plan_cost=float(np.mean(episodes.plan_cost)),
+                             model=model if i >= config.random_rounds else None, episodes=episodes)
         yield record
+
+
+# --- Distillation: a policy trained by DAgger on the planner's actions ---------------------------------
+
+
+class Policy(NamedTuple):
+    """A deterministic MLP policy on observations (a pytree: pass it through ``jax.jit``).
+
+    Attributes:
+      params: ``[(W [in, out], b [out]), ...]``: ``tanh`` hidden layers, then a ``tanh`` output
+        mapped onto the action box.
+      obs_mean, obs_std: ``[O]`` input normalisation (from the data it was fitted on).
+    """
+
+    params: list
+    obs_mean: jax.Array
+    obs_std: jax.Array
+
+
+def policy_action(policy: Policy, obs: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
+    """``a [A]`` of ``obs [O]``, inside ``[low, high]``."""
+    h = (obs - policy.obs_mean) / policy.obs_std
+    for W, b in policy.params[:-1]:
+        h = jnp.tanh(h @ W + b)
+    W, b = policy.params[-1]
+    return low + (high - low) * (jnp.tanh(h @ W + b) + 1.0) / 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class DistillConfig:
+    """Settings of :func:`distill` (all static).
+
+    Attributes:
+      iterations: DAgger iterations; each fits the policy afresh on every label so far, then runs
+        ``num_envs`` episodes with the policy acting and the planner labelling the states it visits.
+      hidden_sizes: the policy's hidden layers.
+      sgd_steps: Adam steps of each fit (minibatches drawn with replacement).
+      batch_size: rows per minibatch.
+      learning_rate: Adam's step size.
+    """
+
+    iterations: int = 4
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    sgd_steps: int = 2000
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+
+    def __post_init__(self):
+        for name in ("iterations", "sgd_steps", "batch_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"DistillConfig.{name}={value!r} is invalid; allowed: an integer >= 1")
+        if not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in self.hidden_sizes):
+            raise ValueError(f"DistillConfig.hidden_sizes={self.hidden_sizes!r} is invalid; allowed: integers >= 1")
+        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"DistillConfig.learning_rate={self.learning_rate!r} is invalid; allowed: finite and > 0")
+
+
+class DistillRecord(NamedTuple):
+    """One DAgger iteration of :func:`distill`."""
+
+    iteration: int
+    returns: np.ndarray  # [E] the policy's episodes (the task's reward over each)
+    env_steps: int  # env steps of the policy's episodes so far
+    wall_s: float  # since distill started
+    labels: int  # rows the policy was fitted on
+    fit_loss: float  # the fit's last minibatch loss (squared action error)
+    label_error: float  # mean squared distance between the policy's and the planner's actions on its own states
+    policy: Policy
+
+
+_POLICY_FITS: dict = {}
+
+
+def _policy_fit(config: DistillConfig, rows: int):
+    """The jitted fit of ``rows`` (padded) rows, compiled once per padded size and config."""
+    cache_key = (config, rows)
+    if cache_key not in _POLICY_FITS:
+        optimiser = optax.adam(config.learning_rate)
+
+        @jax.jit
+        def fit(params, key, count, x, y, mean, std, low, high):
+            def loss(p, xb, yb):
+                policy = Policy(p, mean, std)
+                pred = jax.vmap(lambda o: policy_action(policy, o, low, high))(xb)
+                return jnp.mean(jnp.square(pred - yb))
+
+            def body(carry, k):
+                p, opt_state = carry
+                idx = jax.random.randint(k, (config.batch_size,), 0, count)
+                value, grads = jax.value_and_grad(loss)(p, x[idx], y[idx])
+                updates, opt_state = optimiser.update(grads, opt_state, p)
+                return (optax.apply_updates(p, updates), opt_state), value
+
+            (params, _), losses = lax.scan(body, (params, optimiser.init(params)),
+                                           jax.random.split(key, config.sgd_steps))
+            return params, losses
+
+        _POLICY_FITS[cache_key] = fit
+    return _POLICY_FITS[cache_key]
+
+
+def fit_policy(key: jax.Array, obs: np.ndarray, labels: np.ndarray, low: np.ndarray, high: np.ndarray,
+               config: DistillConfig = DistillConfig()) -> tuple[Policy, float]:
+    """Fits a fresh :class:`Policy` to ``labels [M, A]`` at ``obs [M, O]`` (squared error);
+    returns it and the last minibatch loss."""
+    obs, labels = np.asarray(obs, np.float32), np.asarray(labels, np.float32)
+    M, O = obs.shape
+    A = labels.shape[1]
+    rows = max(config.batch_size, 1 << (M - 1).bit_length())
+    x = np.zeros((rows, O), np.float32)
+    y = np.zeros((rows, A), np.float32)
+    x[:M], y[:M] = obs, labels
+    mean, std = obs.mean(axis=0), obs.std(axis=0) + 1e-6
+    sizes = [O, *config.hidden_sizes, A]
+    k_init, k_fit = jax.random.split(key)
+    params = [(jax.random.normal(k, (n_in, n_out), jnp.float32) * jnp.sqrt(1.0 / n_in), jnp.zeros((n_out,)))
+              for k, (n_in, n_out) in zip(jax.random.split(k_init, len(sizes) - 1), zip(sizes[:-1], sizes[1:]))]
+    fit = _policy_fit(config, rows)
+    params, losses = fit(params, k_fit, jnp.asarray(M, jnp.int32), jnp.asarray(x), jnp.asarray(y), jnp.asarray(mean),
+                         jnp.asarray(std), jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32))
+    return Policy(params, jnp.asarray(mean), jnp.asarray(std)), float(losses[-1])
+
+
+def distill(task_name: str, config: ModelBasedRLConfig, distill_config: DistillConfig, model: dm.DynamicsModel,
+            data: list[Episodes], seed: int = 0, **task_kwargs) -> Iterator[DistillRecord]:
+    """DAgger with the planner as the expert: a policy that acts with one network call.
+
+    Starts from the planner's own transitions in ``data`` (the rounds that planned: their states
+    and the actions the planner took), then for ``distill_config.iterations`` iterations fits a
+    fresh :class:`Policy` on every (state, planner action) so far, runs ``config.num_envs``
+    episodes with the policy acting while MPPI on ``model`` (the last round's) plans in its shadow
+    from every state visited, and adds those states with the planner's actions. The learner sees
+    the observation; the planner the same observation through its model.
+
+    Yields a :class:`DistillRecord` per iteration.
+    """
+    from mpo_jax.envs import make_env
+
+    if not isinstance(distill_config, DistillConfig):
+        raise ValueError(f"distill_config must be a DistillConfig, got {type(distill_config).__name__}")
+    labelled = [(d.obs, d.labels) for d in data if d.labels.size and np.all(np.isfinite(d.labels))]
+    if not labelled:
+        raise ValueError("distill needs at least one round that planned (labels from the planner)")
+    env = make_env(task_name, 1, **task_kwargs)
+    task = env.task
+    episode_length = config.episode_length or int(task.default_episode_length)
+    P = episode_length // config.action_repeat
+    low, high = env.spec.action_low, env.spec.action_high
+    policy_episodes = make_episodes(task, config, episode_length, low, high, plan="policy")
+    start = time.perf_counter()
+    key = jax.random.PRNGKey(seed)
+    env_steps = 0
+    for i in range(distill_config.iterations):
+        key, k_fit, k_run = jax.random.split(key, 3)
+        obs = np.concatenate([o for o, _ in labelled])
+        labels = np.concatenate([y for _, y in labelled])
+        policy, fit_loss = fit_policy(k_fit, obs, labels, low, high, distill_config)
+        if not np.isfinite(fit_loss):
+            raise FloatingPointError(f"distill: the policy's fit loss is {fit_loss} in iteration {i}")
+        episodes = _collect(policy_episodes, model, k_run, config, P, policy)
+        env_steps += episodes.env_steps
+        error = float(np.mean(np.square(episodes.actions - episodes.labels)))
+        labelled.append((episodes.obs, episodes.labels))
+        yield DistillRecord(iteration=i, returns=episodes.returns, env_steps=env_steps,
+                            wall_s=time.perf_counter() - start, labels=obs.shape[0], fit_loss=fit_loss,
+                            label_error=error, policy=policy)

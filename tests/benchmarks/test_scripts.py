@@ -470,13 +470,15 @@ def test_mbrl_writes_a_csv_row_per_round_and_seed(tmp_path, capsys):
     assert mbrl.main(["--env", "builtin:pendulum", "--seeds", "0,1", "--rounds", "2", "--num-envs", "2",
                       "--action-repeat", "4", "--horizon", "5", "--samples", "8", "--iterations", "1",
                       "--ensemble", "2", "--hidden", "16", "--epochs", "1", "--min-sgd-steps", "10",
-                      "--card", "CPU", "--commit", "abc1234", "--out", str(out)]) == 0
+                      "--distill", "1", "--card", "CPU", "--commit", "abc1234", "--out", str(out)]) == 0
     with open(out) as f:
         rows = list(csv.DictReader(f))
     assert tuple(rows[0]) == COLUMNS
-    # 2 episodes of 200 env steps a round
-    assert [(r["seed"], r["env_steps"]) for r in rows] == [("0", "400"), ("0", "800"), ("1", "400"), ("1", "800")]
-    assert {r["algo"] for r in rows} == {"mbrl"} and {r["card"] for r in rows} == {"CPU"}
+    # 2 episodes of 200 env steps a round, then one distillation iteration of 2 policy episodes
+    assert [(r["algo"], r["seed"], r["env_steps"]) for r in rows] == [
+        ("mbrl", "0", "400"), ("mbrl", "0", "800"), ("mbrl_policy", "0", "1200"),
+        ("mbrl", "1", "400"), ("mbrl", "1", "800"), ("mbrl_policy", "1", "1200")]
+    assert {r["card"] for r in rows} == {"CPU"}
     assert all(0.0 <= float(r["return"]) <= 200.0 for r in rows)  # the pendulum's reward is in [0, 1]
     assert "seed 1 round 1: 800 env steps" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="mbrl: --seeds takes comma-separated integers"):

@@ -24,7 +24,8 @@ def test_random_episodes_match_the_task_stepped_by_hand():
     low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
     episodes = mbrl.make_episodes(task, SMALL, 10, low, high, plan=False)
     key = jax.random.PRNGKey(3)
-    obs, actions, next_obs, rewards, valid, returns, _ = jax.device_get(episodes(None, key))
+    obs, actions, next_obs, rewards, valid, returns, _, labels = jax.device_get(episodes(None, key))
+    assert np.all(np.isnan(labels))  # no planner, no labels
     assert obs.shape == (2, 5, 3) and actions.shape == (2, 5, 1) and valid.all()
     for e, k in enumerate(jax.random.split(key, 2)):
         k_reset, _, _ = jax.random.split(k, 3)
@@ -64,7 +65,7 @@ def test_an_episode_stops_collecting_at_termination():
     config = SMALL
     one = np.array([1.0], np.float32)
     episodes = mbrl.make_episodes(_Line(), config, 6, one, one, plan=False)
-    obs, actions, next_obs, rewards, valid, returns, _ = jax.device_get(episodes(None, jax.random.PRNGKey(0)))
+    obs, actions, next_obs, rewards, valid, returns, _, _ = jax.device_get(episodes(None, jax.random.PRNGKey(0)))
     # planning step 0: x 1, 2 (reward 2); step 1: x = 3 terminates (its reward counts, the held
     # action's second env step does not); step 2: nothing.
     np.testing.assert_array_equal(valid[0], [True, True, False])
@@ -77,7 +78,7 @@ def test_the_fitted_model_predicts_the_tasks_reward_and_next_observation():
     task = builtin.Pendulum()
     low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
     config = mbrl.ModelBasedRLConfig(num_envs=16, action_repeat=1)
-    obs, actions, next_obs, rewards, valid, _, _ = jax.device_get(
+    obs, actions, next_obs, rewards, valid, _, _, _ = jax.device_get(
         mbrl.make_episodes(task, config, 200, low, high, plan=False)(None, jax.random.PRNGKey(0)))
     flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
     model, info = mbrl.fit_model(jax.random.PRNGKey(1), flat(obs), flat(actions), flat(next_obs), flat(rewards),
@@ -167,3 +168,44 @@ def test_a_non_finite_reward_is_reported():
     episodes = mbrl.make_episodes(_Broken(), SMALL, 6, one, one, plan=False)
     with pytest.raises(FloatingPointError, match="non-finite observation or reward"):
         mbrl._collect(episodes, None, jax.random.PRNGKey(0), SMALL, 3)
+
+
+def test_fit_policy_recovers_a_policy_from_its_own_actions():
+    low, high = np.array([-1.0, 0.0], np.float32), np.array([1.0, 2.0], np.float32)
+    teacher = mbrl.Policy(params=[(jnp.array([[1.5, -0.5], [0.3, 1.0], [-0.8, 0.2]]), jnp.array([0.1, -0.2]))],
+                          obs_mean=jnp.zeros(3), obs_std=jnp.ones(3))
+    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(0), (600, 3)))
+    act = lambda p, o: np.asarray(jax.vmap(lambda x: mbrl.policy_action(p, x, low, high))(o))  # noqa: E731
+    labels = act(teacher, obs)
+    assert np.all(labels >= low) and np.all(labels <= high)
+    policy, loss = mbrl.fit_policy(jax.random.PRNGKey(1), obs[:500], labels[:500], low, high,
+                                   mbrl.DistillConfig(hidden_sizes=(32,), sgd_steps=1500, learning_rate=3e-3))
+    assert loss < 1e-3
+    assert np.max(np.abs(act(policy, obs[500:]) - labels[500:])) < 0.1  # held-out states
+
+
+def test_the_policy_acts_while_the_planner_labels_in_its_shadow():
+    task = builtin.Pendulum(episode_length=10)
+    low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
+    obs, actions, next_obs, rewards, _, _, _, _ = jax.device_get(
+        mbrl.make_episodes(task, SMALL, 10, low, high, plan=False)(None, jax.random.PRNGKey(0)))
+    flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
+    model, _ = mbrl.fit_model(jax.random.PRNGKey(1), flat(obs), flat(actions), flat(next_obs), flat(rewards),
+                              dm.ModelConfig(hidden_sizes=(8,), epochs=2))
+    policy = mbrl.Policy(params=[(jnp.array([[0.5], [-1.0], [0.3]]), jnp.array([0.1]))], obs_mean=jnp.zeros(3),
+                         obs_std=jnp.ones(3))
+    run = mbrl.make_episodes(task, SMALL, 10, low, high, plan="policy")
+    obs, actions, _, _, valid, _, _, labels = jax.device_get(run(model, jax.random.PRNGKey(2), policy))
+    expected = jax.vmap(jax.vmap(lambda o: mbrl.policy_action(policy, o, jnp.asarray(low), jnp.asarray(high))))(obs)
+    np.testing.assert_allclose(actions, expected, rtol=1e-6)  # the policy acts ...
+    assert np.all(np.isfinite(labels)) and np.all(np.abs(labels) <= 1.0)  # ... the planner labels
+    assert not np.allclose(labels, actions)
+    planned = mbrl.make_episodes(task, SMALL, 10, low, high, plan=True)
+    _, actions, _, _, _, _, _, labels = jax.device_get(planned(model, jax.random.PRNGKey(2)))
+    np.testing.assert_array_equal(actions, labels)  # planning: the labels are the actions taken
+    with pytest.raises(ValueError, match="plan='dagger' is invalid; allowed: random, plan, policy"):
+        mbrl.make_episodes(task, SMALL, 10, low, high, plan="dagger")
+    with pytest.raises(ValueError, match="needs at least one round that planned"):
+        next(mbrl.distill("builtin:pendulum", SMALL, mbrl.DistillConfig(), model, []))
+    with pytest.raises(ValueError, match="DistillConfig.iterations=0 is invalid"):
+        mbrl.DistillConfig(iterations=0)
