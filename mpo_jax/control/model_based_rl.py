@@ -26,6 +26,10 @@ program (planning and env steps fused; the model is an argument, so every round
 reuses it). A task that terminates stops collecting at termination (the rest of the
 episode earns nothing and adds no transitions); the model does not learn
 termination, so the planner does not avoid it: DM Control tasks never terminate.
+
+:func:`distill` then turns the planner into a policy network by DAgger: the policy acts,
+MPPI on the last model plans in its shadow from every state it visits, and the policy is
+refitted on all (state, planner action) pairs so far.
 """
 
 from __future__ import annotations
