@@ -237,6 +237,12 @@ def _residual_cov(model, xs, us, next_xs, action, angle_dims):
     return r.T @ r / xs.shape[0]
 
 
+def padded_rows(rows: int, batch_size: int) -> int:
+    """The rows a fit of ``rows`` transitions pads its data to: the next power of two, at least one
+    batch (so a growing dataset recompiles the fit only when it crosses a power of two)."""
+    return max(batch_size, 1 << (rows - 1).bit_length())
+
+
 def fit(key: jax.Array, xs, us, next_xs, config: ModelConfig = ModelConfig(),
         action: Callable = lambda u: u) -> tuple[DynamicsModel, FitInfo]:
     """Fits a fresh ensemble to transitions ``x -> x_next`` under control ``u``.
@@ -256,7 +262,7 @@ def fit(key: jax.Array, xs, us, next_xs, config: ModelConfig = ModelConfig(),
     angle_dims = tuple(config.angle_dims)
     xs, us, next_xs = _check_transitions(xs, us, next_xs, angle_dims)
     M, X = xs.shape
-    rows = max(config.batch_size, 1 << (M - 1).bit_length())
+    rows = padded_rows(M, config.batch_size)
     pad = rows - M
     feats = np.asarray(_features(jnp.asarray(xs), action(jnp.asarray(us)), angle_dims))
     deltas = next_xs - xs

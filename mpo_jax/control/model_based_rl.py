@@ -178,19 +178,18 @@ ACTORS = ("random", "plan", "policy")
 
 
 def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np.ndarray, high: np.ndarray,
-                  plan: bool | str) -> Callable:
+                  actor: str) -> Callable:
     """Builds the jitted ``episodes(model, key, policy=None) -> (obs, actions, next_obs, rewards, valid,
     returns, plan_cost, labels)`` of ``E`` envs (leading axes ``[E, P]`` on the transitions).
 
-    ``plan``: who acts. ``"random"`` (or False): uniform random actions in the box (``model`` is
-    ignored; pass None). ``"plan"`` (or True): MPPI on ``model``. ``"policy"``: the deterministic
+    ``actor``: who acts. ``"random"``: uniform random actions in the box (``model`` is
+    ignored; pass None). ``"plan"``: MPPI on ``model``. ``"policy"``: the deterministic
     policy ``policy`` (a :class:`Policy`) acts while MPPI plans in its shadow from every state
     visited (warm-started from its own shifted plan), its actions the ``labels`` (DAgger's expert).
     ``labels`` are the planner's actions (equal to ``actions`` with ``"plan"``; NaN for random).
     """
-    actor = {False: "random", True: "plan"}.get(plan, plan)
     if actor not in ACTORS:
-        raise ValueError(f"make_episodes: plan={plan!r} is invalid; allowed: {', '.join(ACTORS)} (or a bool)")
+        raise ValueError(f"make_episodes: actor={actor!r} is invalid; allowed: {', '.join(ACTORS)}")
     plans = actor != "random"
     E, R = config.num_envs, config.action_repeat
     P = episode_length // R
@@ -270,7 +269,7 @@ def fit_epochs(config: dm.ModelConfig, rows: int, min_sgd_steps: int) -> int:
     """The epochs of a fit on ``rows`` transitions: ``config.epochs``, or more where that is
     fewer than ``min_sgd_steps`` minibatch steps (:func:`dm.fit` pads the rows to a power of
     two, at least one batch, and makes an epoch of ``padded rows / batch_size`` steps)."""
-    padded = max(config.batch_size, 1 << (rows - 1).bit_length())
+    padded = dm.padded_rows(rows, config.batch_size)
     batches = padded // config.batch_size
     return max(config.epochs, -(-min_sgd_steps // batches))
 
@@ -303,10 +302,9 @@ def run(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), seed:
     return records
 
 
-def iterate(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), seed: int = 0,
-            **task_kwargs) -> Iterator[RoundRecord]:
-    """:func:`run` as a generator: yields each round's :class:`RoundRecord` as it ends (the
-    checks run at the first ``next``, before anything compiles)."""
+def _task(task_name: str, config: ModelBasedRLConfig, task_kwargs: dict):
+    """``(task, episode_length, P, low, high)`` of ``task_name``, checked: a continuous-action task
+    whose episode holds at least one planning step."""
     from mpo_jax.envs import make_env
 
     if not isinstance(config, ModelBasedRLConfig):
@@ -314,14 +312,20 @@ def iterate(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), s
     env = make_env(task_name, 1, **task_kwargs)
     if env.spec.discrete:
         raise ValueError(f"model-based RL plans continuous actions; {task_name} is discrete")
-    task = env.task
-    episode_length = config.episode_length or int(task.default_episode_length)
+    episode_length = config.episode_length or int(env.task.default_episode_length)
     P = episode_length // config.action_repeat
     if P < 1:
         raise ValueError(f"episode_length {episode_length} is shorter than action_repeat {config.action_repeat}")
-    low, high = env.spec.action_low, env.spec.action_high
-    random_episodes = make_episodes(task, config, episode_length, low, high, plan=False)
-    planned_episodes = make_episodes(task, config, episode_length, low, high, plan=True)
+    return env.task, episode_length, P, env.spec.action_low, env.spec.action_high
+
+
+def iterate(task_name: str, config: ModelBasedRLConfig = ModelBasedRLConfig(), seed: int = 0,
+            **task_kwargs) -> Iterator[RoundRecord]:
+    """:func:`run` as a generator: yields each round's :class:`RoundRecord` as it ends (the
+    checks run at the first ``next``, before anything compiles)."""
+    task, episode_length, P, low, high = _task(task_name, config, task_kwargs)
+    random_episodes = make_episodes(task, config, episode_length, low, high, "random")
+    planned_episodes = make_episodes(task, config, episode_length, low, high, "plan")
 
     start = time.perf_counter()
     key = jax.random.PRNGKey(seed)
@@ -457,7 +461,7 @@ def fit_policy(key: jax.Array, obs: np.ndarray, labels: np.ndarray, low: np.ndar
     obs, labels = np.asarray(obs, np.float32), np.asarray(labels, np.float32)
     M, O = obs.shape
     A = labels.shape[1]
-    rows = max(config.batch_size, 1 << (M - 1).bit_length())
+    rows = dm.padded_rows(M, config.batch_size)
     x = np.zeros((rows, O), np.float32)
     y = np.zeros((rows, A), np.float32)
     x[:M], y[:M] = obs, labels
@@ -485,19 +489,13 @@ def distill(task_name: str, config: ModelBasedRLConfig, distill_config: DistillC
 
     Yields a :class:`DistillRecord` per iteration.
     """
-    from mpo_jax.envs import make_env
-
     if not isinstance(distill_config, DistillConfig):
         raise ValueError(f"distill_config must be a DistillConfig, got {type(distill_config).__name__}")
     labelled = [(d.obs, d.labels) for d in data if d.labels.size and np.all(np.isfinite(d.labels))]
     if not labelled:
         raise ValueError("distill needs at least one round that planned (labels from the planner)")
-    env = make_env(task_name, 1, **task_kwargs)
-    task = env.task
-    episode_length = config.episode_length or int(task.default_episode_length)
-    P = episode_length // config.action_repeat
-    low, high = env.spec.action_low, env.spec.action_high
-    policy_episodes = make_episodes(task, config, episode_length, low, high, plan="policy")
+    task, episode_length, P, low, high = _task(task_name, config, task_kwargs)
+    policy_episodes = make_episodes(task, config, episode_length, low, high, "policy")
     start = time.perf_counter()
     key = jax.random.PRNGKey(seed)
     env_steps = 0

@@ -22,7 +22,7 @@ SMALL = mbrl.ModelBasedRLConfig(rounds=2, num_envs=2, action_repeat=2,
 def test_random_episodes_match_the_task_stepped_by_hand():
     task = builtin.Pendulum(episode_length=10)
     low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
-    episodes = mbrl.make_episodes(task, SMALL, 10, low, high, plan=False)
+    episodes = mbrl.make_episodes(task, SMALL, 10, low, high, actor="random")
     key = jax.random.PRNGKey(3)
     obs, actions, next_obs, rewards, valid, returns, _, labels = jax.device_get(episodes(None, key))
     assert np.all(np.isnan(labels))  # no planner, no labels
@@ -64,7 +64,7 @@ class _Line:
 def test_an_episode_stops_collecting_at_termination():
     config = SMALL
     one = np.array([1.0], np.float32)
-    episodes = mbrl.make_episodes(_Line(), config, 6, one, one, plan=False)
+    episodes = mbrl.make_episodes(_Line(), config, 6, one, one, actor="random")
     obs, actions, next_obs, rewards, valid, returns, _, _ = jax.device_get(episodes(None, jax.random.PRNGKey(0)))
     # planning step 0: x 1, 2 (reward 2); step 1: x = 3 terminates (its reward counts, the held
     # action's second env step does not); step 2: nothing.
@@ -79,7 +79,7 @@ def test_the_fitted_model_predicts_the_tasks_reward_and_next_observation():
     low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
     config = mbrl.ModelBasedRLConfig(num_envs=16, action_repeat=1)
     obs, actions, next_obs, rewards, valid, _, _, _ = jax.device_get(
-        mbrl.make_episodes(task, config, 200, low, high, plan=False)(None, jax.random.PRNGKey(0)))
+        mbrl.make_episodes(task, config, 200, low, high, actor="random")(None, jax.random.PRNGKey(0)))
     flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
     model, info = mbrl.fit_model(jax.random.PRNGKey(1), flat(obs), flat(actions), flat(next_obs), flat(rewards),
                                  dm.ModelConfig(hidden_sizes=(64, 64), epochs=30))
@@ -165,7 +165,7 @@ class _Broken(_Line):
 
 def test_a_non_finite_reward_is_reported():
     one = np.array([1.0], np.float32)
-    episodes = mbrl.make_episodes(_Broken(), SMALL, 6, one, one, plan=False)
+    episodes = mbrl.make_episodes(_Broken(), SMALL, 6, one, one, actor="random")
     with pytest.raises(FloatingPointError, match="non-finite observation or reward"):
         mbrl._collect(episodes, None, jax.random.PRNGKey(0), SMALL, 3)
 
@@ -188,23 +188,23 @@ def test_the_policy_acts_while_the_planner_labels_in_its_shadow():
     task = builtin.Pendulum(episode_length=10)
     low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
     obs, actions, next_obs, rewards, _, _, _, _ = jax.device_get(
-        mbrl.make_episodes(task, SMALL, 10, low, high, plan=False)(None, jax.random.PRNGKey(0)))
+        mbrl.make_episodes(task, SMALL, 10, low, high, actor="random")(None, jax.random.PRNGKey(0)))
     flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
     model, _ = mbrl.fit_model(jax.random.PRNGKey(1), flat(obs), flat(actions), flat(next_obs), flat(rewards),
                               dm.ModelConfig(hidden_sizes=(8,), epochs=2))
     policy = mbrl.Policy(params=[(jnp.array([[0.5], [-1.0], [0.3]]), jnp.array([0.1]))], obs_mean=jnp.zeros(3),
                          obs_std=jnp.ones(3))
-    run = mbrl.make_episodes(task, SMALL, 10, low, high, plan="policy")
+    run = mbrl.make_episodes(task, SMALL, 10, low, high, actor="policy")
     obs, actions, _, _, valid, _, _, labels = jax.device_get(run(model, jax.random.PRNGKey(2), policy))
     expected = jax.vmap(jax.vmap(lambda o: mbrl.policy_action(policy, o, jnp.asarray(low), jnp.asarray(high))))(obs)
     np.testing.assert_allclose(actions, expected, rtol=1e-6)  # the policy acts ...
     assert np.all(np.isfinite(labels)) and np.all(np.abs(labels) <= 1.0)  # ... the planner labels
     assert not np.allclose(labels, actions)
-    planned = mbrl.make_episodes(task, SMALL, 10, low, high, plan=True)
+    planned = mbrl.make_episodes(task, SMALL, 10, low, high, actor="plan")
     _, actions, _, _, _, _, _, labels = jax.device_get(planned(model, jax.random.PRNGKey(2)))
     np.testing.assert_array_equal(actions, labels)  # planning: the labels are the actions taken
-    with pytest.raises(ValueError, match="plan='dagger' is invalid; allowed: random, plan, policy"):
-        mbrl.make_episodes(task, SMALL, 10, low, high, plan="dagger")
+    with pytest.raises(ValueError, match="actor='dagger' is invalid; allowed: random, plan, policy"):
+        mbrl.make_episodes(task, SMALL, 10, low, high, actor="dagger")
     with pytest.raises(ValueError, match="needs at least one round that planned"):
         next(mbrl.distill("builtin:pendulum", SMALL, mbrl.DistillConfig(), model, []))
     with pytest.raises(ValueError, match="DistillConfig.iterations=0 is invalid"):
