@@ -36,6 +36,10 @@
 #   bash benchmarks/gpu_calls.sh mpo-speed  # (~9 min) MPO's train rate on dmc:CheetahRun at 128 envs: the gpu preset and
 #                                           # Brax SAC's at the same ratio in one process, then the gpu preset with
 #                                           # flat_optimizer=true, then MPOConfig's defaults
+#   SEEDS=1 WALL=200 bash benchmarks/gpu_calls.sh wallclock
+#                                           # return against wall clock: the MPO sweep
+#                                           # experiments/mpo_cheetah_wallclock_nstep.toml (FILE=...) alone on the card,
+#                                           # then Brax SAC alone to 1M (SAC_SEED, default 1; none: no SAC)
 #   bash benchmarks/gpu_calls.sh startup    # (~6 min) seconds to the first evaluation, cold and warm caches, V-MPO
 #                                           # and MPO on dmc:CheetahRun (gpu preset); carry a flatbuffers wheel in .whl
 #                                           # (../shared/device/wheels.sh flatbuffers) or the program cache stays off
@@ -255,12 +259,36 @@ case "${1:-}" in
     python3 -m benchmarks.summarize_runs "/tmp/sweep_$stem" | tee "$out/summary_$stem.txt"
     ;;
   mpo-speed)  # the gpu preset (the learning runs' config) beside SAC in one process, then with the flat
-    # optimiser, then MPOConfig's defaults (scalar Retrace critic)
-    timeout 330 $MPO_SPS --preset gpu --peers sac --skip-ceiling --out "$out/sps_mpo_gpu_sac.json" >"$out/log_speed.txt" 2>&1
+    # optimiser, then MPOConfig's defaults (scalar Retrace critic). SAC's two compiles took ~220 s on a cold
+    # H200 (2026-12-25): 330 s for the pair was too little; the first step alone fits a call of ~8 minutes.
+    timeout 450 $MPO_SPS --preset gpu --peers sac --skip-ceiling --out "$out/sps_mpo_gpu_sac.json" >"$out/log_speed.txt" 2>&1
     timeout 90 $MPO_SPS --preset gpu --set flat_optimizer=true --skip-ceiling --out "$out/sps_mpo_gpu_flat.json" \
       >>"$out/log_speed.txt" 2>&1
     timeout 90 $MPO_SPS --skip-ceiling --out "$out/sps_mpo_default.json" >>"$out/log_speed.txt" 2>&1
     grep -E '^dmc|^task' "$out/log_speed.txt" || quiet "$out/log_speed.txt" 8
+    ;;
+  wallclock)  # return against wall clock on dmc:CheetahRun, each program alone on the card, one after the other:
+    # the sweep $FILE (default experiments/mpo_cheetah_wallclock_nstep.toml; SEEDS=1 replaces its seeds line)
+    # for $WALL s (default 200; a warm machine resumes it), then Brax SAC seed $SAC_SEED (default 1; none: no
+    # SAC) to 1M steps within $SAC_WALL s (default 300). Both JSON/run dirs count wall seconds from their start.
+    card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
+    commit=${COMMIT:-unknown}; sac_seed=${SAC_SEED:-1}
+    file=${FILE:-experiments/mpo_cheetah_wallclock_nstep.toml}; stem=$(basename "$file" .toml)
+    if [ -n "${SEEDS:-}" ]; then
+      stem="${stem}_seeds$SEEDS"
+      sed "s/^seeds = .*/seeds = $SEEDS/" "$file" >"/tmp/$stem.toml"; file="/tmp/$stem.toml"
+    fi
+    timeout --foreground "${WALL:-200}" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$stem" >"/tmp/log_$stem.txt" 2>&1
+    quiet "/tmp/log_$stem.txt" 4
+    to_csv "/tmp/sweep_$stem" "$stem.csv"
+    echo "== sweep done at $(($(date +%s) - t0)) s"
+    if [ "$sac_seed" != none ]; then
+      rm -f "/tmp/sac_wc_s$sac_seed.json"
+      timeout --foreground "${SAC_WALL:-300}" python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun \
+        --seeds "$sac_seed" --steps 1000000 --evals 10 --out "/tmp/sac_wc_s$sac_seed.json" >"/tmp/log_sac_wc.txt" 2>&1
+      quiet /tmp/log_sac_wc.txt 3
+      to_csv "/tmp/sac_wc_s$sac_seed.json" "sac_cheetahrun_alone_s$sac_seed.csv"
+    fi
     ;;
   startup)
     timeout 200 python3 -m benchmarks.startup --algo vmpo --env dmc:CheetahRun --preset gpu --steps 655360 \
@@ -268,6 +296,6 @@ case "${1:-}" in
     timeout 170 python3 -m benchmarks.startup --algo mpo --env dmc:CheetahRun --preset gpu --steps 40192 \
       --cases cold,warm --out "$out/startup_mpo_gpu.json" 2>&1 | grep -E '^(cold|warm)'
     ;;
-  *) echo "usage: $0 startup|mpo-speed|cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|sac-seeds|vmpo-par" >&2; exit 2 ;;
+  *) echo "usage: $0 startup|wallclock|mpo-speed|cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|sac-seeds|vmpo-par" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"

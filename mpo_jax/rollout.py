@@ -29,10 +29,12 @@ class Unroll(NamedTuple):
 
 
 class EpisodeStats(NamedTuple):
-    """Sum and count of the returns of episodes that ended during the unroll."""
+    """Sum and count of the returns of episodes that ended during the unroll, and the
+    number of env steps whose simulator diverged (``Transition.diverged``)."""
 
     return_sum: jax.Array
     count: jax.Array
+    diverged: jax.Array | float = 0.0
 
 
 def unroll(env, act_fn: Callable[[Any, jax.Array], tuple[jax.Array, jax.Array, Any]],
@@ -55,10 +57,11 @@ def unroll(env, act_fn: Callable[[Any, jax.Array], tuple[jax.Array, jax.Array, A
         agent_action, env_action, aux = act_fn(state, step_key)
         state, tr = env.step(state, env_action)
         row = Unroll(tr.obs, agent_action, tr.reward, tr.discount, tr.done, tr.next_obs, aux)
-        return state, (row, jnp.sum(tr.episode_return * tr.done), jnp.sum(tr.done))
+        return state, (row, jnp.sum(tr.episode_return * tr.done), jnp.sum(tr.done), jnp.sum(tr.diverged))
 
-    env_state, (rows, ret_sum, count) = jax.lax.scan(one_step, env_state, jax.random.split(key, num_steps))
-    return env_state, rows, EpisodeStats(jnp.sum(ret_sum), jnp.sum(count))
+    env_state, (rows, ret_sum, count, diverged) = jax.lax.scan(
+        one_step, env_state, jax.random.split(key, num_steps))
+    return env_state, rows, EpisodeStats(jnp.sum(ret_sum), jnp.sum(count), jnp.sum(diverged))
 
 
 def mean_episode_return(stats: EpisodeStats, previous: jax.Array) -> jax.Array:
@@ -68,11 +71,13 @@ def mean_episode_return(stats: EpisodeStats, previous: jax.Array) -> jax.Array:
 
 _RETURN_SUM = "train/episode_return_sum"
 _EPISODES = "train/episodes"
+DIVERGED = "train/diverged_steps"
 
 
 def iteration_episode_metrics(stats: EpisodeStats) -> dict[str, jax.Array]:
     """Per-iteration episode sums, to be reduced over a chunk by :func:`chunk_metrics`."""
-    return {_RETURN_SUM: stats.return_sum, _EPISODES: stats.count}
+    return {_RETURN_SUM: stats.return_sum, _EPISODES: stats.count,
+            DIVERGED: jnp.asarray(stats.diverged, jnp.float32)}
 
 
 def chunk_metrics(metrics: dict[str, jax.Array], previous_return: jax.Array):
@@ -80,14 +85,18 @@ def chunk_metrics(metrics: dict[str, jax.Array], previous_return: jax.Array):
 
     Losses and duals are averaged; the episode sums become ``train/episode_return``
     (mean return of the episodes that ended in the chunk, or ``previous_return``
-    when none did, so the metric never turns NaN) and ``train/episodes``.
+    when none did, so the metric never turns NaN), ``train/episodes`` and
+    ``train/diverged_steps`` (env steps of the chunk whose simulator diverged).
 
     Returns:
       ``(metrics, latest_return)``.
     """
     metrics = dict(metrics)
     episodes = EpisodeStats(jnp.sum(metrics.pop(_RETURN_SUM)), jnp.sum(metrics.pop(_EPISODES)))
+    diverged = jnp.sum(metrics.pop(DIVERGED)) if DIVERGED in metrics else None
     metrics = jax.tree.map(jnp.mean, metrics)
+    if diverged is not None:
+        metrics[DIVERGED] = diverged
     latest = mean_episode_return(episodes, previous_return)
     metrics["train/episode_return"] = latest
     metrics["train/episodes"] = episodes.count

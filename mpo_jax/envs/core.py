@@ -175,6 +175,10 @@ class Transition(NamedTuple):
         termination.
       episode_return: ``[E]`` return of the episode that ended here, 0 elsewhere.
       episode_length: ``[E]`` int32 length of that episode, 0 elsewhere.
+      diverged: ``[E]`` float32, 1.0 where the simulator returned a non-finite
+        observation or reward (its physics diverged). Such a step is a
+        termination with reward 0 whose ``next_obs`` is ``obs``, so no NaN or
+        inf reaches returns, value targets or the observation statistics.
     """
 
     obs: jax.Array
@@ -186,3 +190,4 @@ class Transition(NamedTuple):
     truncated: jax.Array
     episode_return: jax.Array
     episode_length: jax.Array
+    diverged: jax.Array

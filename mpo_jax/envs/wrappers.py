@@ -5,8 +5,9 @@ Legend: ``E`` number of parallel envs, ``O`` observation size, ``A`` action size
 
 :class:`VecEnv` vmaps one unbatched :class:`mpo_jax.envs.core.Task` over ``E``
 envs and adds, in this order inside ``step``: action checking and clipping,
-action repeat, time-limit truncation, episode bookkeeping, auto-reset and the
-running observation statistics. Termination (the simulator's own ``done``) and
+action repeat, replacement of a diverged (non-finite) step by a termination,
+time-limit truncation, episode bookkeeping, auto-reset and the running
+observation statistics. Termination (the simulator's own ``done``) and
 truncation (the time limit) are kept apart: only termination zeroes the
 discount, a time-out bootstraps from ``Transition.next_obs``.
 """
@@ -259,6 +260,14 @@ class VecEnv:
         )
         task_state = _strong_types(task_state)
         next_obs = jnp.asarray(next_obs, jnp.float32)
+        # A diverged simulator (MJX physics blowing up under some action) returns NaN/inf;
+        # Playground flags it as done, other tasks may not. The step becomes a termination
+        # with reward 0 and next_obs = obs, the env resets, and Transition.diverged counts it.
+        finite_obs = jnp.all(jnp.isfinite(next_obs.reshape(self.num_envs, -1)), axis=-1)
+        diverged = jnp.logical_not(finite_obs & jnp.isfinite(reward))
+        next_obs = _select(diverged, state.obs, next_obs)
+        reward = jnp.where(diverged, 0.0, reward)
+        terminated = jnp.logical_or(terminated, diverged)
         length = state.episode_length + 1
         ret = state.episode_return + reward
         truncated = jnp.logical_and(length >= self.spec.episode_length, jnp.logical_not(terminated))
@@ -301,6 +310,7 @@ class VecEnv:
             truncated=truncated.astype(jnp.float32),
             episode_return=jnp.where(done, ret, 0.0),
             episode_length=jnp.where(done, length, 0).astype(jnp.int32),
+            diverged=diverged.astype(jnp.float32),
         )
         new_state = VecEnvState(
             task_state=task_state,

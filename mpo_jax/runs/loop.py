@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpo_jax.configs import RunConfig, config_to_dict
+from mpo_jax.rollout import DIVERGED
 from mpo_jax.runs import errors, run_lock, stop_signals, tracking
 from mpo_jax.runs.checkpoint import CheckpointStore
 from mpo_jax.runs.errors import RunWriteError, one_line
@@ -614,7 +615,7 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
     for m in members:
         m.host["config"] = trained_config(m.prepared.run_config, m.prepared.algo_config)
         for name, default in (("eval_counter", 0), ("wall_s", 0.0), ("last_logged_env_steps", None),
-                              ("best_eval_return", None), ("last_eval", None)):
+                              ("best_eval_return", None), ("last_eval", None), ("diverged_env_steps", 0)):
             m.host.setdefault(name, default)
         m.summary = {"run_dir": str(m.prepared.paths.root), "algo": run.algo, "env": run.env,
                      "total_env_steps": run.total_env_steps, "env_steps_per_chunk": per_chunk,
@@ -684,6 +685,22 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
         if given is not None and given[0] not in m.advised:
             m.advised.add(given[0])
             display.message(f"{m.prepared.paths.root.name}: note: {given[1]}")
+
+    def count_divergence(i: int, chunk: Mapping[str, Any]) -> None:
+        """Adds the chunk's diverged env steps (simulator NaN/inf, replaced by terminations in
+        the env) to member ``i``'s total, and says so the first time in the run."""
+        n = int(np.nan_to_num(np.asarray(chunk.get(DIVERGED, 0.0), np.float64)))
+        if n <= 0:
+            return
+        m = members[i]
+        m.host["diverged_env_steps"] = int(m.host["diverged_env_steps"]) + n
+        if "diverged" not in m.advised:
+            m.advised.add("diverged")
+            display.message(
+                f"{m.prepared.paths.root.name}: note: {n} env step(s) before env step {env_steps} returned a "
+                f"non-finite observation or reward (the simulator diverged); each ended its episode as a "
+                f"termination with reward 0 and was reset. Counted per chunk in {DIVERGED}, in all in "
+                f"summary.json's diverged_env_steps")
 
     def stop_non_finite(i: int, bad: tuple[str, float], iterations: tuple[int | None, int | None],
                         where: str = "metric") -> None:
@@ -849,6 +866,8 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
                     bad = first_non_finite(metrics[i]) if m.running else None
                     if bad is not None:
                         stop_non_finite(i, bad, iterations)
+                    elif m.running:
+                        count_divergence(i, metrics[i])
                 if not any(m.running for m in members):
                     break
                 if first_chunk_is_compile:
@@ -954,7 +973,8 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
                 m.writer.mark_failed()
             m.writer.summarize({"status": m.status if m.write_error is None else "error",
                                 "env_steps": (m.stopped_at or (env_steps,))[0],
-                                "best_eval_return": m.host.get("best_eval_return")})
+                                "best_eval_return": m.host.get("best_eval_return"),
+                                "diverged_env_steps": int(m.host.get("diverged_env_steps", 0))})
             closing_error = close_sinks(m.writer, m.store)  # always: pending saves land (or fail) first
             if m.prepared.video is not None:
                 m.prepared.video.close()
@@ -979,6 +999,7 @@ def train_members(prepared: Sequence[PreparedRun], program: Any, display: RunDis
             wall_s=wall_now(i),
             final_eval=m.host.get("last_eval"),
             best_eval_return=m.host.get("best_eval_return"),
+            diverged_env_steps=int(m.host.get("diverged_env_steps", 0)),
             last_checkpoint=str(m.last_checkpoint) if m.last_checkpoint else None,
         )
         summary_error = write_outputs(paths, run, m.summary)

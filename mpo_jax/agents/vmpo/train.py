@@ -274,7 +274,7 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
 
     def rollout_generic(state: TrainState, key):
         """``unroll_length`` steps with the old policy (multi-task and / or recurrent):
-        ``(env_state, core_state, Unroll, (return_sum [E], episodes [E]))``; ``Unroll.aux``
+        ``(env_state, core_state, Unroll, (return_sum [E], episodes [E], diverged [E]))``; ``Unroll.aux``
         holds the policy outputs the actions were drawn from."""
         ids = env_ids((num_envs,))
 
@@ -291,11 +291,11 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
             if lstm:
                 core = recurrent.advance(lstm_carry, action_input(action, ids), tr.reward, tr.done)
             row = rollout_lib.Unroll(tr.obs, action, tr.reward, tr.discount, tr.done, tr.next_obs, policy_out)
-            return (env_state, core), (row, tr.episode_return * tr.done, tr.done)
+            return (env_state, core), (row, tr.episode_return * tr.done, tr.done, tr.diverged)
 
-        (env_state, core), (rows, returns, dones) = jax.lax.scan(
+        (env_state, core), (rows, returns, dones, diverged) = jax.lax.scan(
             one_step, (state.env_state, state.core_state), jax.random.split(key, config.unroll_length))
-        return env_state, core, rows, (jnp.sum(returns, axis=0), jnp.sum(dones, axis=0))
+        return env_state, core, rows, (jnp.sum(returns, axis=0), jnp.sum(dones, axis=0), jnp.sum(diverged, axis=0))
 
     def sequence_outputs(params, core0, obs, a_in, reward, done, ids):
         """Recurrent policy outputs (masked) and values over a segment ``[T, E']``."""
@@ -464,7 +464,7 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         segment))``, ``segment`` what :func:`drift_generic` needs of the rollout."""
         key, rollout_key, perm_key = jax.random.split(state.key, 3)
         core0 = state.core_state  # the state the segment starts from: the learner reruns from it
-        env_state, core, data, (return_sum, episodes) = rollout_generic(state, rollout_key)
+        env_state, core, data, (return_sum, episodes, diverged) = rollout_generic(state, rollout_key)
         obs = obs_fn(env_state, data.obs)
         next_obs = obs_fn(env_state, data.next_obs)
         ids = env_ids(data.done.shape)  # [T, E]
@@ -526,13 +526,14 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         if multi:
             metrics["_task_return_sum"] = jnp.sum(return_sum.reshape(num_tasks, -1), axis=1)
             metrics["_task_episodes"] = jnp.sum(episodes.reshape(num_tasks, -1), axis=1)
+            metrics[rollout_lib.DIVERGED] = jnp.sum(diverged)
             if config.popart:
                 for i, label in enumerate(task_labels):
                     metrics[f"popart/{label}/mean"] = popart.mean[i]
                     metrics[f"popart/{label}/std"] = popart.std[i]
         else:
             metrics.update(rollout_lib.iteration_episode_metrics(
-                rollout_lib.EpisodeStats(jnp.sum(return_sum), jnp.sum(episodes))))
+                rollout_lib.EpisodeStats(jnp.sum(return_sum), jnp.sum(episodes), jnp.sum(diverged))))
         metrics["value/explained_variance"] = explained_variance(values, targets)
         if not discrete:
             metrics["policy/action_clipped"] = valid_mean(at_box_edge(data.action), ids)
@@ -543,7 +544,9 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         task finished no episode in the chunk); ``train/episode_return`` is their mean."""
         metrics = dict(metrics)
         sums, counts = jnp.sum(metrics.pop("_task_return_sum"), 0), jnp.sum(metrics.pop("_task_episodes"), 0)
+        diverged = jnp.sum(metrics.pop(rollout_lib.DIVERGED))
         metrics = jax.tree.map(jnp.mean, metrics)
+        metrics[rollout_lib.DIVERGED] = diverged
         latest = jnp.where(counts > 0, sums / jnp.maximum(counts, 1.0), previous)
         metrics["train/episode_return"] = jnp.mean(latest)
         metrics["train/episodes"] = jnp.sum(counts)
