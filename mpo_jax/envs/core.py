@@ -176,9 +176,10 @@ class Transition(NamedTuple):
       episode_return: ``[E]`` return of the episode that ended here, 0 elsewhere.
       episode_length: ``[E]`` int32 length of that episode, 0 elsewhere.
       diverged: ``[E]`` float32, 1.0 where the simulator returned a non-finite
-        observation or reward (its physics diverged). Such a step is a
-        termination with reward 0 whose ``next_obs`` is ``obs``, so no NaN or
-        inf reaches returns, value targets or the observation statistics.
+        observation or reward for a finite action (its physics diverged). Such a
+        step is a termination with reward 0 whose ``next_obs`` is ``obs``, so no
+        NaN or inf reaches returns, value targets or the observation statistics.
+        A non-finite action's step is passed on as the simulator returned it.
     """
 
     obs: jax.Array

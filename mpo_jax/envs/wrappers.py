@@ -260,11 +260,13 @@ class VecEnv:
         )
         task_state = _strong_types(task_state)
         next_obs = jnp.asarray(next_obs, jnp.float32)
-        # A diverged simulator (MJX physics blowing up under some action) returns NaN/inf;
+        # A diverged simulator (MJX physics blowing up under some finite action) returns NaN/inf;
         # Playground flags it as done, other tasks may not. The step becomes a termination
         # with reward 0 and next_obs = obs, the env resets, and Transition.diverged counts it.
-        finite_obs = jnp.all(jnp.isfinite(next_obs.reshape(self.num_envs, -1)), axis=-1)
-        diverged = jnp.logical_not(finite_obs & jnp.isfinite(reward))
+        # A non-finite action is the agent's fault, not the simulator's: its NaNs pass on, for
+        # the run's NaN check to stop it.
+        finite = lambda x: jnp.all(jnp.isfinite(x.reshape(self.num_envs, -1)), axis=-1)
+        diverged = jnp.logical_not(finite(next_obs) & jnp.isfinite(reward)) & finite(action)
         next_obs = _select(diverged, state.obs, next_obs)
         reward = jnp.where(diverged, 0.0, reward)
         terminated = jnp.logical_or(terminated, diverged)

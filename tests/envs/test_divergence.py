@@ -92,6 +92,16 @@ def test_a_divergence_inside_an_action_repeat_is_caught():
     np.testing.assert_array_equal(state.obs, [[0.0, 0.0]])  # reset
 
 
+def test_a_non_finite_action_is_not_taken_for_a_diverged_simulator():
+    """A NaN action (a NaN policy) must reach the rewards, so the run's NaN check stops the run."""
+    env = VecEnv(Blowup(at=100, flag_done=False), 2)
+    state = env.reset(jax.random.PRNGKey(0))
+    state, tr = env.step(state, jnp.array([[jnp.nan], [0.5]]))
+    assert np.isnan(tr.next_obs[0, 1]) and np.isfinite(tr.next_obs[1, 1])
+    np.testing.assert_array_equal(tr.diverged, [0.0, 0.0])
+    np.testing.assert_array_equal(tr.discount, [1.0, 1.0])
+
+
 def test_unroll_counts_the_diverged_steps():
     env = VecEnv(Blowup(at=4, flag_done=False), 3)
     act = lambda s, k: (jnp.zeros((3, 1)), jnp.zeros((3, 1)), ())
