@@ -7,7 +7,7 @@ A policy output is ``(mean, std)`` of a diagonal Gaussian in the normalised box
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -89,39 +89,44 @@ def evaluate_policy(eval_env, ops: PolicyOps, policy_fn: Callable[[jax.Array], A
     return mode_metrics(evaluate_episodes(eval_env, act_fn, key))
 
 
-def evaluate_policy_pair(eval_env, ops: PolicyOps, policy_fn: Callable[[jax.Array], Any], obs_stats, key,
-                         second_action: Callable[[jax.Array, Any, jax.Array], jax.Array]) -> tuple[dict, dict]:
-    """:func:`evaluate_policy` together with a second way of acting, in one episode loop.
+def evaluate_policy_alongside(eval_env, ops: PolicyOps, policy_fn: Callable[[jax.Array], Any], obs_stats, key,
+                              others: Sequence[Callable[[jax.Array, Any, jax.Array], jax.Array]]
+                              ) -> tuple[dict, list[dict]]:
+    """:func:`evaluate_policy` together with other ways of acting, in one episode loop.
 
-    Every evaluation episode is run twice side by side from the same reset (the two
-    copies of :func:`mpo_jax.envs.evaluate_episodes`): the first copy acts with
-    ``ops.mode``, the second with ``second_action``, and the policy is applied once to
-    the observations of both. Each copy's episodes equal those of a separate evaluation
-    with the same key.
+    Every evaluation episode is run ``1 + len(others)`` times side by side from the same
+    reset (copies of :func:`mpo_jax.envs.evaluate_episodes`): the first copy acts with
+    ``ops.mode``, copy ``i + 1`` with ``others[i]``, and the policy is applied once to the
+    observations of all. Each copy's episodes equal those of a separate evaluation with the
+    same key. ``others[0]`` gets the step's key, ``others[i]`` for ``i >= 1`` that key folded
+    with ``i``, so no two copies draw the same noise.
 
     Args:
       eval_env, ops, policy_fn, obs_stats, key: as in :func:`evaluate_policy`.
-      second_action: ``(normalised obs [E, O], policy output for those rows, step key)
-        -> agent action`` (what ``ops.to_env_action`` takes), e.g. a sample of the policy.
+      others: each ``(normalised obs [E, O], policy output for those rows, step key) -> agent
+        action`` (what ``ops.to_env_action`` takes), e.g. a sample of the policy.
 
     Returns:
-      ``(metrics, second)``: :func:`evaluate_policy`'s metrics of the mode, and the
-      second copy's ``{"return_mean", "return_std", "length_mean", "returns" [E],
+      ``(metrics, results)``: :func:`evaluate_policy`'s metrics of the mode, and for each of
+      ``others`` its copy's ``{"return_mean", "return_std", "length_mean", "returns" [E],
       "lengths" [E]}``.
     """
     num_envs = eval_env.num_envs
+    copies = 1 + len(others)
 
     def act_fn(obs, step_key):
         obs = normalize(obs_stats, obs)
         out = policy_fn(obs)
-        first = jax.tree.map(lambda x: x[:num_envs], out)
-        second = jax.tree.map(lambda x: x[num_envs:], out)
-        action = jnp.concatenate([ops.mode(first), second_action(obs[num_envs:], second, step_key)], axis=0)
-        return ops.to_env_action(action)
+        rows = lambda c: jax.tree.map(lambda x: x[c * num_envs:(c + 1) * num_envs], out)
+        actions = [ops.mode(rows(0))]
+        for i, act in enumerate(others):
+            k = step_key if i == 0 else jax.random.fold_in(step_key, i)
+            actions.append(act(obs[(i + 1) * num_envs:(i + 2) * num_envs], rows(i + 1), k))
+        return ops.to_env_action(jnp.concatenate(actions, axis=0))
 
-    both = evaluate_episodes(eval_env, act_fn, key, copies=2)
-    mode, second = ({name: value[c] for name, value in both.items()} for c in (0, 1))
-    return mode_metrics(mode), second
+    results = evaluate_episodes(eval_env, act_fn, key, copies=copies)
+    per_copy = [{name: value[c] for name, value in results.items()} for c in range(copies)]
+    return mode_metrics(per_copy[0]), per_copy[1:]
 
 
 def mode_metrics(episodes: dict) -> dict:

@@ -404,30 +404,45 @@ def test_greedy_critic_action_is_the_best_candidate_under_the_critic():
     assert "eval/greedy_q_return_mean" not in off
 
 
-def test_mean_and_greedy_critic_evaluations_in_one_loop_equal_separate_ones():
-    """The greedy-critic copy of each episode runs in the mean action's loop; both must equal an
-    evaluation of their own with the same key (same resets, same step keys for the samples)."""
+@pytest.mark.parametrize("squash", ["clip", "tanh"])
+def test_mean_greedy_critic_and_sampled_evaluations_in_one_loop_equal_separate_ones(squash):
+    """The greedy-critic and the sampled copies of each episode run in the mean action's loop; each
+    must equal an evaluation of its own with the same key (same resets; the greedy copy's step keys,
+    the sampled copy's folded with 1). The sample is drawn around the raw mean, as the rollouts draw
+    it, then boxed (clipped or squashed)."""
     import jax.numpy as jnp
 
     from mpo_jax.agents.policy_ops import make_policy_ops
+    from mpo_jax.distributions import gaussian_sample
     from mpo_jax.envs import evaluate_episodes
     from mpo_jax.running_stats import normalize
 
-    trainer = _trainer(MPOConfig(**{**TINY, "greedy_eval_samples": 16}), task="builtin:pendulum")
+    config = MPOConfig(**{**TINY, "greedy_eval_samples": 16, "action_squash": squash,
+                          "tanh_mean": squash == "clip"})
+    trainer = _trainer(config, task="builtin:pendulum")
     state, _ = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))
     key = jax.random.PRNGKey(3)
     folded = trainer.evaluate(state, key)
     ops, eval_env = make_policy_ops(trainer.spec), make_env("builtin:pendulum", 2)
-    box = lambda u: ops.to_env_action(jnp.clip(u, -1.0, 1.0))  # action_squash="clip"
+    to_box = jnp.tanh if squash == "tanh" else (lambda u: jnp.clip(u, -1.0, 1.0))
+    box = lambda u: ops.to_env_action(to_box(u))
+    boxed = lambda a: ops.to_env_action(a)  # greedy_q_action's candidates are boxed already
     obs_of = lambda raw: normalize(state.env_state.obs_stats, raw)
-    mean = evaluate_episodes(eval_env, lambda raw, k: box(
-        trainer.internals["policy_apply"](state.params.policy, obs_of(raw))[0]), key)
-    greedy = evaluate_episodes(eval_env, lambda raw, k: box(
-        trainer.internals["greedy_q_action"](state.params, obs_of(raw), k)), key)
+    policy = lambda raw: trainer.internals["policy_apply"](state.params.policy, obs_of(raw))
+    mean = evaluate_episodes(eval_env, lambda raw, k: box(policy(raw)[0]), key)
+    greedy = evaluate_episodes(eval_env, lambda raw, k: boxed(to_box(
+        trainer.internals["greedy_q_action"](state.params, obs_of(raw), k))), key)
+    sampled = evaluate_episodes(eval_env, lambda raw, k: box(
+        gaussian_sample(jax.random.fold_in(k, 1), *policy(raw))), key)
     for name, value in [("eval/return_mean", mean["return_mean"]), ("eval/return_std", mean["return_std"]),
                         ("eval/return_max", jnp.max(mean["returns"])), ("eval/length_mean", mean["length_mean"]),
-                        ("eval/greedy_q_return_mean", greedy["return_mean"])]:
+                        ("eval/greedy_q_return_mean", greedy["return_mean"]),
+                        ("eval/sampled_return_mean", sampled["return_mean"]),
+                        ("eval/sampled_return_std", sampled["return_std"])]:
         np.testing.assert_allclose(float(folded[name]), float(value), rtol=1e-6, err_msg=name)
+    assert float(folded["eval/sampled_return_mean"]) != float(folded["eval/return_mean"])
+    off = _trainer(MPOConfig(**{**TINY, "sampled_eval": False}), task="builtin:pendulum").evaluate(state, key)
+    assert "eval/sampled_return_mean" not in off and "eval/greedy_q_return_mean" in off
 
 
 def test_categorical_critic_trains_and_its_value_is_the_distribution_mean():

@@ -130,9 +130,13 @@ class MPOConfig:
     # Evaluation also acts greedily on the critic (the best of the mean and this many policy samples,
     # eval/greedy_q_return_mean): the gap to the mean's return tells an actor that lags its critic. 0: off.
     greedy_eval_samples: int = 64
+    # Evaluation also acts with actions sampled from the policy, as the rollouts do
+    # (eval/sampled_return_mean, the same resets): a mean's return far below it says the mean is a
+    # poor deterministic policy while the Gaussian around it is not.
+    sampled_eval: bool = True
 
     # What a key missing from a run saved before it existed was trained with.
-    LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {}
+    LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {"sampled_eval": False}
 
     def __post_init__(self):
         def need(cond: bool, field: str, allowed: str):

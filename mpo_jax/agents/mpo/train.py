@@ -63,7 +63,7 @@ from mpo_jax import parallel
 from mpo_jax import replay as replay_lib
 from mpo_jax import rollout as rollout_lib
 from mpo_jax.agents.base import Trainer
-from mpo_jax.agents.policy_ops import evaluate_policy, evaluate_policy_pair, make_policy_ops
+from mpo_jax.agents.policy_ops import evaluate_policy, evaluate_policy_alongside, make_policy_ops
 from mpo_jax.agents.mpo.config import MPOConfig
 from mpo_jax.distributions import gaussian_log_prob, gaussian_sample
 from mpo_jax.envs import VecEnv
@@ -550,14 +550,23 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             return to_box(mean), std
 
         stats = state.env_state.obs_stats
-        if config.greedy_eval_samples == 0:
+        # Copies of every episode (same resets, same loop) act greedily on the critic (a return well
+        # above the policy mean's says the actor lags what the critic already knows: actor-limited;
+        # equal ones critic-limited) and with sampled actions, as the rollouts act.
+        others = {}
+        if config.greedy_eval_samples > 0:
+            others["greedy_q"] = lambda obs, _policy_out, k: to_box(greedy_q_action(state.params, obs, k))
+        if config.sampled_eval:
+            # policy_out holds to_box(mean): the sample is drawn around the raw mean, as act() draws it.
+            others["sampled"] = lambda obs, _policy_out, k: to_box(
+                gaussian_sample(k, *policy_apply(state.params.policy, obs)))
+        if not others:
             return evaluate_policy(eval_env, ops, policy_fn, stats, key)
-        # A copy of every episode (same resets, same loop) acts greedily on the critic: a return
-        # well above the policy mean's says the actor lags what the critic already knows
-        # (actor-limited), equal ones critic-limited.
-        greedy_action = lambda obs, _policy_out, k: to_box(greedy_q_action(state.params, obs, k))
-        out, greedy = evaluate_policy_pair(eval_env, ops, policy_fn, stats, key, greedy_action)
-        out["eval/greedy_q_return_mean"] = greedy["return_mean"]
+        out, results = evaluate_policy_alongside(eval_env, ops, policy_fn, stats, key, list(others.values()))
+        for name, result in zip(others, results):
+            out[f"eval/{name}_return_mean"] = result["return_mean"]
+        if config.sampled_eval:
+            out["eval/sampled_return_std"] = results[-1]["return_std"]
         return out
 
     def state_specs(state: TrainState) -> TrainState:

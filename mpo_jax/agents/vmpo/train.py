@@ -71,7 +71,7 @@ from mpo_jax import duals as duals_lib
 from mpo_jax import parallel
 from mpo_jax import rollout as rollout_lib
 from mpo_jax.agents.base import Trainer
-from mpo_jax.agents.policy_ops import evaluate_policy, evaluate_policy_pair, make_policy_ops, mode_metrics
+from mpo_jax.agents.policy_ops import evaluate_policy, evaluate_policy_alongside, make_policy_ops, mode_metrics
 from mpo_jax.agents.vmpo import recurrent
 from mpo_jax.agents.vmpo.config import VMPOConfig
 from mpo_jax.agents.vmpo.networks import VMPONet
@@ -621,8 +621,8 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         # A copy of every episode (same resets, same loop) acts with actions sampled from the
         # policy, as the rollouts do: eval/return_mean far below this says the mean is a poor
         # deterministic policy.
-        out, sampled = evaluate_policy_pair(eval_env, ops, policy_fn, stats, key,
-                                            lambda _obs, policy_out, k: sample(policy_out, k))
+        out, [sampled] = evaluate_policy_alongside(eval_env, ops, policy_fn, stats, key,
+                                                   [lambda _obs, policy_out, k: sample(policy_out, k)])
         out["eval/sampled_return_mean"] = sampled["return_mean"]
         out["eval/sampled_return_std"] = sampled["return_std"]
         return out
