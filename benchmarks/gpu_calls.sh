@@ -280,7 +280,7 @@ case "${1:-}" in
     fi
     timeout --foreground "${WALL:-200}" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$stem" >"/tmp/log_$stem.txt" 2>&1
     quiet "/tmp/log_$stem.txt" 4
-    to_csv "/tmp/sweep_$stem" "$stem.csv"
+    to_csv "/tmp/sweep_$stem" "${stem}_{variant}.csv"  # one CSV per variant (a file without variants: _base)
     echo "== sweep done at $(($(date +%s) - t0)) s"
     if [ "$sac_seed" != none ]; then
       rm -f "/tmp/sac_wc_s$sac_seed.json"
