@@ -2,8 +2,8 @@
 
     python -m benchmarks.summarize_runs runs/sweeps/NAME [more dirs ...]
 
-Columns: run name (sweep directory : run), env steps, eval return (policy mean), greedy-critic return
-(MPO), sampled-action return (V-MPO), the policy's mean std, the fraction of saturated mean components, kl/mean, training steps/s; then one
+Columns: run name (sweep directory : run), env steps, eval return (policy mean) and its worst episode,
+greedy-critic return (MPO), sampled-action return, the policy's mean std, the fraction of saturated mean components, kl/mean, training steps/s; then one
 line with every evaluation's return (env steps in thousands : return).
 """
 
@@ -15,7 +15,8 @@ from pathlib import Path
 
 from benchmarks.results_csv import run_dirs
 
-KEYS = (("eval/return_mean", "return", "{:8.1f}"), ("eval/greedy_q_return_mean", "greedy_q", "{:8.1f}"),
+KEYS = (("eval/return_mean", "return", "{:8.1f}"), ("eval/return_min", "min", "{:8.1f}"),
+        ("eval/greedy_q_return_mean", "greedy_q", "{:8.1f}"),
         ("eval/sampled_return_mean", "sampled", "{:8.1f}"),
         ("policy/std_mean", "std", "{:6.3f}"), ("policy/mean_saturated", "sat", "{:5.2f}"),
         ("kl/mean", "kl_mean", "{:8.2e}"), ("train/sps", "sps", "{:8.0f}"))
