@@ -46,6 +46,13 @@ with MPPI (``--samples`` plans an update) on an ensemble model of observations a
 refitted to all transitions so far. One record per round: ``eval/return_mean`` (and min / max)
 of the round's episodes, ``control/cost`` its negative, ``env_steps`` so far and
 ``train/wall_s``, the model's ``control/model_loss`` and ``control/plan_cost`` once it plans.
+``--distill N`` then runs N DAgger iterations (:func:`mpo_jax.control.model_based_rl.distill`):
+a policy network fitted to the planner's actions on the last two planned rounds' states acts,
+MPPI on the last round's model labels the states it visits, and the policy is refitted on all
+labels. Records ``--iterations + 1`` on are those iterations: ``eval/policy_return_mean`` (min,
+max) of the policy's episodes, ``control/cost`` its negative, ``control/distill_labels``,
+``_fit_loss`` and ``_label_error`` (the policy's squared distance to the planner's actions on
+its own states).
 """
 
 from __future__ import annotations
@@ -63,6 +70,7 @@ from mpo_jax.runs.run_dir import RunPaths, check_new_run_dir, claim_run_dir, def
 
 METHODS = ("ilqr", "lqr-flm", "gps", "dagger", "plato", "mpc", "mppi", "mbmpc", "mbrl")
 ENV_METHODS = ("mbrl",)  # methods on an environment task of mpo_jax.envs (any make_env name), not a control problem
+DISTILL_ROUNDS = 2  # mbrl --distill: the planned rounds whose (state, planner action) pairs start the distillation
 FRESH_STARTS = 8  # dagger: starts besides the conditions its summary compares learner and expert on
 VALIDATION_STARTS = 8  # dagger --keep best: starts (neither conditions nor fresh) the kept iteration is chosen on
 KEEPS = ("last", "best")
@@ -135,6 +143,8 @@ class ControlRunConfig:
     beta_decay: float = 0.5  # dagger: the expert's probability in iteration k is beta_decay^k
     initial_state_std: float = 0.05  # dagger, plato: std of each rollout's start around its condition
     action_repeat: int = 8  # mbrl: env steps each planned action is held for
+    # mbrl: DAgger iterations after the rounds distilling the planner into a policy (model_based_rl.distill)
+    distill: int = 0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -219,9 +229,17 @@ class ControlRunConfig:
                 raise UsageError(str(e)) from None
         if self.method == "mbrl":
             try:
-                model_based_rl_config(self)
+                mbrl = model_based_rl_config(self)
             except ValueError as e:
                 raise UsageError(str(e)) from None
+            if isinstance(self.distill, bool) or not isinstance(self.distill, int) or self.distill < 0:
+                raise UsageError(f"distill={self.distill!r} is invalid; allowed: an integer >= 0")
+            if self.distill and mbrl.rounds <= mbrl.random_rounds:
+                raise UsageError(f"--distill needs a round that plans: --iterations {self.iterations} rounds are "
+                                 f"all random-action rounds ({mbrl.random_rounds}); allowed: --iterations >= "
+                                 f"{mbrl.random_rounds + 1}")
+        elif self.distill:
+            raise UsageError("--distill is for --method mbrl only")
 
 
 def default_num_samples(method: str) -> int:
@@ -285,10 +303,12 @@ def _mbrl_records(config: ControlRunConfig):
     from mpo_jax.control import model_based_rl
 
     run_config = model_based_rl_config(config)
-    last = None
+    last, planned, policy_returns = None, [], None
     try:
         for r in model_based_rl.iterate(config.env, run_config, seed=config.seed):
             last = r
+            if r.model is not None:
+                planned = (planned + [r.episodes])[-DISTILL_ROUNDS:]
             mean = float(np.mean(r.returns))
             record = {"env_steps": r.env_steps, "iteration": r.round + 1, "control/cost": -mean,
                       "eval/return_mean": mean, "eval/return_min": float(np.min(r.returns)),
@@ -297,11 +317,27 @@ def _mbrl_records(config: ControlRunConfig):
             if r.round >= run_config.random_rounds:  # a round that planned on a model
                 record.update({"control/model_loss": r.model_loss, "control/plan_cost": r.plan_cost})
             yield record
+        if config.distill and last is not None:
+            distill_config = model_based_rl.DistillConfig(iterations=config.distill)
+            for d in model_based_rl.distill(config.env, run_config, distill_config, last.model, planned,
+                                            seed=config.seed):
+                policy_returns = [float(x) for x in d.returns]
+                # Iterations past the rounds are the distillation's; their cost is the policy's, acting alone.
+                yield {"env_steps": last.env_steps + d.env_steps, "iteration": config.iterations + d.iteration + 1,
+                       "control/cost": -float(np.mean(d.returns)),
+                       "eval/policy_return_mean": float(np.mean(d.returns)),
+                       "eval/policy_return_min": float(np.min(d.returns)),
+                       "eval/policy_return_max": float(np.max(d.returns)),
+                       "train/wall_s": last.wall_s + d.wall_s, "control/distill_labels": float(d.labels),
+                       "control/distill_fit_loss": d.fit_loss, "control/distill_label_error": d.label_error}
     except ValueError as e:  # the task (discrete, too short an episode): refused before compiling
         raise UsageError(str(e)) from None
     if last is not None:
-        yield {"summary": {"rounds": config.iterations, "wall_s_including_compile": last.wall_s,
-                           "env_steps": last.env_steps, "returns_last_round": [float(x) for x in last.returns]}}
+        summary = {"rounds": config.iterations, "wall_s_including_compile": last.wall_s,
+                   "env_steps": last.env_steps, "returns_last_round": [float(x) for x in last.returns]}
+        if policy_returns is not None:
+            summary.update(distill_iterations=config.distill, policy_returns_last=policy_returns)
+        yield {"summary": summary}
 
 
 def dagger_config(config: ControlRunConfig):

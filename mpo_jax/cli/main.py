@@ -184,6 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--plan-horizon", type=_count, default=None, metavar="H",
                    help="dagger --expert mpc: the MPC expert's planning horizon (default: --horizon); mbrl: "
                         "MPPI's horizon in planning steps of --action-repeat env steps (default 15)")
+    c.add_argument("--distill", type=_count, default=None, metavar="N",
+                   help="mbrl: after the rounds, N DAgger iterations distilling the planner (on the last round's "
+                        "model) into a policy network that acts alone (default 0: none)")
     c.add_argument("--plan-iterations", type=_count, default=None, metavar="N",
                    help="dagger --expert mpc: iLQR iterations per control step (default 2)")
     c.add_argument("--plan-restarts", type=_count, default=None, metavar="R",
@@ -467,6 +470,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         ("gps", "dagger", "plato", "mpc", "mppi", "mbmpc", "mbrl")),
                        ("--horizon", "horizon", args.horizon, tuple(m for m in METHODS if m != "mbrl")),
                        ("--action-repeat", "action_repeat", args.action_repeat, ("mbrl",)),
+                       ("--distill", "distill", args.distill, ("mbrl",)),
                        ("--expert", "expert", args.expert, ("dagger",)),
                        ("--plan-horizon", "plan_horizon", args.plan_horizon, ("dagger", "mbrl")),
                        ("--plan-iterations", "plan_iterations", args.plan_iterations, ("dagger",)),

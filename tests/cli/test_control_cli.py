@@ -179,6 +179,30 @@ def test_model_based_rl_through_the_cli(tmp_path, capsys):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["status"] == "done" and summary["env_steps"] == 800
     assert len(summary["returns_last_round"]) == 2
+    assert "policy_returns_last" not in summary
+
+
+def test_model_based_rl_distills_its_planner_through_the_cli(tmp_path):
+    run = tmp_path / "mbrl_distill"
+    assert main(["control", "--method", "mbrl", "--env", "builtin:pendulum", "--iterations", "2", "--conditions", "2",
+                 "--action-repeat", "4", "--plan-horizon", "5", "--samples", "8", "--distill", "2",
+                 "--out", str(run)]) == 0
+    records = _records(run)
+    assert [r["iteration"] for r in records] == [1, 2, 3, 4]
+    # Each distillation iteration runs 2 policy episodes of 200 env steps after the rounds' 800.
+    assert [r["env_steps"] for r in records] == [400, 800, 1200, 1600]
+    rounds, distilled = records[:2], records[2:]
+    assert all("eval/policy_return_mean" not in r for r in rounds)
+    # The first fit's labels: the planned round's 2 episodes x 50 planning steps; the next adds the
+    # policy's own 100 visited states, labelled by the planner.
+    assert [r["control/distill_labels"] for r in distilled] == [100, 200]
+    for r in distilled:
+        assert r["control/cost"] == -r["eval/policy_return_mean"]
+        assert r["eval/policy_return_min"] <= r["eval/policy_return_mean"] <= r["eval/policy_return_max"]
+        assert math.isfinite(r["control/distill_fit_loss"]) and r["control/distill_label_error"] >= 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["distill_iterations"] == 2 and len(summary["policy_returns_last"]) == 2
+    assert summary["final_cost"] == distilled[-1]["control/cost"]
 
 
 def test_receding_horizon_options_are_checked_before_compiling():
@@ -253,6 +277,9 @@ def test_receding_horizon_options_are_checked_before_compiling():
     (["control", "--method", "mbrl", "--horizon", "30"],
      "--horizon (ilqr/lqr-flm/gps/dagger/plato/mpc/mppi/mbmpc only): not an option of --method mbrl"),
     (["control", "--method", "ilqr", "--action-repeat", "2"], "--action-repeat (mbrl only): not an option of"),
+    (["control", "--method", "ilqr", "--distill", "2"], "--distill (mbrl only): not an option of --method ilqr"),
+    (["control", "--method", "mbrl", "--iterations", "1", "--distill", "2"],
+     "--distill needs a round that plans: --iterations 1 rounds are all random-action rounds"),
     (["control", "--method", "mbrl", "--env", "builtin:catch"],
      "model-based RL plans continuous actions; builtin:catch is discrete"),
     (["control", "--method", "mbrl", "--env", "dmc:NoSuchTask"], "unknown dmc task 'NoSuchTask'"),
