@@ -485,3 +485,22 @@ def test_mbrl_writes_a_csv_row_per_round_and_seed(tmp_path, capsys):
         mbrl.main(["--seeds", "a"])
     with pytest.raises(SystemExit, match="random_rounds=3 exceeds rounds=2"):
         mbrl.main(["--rounds", "2", "--random-rounds", "3"])
+
+
+def test_mbrl_labels_measures_label_noise_and_a_fit_curve(tmp_path):
+    from benchmarks import mbrl_labels
+
+    out = tmp_path / "labels.json"
+    assert mbrl_labels.main(["--env", "builtin:pendulum", "--rounds", "3", "--num-envs", "2", "--horizon", "5",
+                             "--samples", "8", "--min-sgd-steps", "10", "--states", "6", "--keys", "3",
+                             "--sizes", "20", "--out", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert len(r["round_returns"]) == 3
+    noise = r["noise"]
+    assert noise["states"] == 6 and noise["keys"] == 3
+    # The variance at a fixed state is a part of the variance over states and keys together.
+    assert 0.0 <= noise["label_var_at_a_state"] <= noise["label_var_over_states"] + 1e-9
+    # Planned rounds 2 and 3 of 2 episodes x 50 planning steps: round 2's 100 rows fitted, round 3's held out.
+    fit = r["fit"]
+    assert fit["heldout_rows"] == 100 and [c["rows"] for c in fit["curve"]] == [20, 100]
+    assert all(c["fit_mse"] >= 0 and c["heldout_mse"] >= 0 for c in fit["curve"])
