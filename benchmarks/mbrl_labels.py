@@ -22,10 +22,9 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 
-def label_noise(records, task_name: str, config, states: int, keys: int) -> dict:
+def label_noise(records, task, low, high, config, states: int, keys: int) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -34,7 +33,6 @@ def label_noise(records, task_name: str, config, states: int, keys: int) -> dict
     from mpo_jax.control import mpc
 
     last = records[-1]
-    task, _, _, low, high = mbrl._task(task_name, config, {})
     O, A, H = int(task.obs_size), int(task.action_size), int(config.planner.horizon)
     lo, hi = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
     controller = mpc.make_mppi(mbrl.model_problem(last.model, O, A, lo, hi, H, config.disagreement_penalty),
@@ -58,14 +56,13 @@ def label_noise(records, task_name: str, config, states: int, keys: int) -> dict
             "warm_label_gap_to_cold_mean": float(np.mean((last.episodes.labels[idx] - actions.mean(0)) ** 2))}
 
 
-def fit_curve(records, task_name: str, config, sizes: list[int]) -> dict:
+def fit_curve(records, low, high, sizes: list[int]) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from mpo_jax.control import model_based_rl as mbrl
 
-    _, _, _, low, high = mbrl._task(task_name, config, {})
     lo, hi = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
     planned = [r.episodes for r in records if r.model is not None]
     if len(planned) < 2:
@@ -102,6 +99,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     import dataclasses
 
+    from benchmarks import common
     from mpo_jax.control import model_based_rl as mbrl
 
     try:
@@ -118,17 +116,17 @@ def main(argv=None) -> int:
     except ValueError as e:
         p.error(str(e))
     start = time.perf_counter()
+    task, _, _, low, high = mbrl._task(args.env, config, {})  # the env the rounds build, built once more here
     records = mbrl.run(args.env, config, seed=args.seed, on_round=lambda r: print(
         f"{args.env} seed {args.seed} round {r.round}: return {float(r.returns.mean()):.1f}", flush=True))
     out = {"env": args.env, "seed": args.seed, "rounds": args.rounds,
            "round_returns": [float(r.returns.mean()) for r in records],
-           "noise": label_noise(records, args.env, config, args.states, args.keys),
-           "fit": fit_curve(records, args.env, config, sorted(set(sizes)))}
+           "noise": label_noise(records, task, low, high, config, args.states, args.keys),
+           "fit": fit_curve(records, low, high, sorted(set(sizes)))}
     out["wall_s"] = time.perf_counter() - start
     print(json.dumps(out, indent=1))
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+        common.write_json(args.out, out)
     return 0
 
 

@@ -93,10 +93,9 @@ def chunk_metrics(metrics: dict[str, jax.Array], previous_return: jax.Array):
     """
     metrics = dict(metrics)
     episodes = EpisodeStats(jnp.sum(metrics.pop(_RETURN_SUM)), jnp.sum(metrics.pop(_EPISODES)))
-    diverged = jnp.sum(metrics.pop(DIVERGED)) if DIVERGED in metrics else None
+    diverged = jnp.sum(metrics.pop(DIVERGED))
     metrics = jax.tree.map(jnp.mean, metrics)
-    if diverged is not None:
-        metrics[DIVERGED] = diverged
+    metrics[DIVERGED] = diverged
     latest = mean_episode_return(episodes, previous_return)
     metrics["train/episode_return"] = latest
     metrics["train/episodes"] = episodes.count

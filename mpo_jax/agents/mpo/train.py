@@ -563,10 +563,11 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         if not others:
             return evaluate_policy(eval_env, ops, policy_fn, stats, key)
         out, results = evaluate_policy_alongside(eval_env, ops, policy_fn, stats, key, list(others.values()))
-        for name, result in zip(others, results):
+        results = dict(zip(others, results))
+        for name, result in results.items():
             out[f"eval/{name}_return_mean"] = result["return_mean"]
-        if config.sampled_eval:
-            out["eval/sampled_return_std"] = results[-1]["return_std"]
+        if "sampled" in results:
+            out["eval/sampled_return_std"] = results["sampled"]["return_std"]
         return out
 
     def state_specs(state: TrainState) -> TrainState:

@@ -164,9 +164,7 @@ def make_trainer(config: TRPOConfig, env: VecEnv, eval_env: VecEnv) -> Trainer:
         metrics["trpo/advantage_std"] = jnp.std(adv_b)
         if not discrete:
             metrics["policy/std_mean"] = jnp.mean(policy_net.apply(policy_params, obs_b)[1])
-        metrics["train/episodes"] = episodes.count
-        metrics["train/episode_return_sum"] = episodes.return_sum
-        metrics[rollout_lib.DIVERGED] = episodes.diverged
+        metrics.update(rollout_lib.iteration_episode_metrics(episodes))
         state = state._replace(
             policy_params=policy_params, value_params=value_params, value_opt_state=value_opt_state,
             env_state=env_state, key=key, env_steps=state.env_steps + batch_size, iteration=state.iteration + 1,
@@ -175,17 +173,8 @@ def make_trainer(config: TRPOConfig, env: VecEnv, eval_env: VecEnv) -> Trainer:
 
     def train_chunk(state: TrainState):
         state, metrics = jax.lax.scan(iteration, state, None, length=config.iterations_per_chunk)
-        episodes = rollout_lib.EpisodeStats(
-            jnp.sum(metrics.pop("train/episode_return_sum")), jnp.sum(metrics.pop("train/episodes"))
-        )
-        diverged = jnp.sum(metrics.pop(rollout_lib.DIVERGED))
-        metrics = jax.tree.map(jnp.mean, metrics)
-        metrics[rollout_lib.DIVERGED] = diverged
-        last = rollout_lib.mean_episode_return(episodes, state.last_episode_return)
-        state = state._replace(last_episode_return=last)
-        metrics["train/episode_return"] = last
-        metrics["train/episodes"] = episodes.count
-        return state, metrics
+        metrics, last = rollout_lib.chunk_metrics(metrics, state.last_episode_return)
+        return state._replace(last_episode_return=last), metrics
 
     def init(key):
         key, policy_key, value_key, env_key = jax.random.split(key, 4)
