@@ -14,7 +14,9 @@ reached. ``algo`` is ``mbrl``.
 ``--distill N`` then runs N DAgger iterations with the planner (on the last round's model) as the expert
 (:func:`mpo_jax.control.model_based_rl.distill`): a policy network fitted to the planner's actions acts, the
 planner labels the states it visits. Those rows have ``algo`` ``mbrl_policy`` and count the policy's episodes
-after the rounds' env steps.
+after the rounds' env steps. ``--distill-episodes`` and ``--distill-window`` take comma-separated variants
+(episodes per iteration, newest labels fitted); with more than one pair each variant distils from the same
+rounds and its rows have ``algo`` ``mbrl_policy_e<episodes>_w<window>``.
 """
 
 from __future__ import annotations
@@ -79,6 +81,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="DAgger iterations distilling the planner into a policy after the rounds (default 0)")
     p.add_argument("--distill-rounds", type=int, default=2,
                    help="planned rounds whose (state, planner action) pairs start the distillation")
+    p.add_argument("--distill-episodes", default="0",
+                   help="the policy's episodes per DAgger iteration, comma-separated variants (0: --num-envs)")
+    p.add_argument("--distill-window", default="0",
+                   help="fit on the newest N labels, comma-separated variants (0: all labels)")
+    p.add_argument("--distill-sgd-steps", type=int, default=None,
+                   help="Adam steps of each policy fit (default: DistillConfig's)")
     p.add_argument("--card", default=None, help="the card column (default: from the JAX device)")
     p.add_argument("--commit", default=None, help="the commit column (default: git rev-parse --short HEAD)")
     p.add_argument("--out", default=None, help="CSV file of the rows (rewritten after every round)")
@@ -100,6 +108,18 @@ def main(argv: list[str] | None = None) -> int:
             min_sgd_steps=args.min_sgd_steps, disagreement_penalty=args.disagreement_penalty)
     except ValueError as e:
         raise SystemExit(f"mbrl: {e}")
+    variants = []  # (algo column, DistillConfig): one per --distill-episodes x --distill-window pair
+    if args.distill:
+        pairs = [(e, w) for e in _ints(args.distill_episodes, "--distill-episodes")
+                 for w in _ints(args.distill_window, "--distill-window")]
+        try:
+            for e, w in pairs:
+                name = "mbrl_policy" if len(pairs) == 1 else f"mbrl_policy_e{e}_w{w}"
+                steps = {} if args.distill_sgd_steps is None else {"sgd_steps": args.distill_sgd_steps}
+                variants.append((name, mbrl.DistillConfig(iterations=args.distill, episodes=e, label_window=w,
+                                                          **steps)))
+        except ValueError as e:
+            raise SystemExit(f"mbrl: {e}")
     card, commit = args.card or _card(), args.commit or _commit()
     rows: list[dict] = []
 
@@ -123,17 +143,16 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             records = mbrl.run(args.env, config, seed=seed, on_round=on_round)
-            if args.distill:
-                planned = [r.episodes for r in records if r.model is not None][-args.distill_rounds:]
-                for d in mbrl.distill(args.env, config, mbrl.DistillConfig(iterations=args.distill),
-                                      records[-1].model, planned, seed=seed):
+            planned = [r.episodes for r in records if r.model is not None][-args.distill_rounds:]
+            for name, distill_config in variants:
+                for d in mbrl.distill(args.env, config, distill_config, records[-1].model, planned, seed=seed):
                     ret = float(d.returns.mean())
-                    rows.append({"algo": "mbrl_policy", "task": args.env, "seed": seed,
+                    rows.append({"algo": name, "task": args.env, "seed": seed,
                                  "env_steps": records[-1].env_steps + d.env_steps,
                                  "wall_s": round(records[-1].wall_s + d.wall_s, 1), "return": round(ret, 2),
                                  "card": card, "commit": commit})
                     write()
-                    print(f"{args.env} seed {seed} distill {d.iteration}: policy return {ret:.1f} (episodes "
+                    print(f"{args.env} seed {seed} {name} {d.iteration}: policy return {ret:.1f} (episodes "
                           f"{', '.join(f'{x:.0f}' for x in d.returns)}), fitted on {d.labels} labels, fit loss "
                           f"{d.fit_loss:.4f}, squared gap to the planner on its states {d.label_error:.4f}",
                           flush=True)

@@ -385,8 +385,12 @@ class DistillConfig:
     """Settings of :func:`distill` (all static).
 
     Attributes:
-      iterations: DAgger iterations; each fits the policy afresh on every label so far, then runs
-        ``num_envs`` episodes with the policy acting and the planner labelling the states it visits.
+      iterations: DAgger iterations; each fits the policy afresh on the labels so far, then runs
+        ``episodes`` episodes with the policy acting and the planner labelling the states it visits.
+      episodes: the policy's episodes per iteration (0: the run's ``num_envs``); each adds one label
+        per planning step it visits.
+      label_window: fit on the newest ``label_window`` labels only (0: all of them). Labels of
+        earlier rounds came from earlier models, which planned otherwise.
       hidden_sizes: the policy's hidden layers.
       sgd_steps: Adam steps of each fit (minibatches drawn with replacement).
       batch_size: rows per minibatch.
@@ -394,6 +398,8 @@ class DistillConfig:
     """
 
     iterations: int = 4
+    episodes: int = 0
+    label_window: int = 0
     hidden_sizes: tuple[int, ...] = (64, 64)
     sgd_steps: int = 2000
     batch_size: int = 256
@@ -404,6 +410,10 @@ class DistillConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"DistillConfig.{name}={value!r} is invalid; allowed: an integer >= 1")
+        for name in ("episodes", "label_window"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"DistillConfig.{name}={value!r} is invalid; allowed: an integer >= 0 (0: default)")
         if not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in self.hidden_sizes):
             raise ValueError(f"DistillConfig.hidden_sizes={self.hidden_sizes!r} is invalid; allowed: integers >= 1")
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -482,8 +492,9 @@ def distill(task_name: str, config: ModelBasedRLConfig, distill_config: DistillC
 
     Starts from the planner's own transitions in ``data`` (the rounds that planned: their states
     and the actions the planner took), then for ``distill_config.iterations`` iterations fits a
-    fresh :class:`Policy` on every (state, planner action) so far, runs ``config.num_envs``
-    episodes with the policy acting while MPPI on ``model`` (the last round's) plans in its shadow
+    fresh :class:`Policy` on every (state, planner action) so far (the newest
+    ``distill_config.label_window`` where set), runs ``distill_config.episodes`` (default
+    ``config.num_envs``) episodes with the policy acting while MPPI on ``model`` (the last round's) plans in its shadow
     from every state visited, and adds those states with the planner's actions. The learner sees
     the observation; the planner the same observation through its model.
 
@@ -495,6 +506,8 @@ def distill(task_name: str, config: ModelBasedRLConfig, distill_config: DistillC
     if not labelled:
         raise ValueError("distill needs at least one round that planned (labels from the planner)")
     task, episode_length, P, low, high = _task(task_name, config, task_kwargs)
+    if distill_config.episodes:
+        config = dataclasses.replace(config, num_envs=distill_config.episodes)
     policy_episodes = make_episodes(task, config, episode_length, low, high, "policy")
     start = time.perf_counter()
     key = jax.random.PRNGKey(seed)
@@ -503,6 +516,8 @@ def distill(task_name: str, config: ModelBasedRLConfig, distill_config: DistillC
         key, k_fit, k_run = jax.random.split(key, 3)
         obs = np.concatenate([o for o, _ in labelled])
         labels = np.concatenate([y for _, y in labelled])
+        if distill_config.label_window:
+            obs, labels = obs[-distill_config.label_window:], labels[-distill_config.label_window:]
         policy, fit_loss = fit_policy(k_fit, obs, labels, low, high, distill_config)
         if not np.isfinite(fit_loss):
             raise FloatingPointError(f"distill: the policy's fit loss is {fit_loss} in iteration {i}")

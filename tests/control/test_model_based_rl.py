@@ -2,6 +2,7 @@
 bookkeeping against a hand-stepped task, termination, the reward head against the task's own
 reward, learning the builtin pendulum, bad input."""
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -209,3 +210,27 @@ def test_the_policy_acts_while_the_planner_labels_in_its_shadow():
         next(mbrl.distill("builtin:pendulum", SMALL, mbrl.DistillConfig(), model, []))
     with pytest.raises(ValueError, match="DistillConfig.iterations=0 is invalid"):
         mbrl.DistillConfig(iterations=0)
+
+
+def test_distill_runs_its_own_episode_count_and_fits_the_newest_labels(monkeypatch):
+    small = dataclasses.replace(SMALL, episode_length=20)
+    records = mbrl.run("builtin:pendulum", small, seed=0)
+    planned = records[-1].episodes  # 2 envs x 10 planning steps: 20 labels
+    assert planned.obs.shape[0] == 20
+    fitted = []
+    real_fit = mbrl.fit_policy
+
+    def spy(key, obs, labels, low, high, config):
+        fitted.append(np.array(obs))
+        return real_fit(key, obs, labels, low, high, config)
+
+    monkeypatch.setattr(mbrl, "fit_policy", spy)
+    config = mbrl.DistillConfig(iterations=3, episodes=3, label_window=25, hidden_sizes=(8,), sgd_steps=10)
+    out = list(mbrl.distill("builtin:pendulum", small, config, records[-1].model, [planned], seed=0))
+    assert [d.returns.shape for d in out] == [(3,)] * 3  # 3 policy episodes, not the run's 2
+    assert [d.env_steps for d in out] == [60, 120, 180]  # 3 episodes x 20 env steps per iteration
+    assert [d.labels for d in out] == [20, 25, 25]  # all 20 labels, then the newest 25 of 50 and of 80
+    np.testing.assert_array_equal(fitted[0], planned.obs)
+    assert not any(np.any(np.all(f == planned.obs[-1], axis=1)) for f in fitted[1:])  # the planner's rows left
+    with pytest.raises(ValueError, match="DistillConfig.label_window=-1 is invalid; allowed: an integer >= 0"):
+        mbrl.DistillConfig(label_window=-1)
