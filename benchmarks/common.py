@@ -215,7 +215,8 @@ def check_sigterm() -> None:
 
 
 def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_wall_s: float | None = None,
-                  on_update: Callable[[dict], None] | None = None, **overrides) -> dict:
+                  on_update: Callable[[dict], None] | None = None, profile_dir: str | None = None,
+                  **overrides) -> dict:
     """Brax's own PPO or SAC trainer with MuJoCo Playground's tuned config, in this process.
 
     Args:
@@ -228,6 +229,11 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
         kept and ``stopped_early`` is set).
       on_update: called with the result so far after every progress callback (the
         scripts rewrite their JSON with it, so a run cut short still leaves its curve).
+      profile_dir: trace the second epoch (from the progress callback after the first, which
+        compiles, to the next) into this directory; ``profile`` in the result holds its
+        summary (:func:`benchmarks.profile.summarise`: the epoch's training and its evaluation,
+        told apart by their programs' names), ``profiled_steps`` the env steps it covers. The
+        traced epoch's rate includes the tracer's cost: time rates without it.
       overrides: replace entries of the tuned config (e.g. ``num_evals``, ``num_envs``).
         Evaluation is deterministic (the policy's mode), as ours is, unless
         ``deterministic_eval`` is given here.
@@ -256,9 +262,14 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
     progress: list[dict] = []
     start = time.perf_counter()
     stopped_early = terminated = False
+    profiling: dict[str, Any] = {}  # "on": the trace runs; "steps": the epoch's first env step; "summary"
 
     def result() -> dict:
+        extra = {}
+        if "summary" in profiling:
+            extra = {"profile": profiling["summary"], "profiled_steps": profiling["steps"]}
         return {
+            **extra,
             "algo": f"brax_{algo}",
             "task": task,
             "seed": seed,
@@ -283,10 +294,19 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
             curve.append((int(step), float(metrics["eval/episode_reward"]), wall))
         ret = float(metrics.get("eval/episode_reward", float("nan")))
         print(f"[brax_{algo} {task}] step={step} return={ret:.1f} wall={wall:.0f}s", flush=True)
+        timed_epochs = sum(p["sps"] is not None for p in progress)
+        if profile_dir is not None:
+            from benchmarks import profile
+
+            if timed_epochs == 1 and not profiling:
+                profile.start(profile_dir)
+                profiling.update(on=True, steps=int(step))
+            elif profiling.get("on") and timed_epochs == 2:
+                profile.stop()
+                profiling.update(on=False, steps=int(step) - profiling["steps"], summary=profile.summarise(profile_dir))
         if on_update is not None:
             on_update(result())
         check_sigterm()
-        timed_epochs = sum(p["sps"] is not None for p in progress)
         if max_wall_s is not None and wall > max_wall_s and timed_epochs >= 2 and step < num_timesteps:
             raise _PeerOutOfTime
 
@@ -307,6 +327,11 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
         stopped_early = terminated = True
         print(f"[brax_{algo} {task}] terminated (SIGTERM) at step {progress[-1]['step'] if progress else 0}",
               flush=True)
+    finally:
+        if profiling.get("on"):  # the run ended inside the traced epoch
+            from benchmarks import profile
+
+            profile.stop()
     return result()
 
 
@@ -709,7 +734,7 @@ def updates_per_iteration(algo: str, config) -> int | None:
 
 
 def measure_train_rate(algo: str, task: str, num_envs: int, chunks: int, config, seed: int = 0,
-                       eval_num_envs: int = 4, devices: int | None = None) -> dict:
+                       eval_num_envs: int = 4, devices: int | None = None, profile_dir: str | None = None) -> dict:
     """Our steady-state training rate: a timing harness, not a run (no evaluation, no run
     directory, so not :func:`mpo_jax.runs.loop.train`). The trainer is built as a run's is
     (:func:`mpo_jax.runs.prepare.build_trainer`); its ``train_chunk`` is compiled ahead of
@@ -722,7 +747,9 @@ def measure_train_rate(algo: str, task: str, num_envs: int, chunks: int, config,
       chunk program's static memory (:func:`program_memory`).
 
     ``devices`` (MPO, V-MPO) shards the run over that many local devices; ``None`` is
-    one device.
+    one device. ``profile_dir``: after the timing, ``chunks`` more chunks run under a profiler
+    trace written there; ``profile`` holds its summary (:func:`benchmarks.profile.summarise`) and
+    ``profiled_updates`` the gradient steps it covers.
 
     Raises:
       ValueError: a config or device count the run would refuse; ``chunks`` < 1.
@@ -751,12 +778,24 @@ def measure_train_rate(algo: str, task: str, num_envs: int, chunks: int, config,
         state, metrics = compiled(state)
     jax.block_until_ready((state, metrics))
     dt = time.perf_counter() - t0
+    if profile_dir is not None:  # after the timing, so the rate is the tracer's-free one
+        from benchmarks import profile
+
+        with profile.capture(profile_dir):
+            for _ in range(chunks):
+                state, _ = compiled(state)
+            jax.block_until_ready(state)
     bad = first_non_finite(jax.device_get(metrics))
     if bad is not None:
         raise FloatingPointError(f"{algo} on {task}: non-finite metric {bad[0]!r} ({bad[1]})")
     upi = updates_per_iteration(algo, config)
     iters = getattr(config, "iterations_per_chunk", None)
+    extra = {}
+    if profile_dir is not None:
+        extra["profile"] = profile.summarise(profile_dir)
+        extra["profiled_updates"] = None if upi is None or iters is None else chunks * iters * upi
     return {
+        **extra,
         "train_sps": chunks * trainer.env_steps_per_chunk / dt,
         "updates_per_s": None if upi is None or iters is None else chunks * iters * upi / dt,
         "compile_s": compile_s,

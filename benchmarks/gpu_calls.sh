@@ -40,6 +40,8 @@
 #                                           # return against wall clock: the MPO sweep
 #                                           # experiments/mpo_cheetah_wallclock_nstep.toml (FILE=...) alone on the card,
 #                                           # then Brax SAC alone to 1M (SAC_SEED, default 1; none: no SAC)
+#   bash benchmarks/gpu_calls.sh profile    # (~6 min) kernels per update and busy time of MPO's gpu preset and
+#                                           # Brax SAC at SAC's batch shape (benchmarks/profile.py)
 #   bash benchmarks/gpu_calls.sh startup    # (~6 min) seconds to the first evaluation, cold and warm caches, V-MPO
 #                                           # and MPO on dmc:CheetahRun (gpu preset); carry a flatbuffers wheel in .whl
 #                                           # (../shared/device/wheels.sh flatbuffers) or the program cache stays off
@@ -258,6 +260,12 @@ case "${1:-}" in
     csvs
     python3 -m benchmarks.summarize_runs "/tmp/sweep_$stem" | tee "$out/summary_$stem.txt"
     ;;
+  profile)  # where MPO's and Brax SAC's learner time goes: kernels per update, busy against span
+    # (benchmarks/profile.py), the gpu preset at SAC's batch shape; ~6 min on a cold card (SAC's compiles)
+    timeout 420 $MPO_SPS --preset gpu --peers sac --skip-ceiling --chunks 1 --profile /tmp/prof \
+      --out "$out/profile_mpo_gpu_sac.json" >"$out/log_profile.txt" 2>&1
+    grep -E '^\[(mpo|brax_sac)\] ' "$out/log_profile.txt" | grep -v 'step=' || quiet "$out/log_profile.txt" 8
+    ;;
   mpo-speed)  # the gpu preset (the learning runs' config) beside SAC in one process, then with the flat
     # optimiser, then MPOConfig's defaults (scalar Retrace critic). SAC's two compiles took ~220 s on a cold
     # H200 (2026-12-25): 330 s for the pair was too little; the first step alone fits a call of ~8 minutes.
@@ -271,6 +279,7 @@ case "${1:-}" in
     # the sweep $FILE (default experiments/mpo_cheetah_wallclock_nstep.toml; SEEDS=1 replaces its seeds line)
     # for $WALL s (default 200; a warm machine resumes it), then Brax SAC seed $SAC_SEED (default 1; none: no
     # SAC) to 1M steps within $SAC_WALL s (default 300). Both JSON/run dirs count wall seconds from their start.
+    # One seed, a cold and a warm start, then SAC (~10 min): SEEDS=1 WARM=1 WALL=150 SAC_WALL=300 ... wallclock
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
     commit=${COMMIT:-unknown}; sac_seed=${SAC_SEED:-1}
     file=${FILE:-experiments/mpo_cheetah_wallclock_nstep.toml}; stem=$(basename "$file" .toml)
@@ -278,10 +287,20 @@ case "${1:-}" in
       stem="${stem}_seeds$SEEDS"
       sed "s/^seeds = .*/seeds = $SEEDS/" "$file" >"/tmp/$stem.toml"; file="/tmp/$stem.toml"
     fi
-    timeout --foreground "${WALL:-200}" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$stem" >"/tmp/log_$stem.txt" 2>&1
-    quiet "/tmp/log_$stem.txt" 4
-    to_csv "/tmp/sweep_$stem" "${stem}_{variant}.csv"  # one CSV per variant (a file without variants: _base)
-    echo "== sweep done at $(($(date +%s) - t0)) s"
+    # WARM=1: the same sweep again into a fresh directory once the first ends, its programs now in the caches
+    # (rows ${stem}_warm_{variant}.csv). Each run's summary.json and metrics.jsonl come back under runs_<sweep>/.
+    for pass in cold ${WARM:+warm}; do
+      sweep=$stem; [ "$pass" = warm ] && sweep="${stem}_warm"
+      timeout --foreground "${WALL:-200}" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$sweep" >"/tmp/log_$sweep.txt" 2>&1
+      quiet "/tmp/log_$sweep.txt" 4
+      to_csv "/tmp/sweep_$sweep" "${sweep}_{variant}.csv"  # one CSV per variant (a file without variants: _base)
+      for run in "/tmp/sweep_$sweep"/runs/*/; do
+        [ -d "$run" ] || continue
+        mkdir -p "$out/runs_$sweep/$(basename "$run")"
+        cp "$run"/summary.json "$run"/metrics.jsonl "$out/runs_$sweep/$(basename "$run")/" 2>/dev/null
+      done
+      echo "== $pass sweep done at $(($(date +%s) - t0)) s"
+    done
     if [ "$sac_seed" != none ]; then
       rm -f "/tmp/sac_wc_s$sac_seed.json"
       timeout --foreground "${SAC_WALL:-300}" python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun \
@@ -296,6 +315,6 @@ case "${1:-}" in
     timeout 170 python3 -m benchmarks.startup --algo mpo --env dmc:CheetahRun --preset gpu --steps 40192 \
       --cases cold,warm --out "$out/startup_mpo_gpu.json" 2>&1 | grep -E '^(cold|warm)'
     ;;
-  *) echo "usage: $0 startup|wallclock|mpo-speed|cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|sac-seeds|vmpo-par" >&2; exit 2 ;;
+  *) echo "usage: $0 startup|wallclock|profile|mpo-speed|cartpole|cartpole-short|cheetah|walker|walker-short|sac|rates|rates-short|vmpo-net|mpo-ab|mpo-ab2|mpo-par|sac-seeds|vmpo-par" >&2; exit 2 ;;
 esac
 echo "== total $(($(date +%s) - t0)) s"

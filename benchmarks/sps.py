@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
-from benchmarks import common
+from benchmarks import common, profile
 
 # Default budgets of a peer's short timing run: PPO trains in epochs of
 # num_minibatches x batch_size x unroll_length env steps (983,040 with the DMC
@@ -56,6 +57,22 @@ def parse_peer_steps(text: str, peers: list[str]) -> dict[str, int]:
             raise ValueError(f"--peer-steps {item!r}: unknown peer {key!r}; allowed: {', '.join(common.PEERS)}")
         out[key] = int(val)
     return out
+
+
+def peer_updates(peer: str, result: dict) -> int | None:
+    """Gradient steps of a Brax peer over its traced epoch (``profiled_steps`` env steps), from
+    its config: SAC makes ``grad_updates_per_step`` per step of its ``num_envs`` envs; PPO
+    ``num_minibatches x num_updates_per_batch`` per ``batch_size x num_minibatches x
+    unroll_length`` env steps (each times ``action_repeat``)."""
+    c, steps = result.get("config", {}), result.get("profiled_steps")
+    try:
+        repeat = int(c.get("action_repeat", 1))
+        if peer == "sac":
+            return int(steps // (int(c["num_envs"]) * repeat) * int(c["grad_updates_per_step"]))
+        per = int(c["batch_size"]) * int(c["num_minibatches"]) * int(c["unroll_length"]) * repeat
+        return int(steps // per * int(c["num_minibatches"]) * int(c["num_updates_per_batch"]))
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def peer_overrides(peer: str, num_envs: int, mode: str, num_evals: int) -> dict:
@@ -134,6 +151,10 @@ def main(argv=None):
                    help="peer:key=value override of a peer's tuned config (e.g. ppo:batch_size=64)")
     p.add_argument("--skip-ceiling", action="store_true")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="also trace our timed chunks (run again after the timing) and a peer's second epoch "
+                        "into DIR/<who>_<task>_<envs> and store per-program kernel summaries in the JSON "
+                        "(benchmarks/profile.py); a traced peer's rate includes the tracer's cost")
     common.add_out_argument(p, "sps.json")
     args = p.parse_args(argv)
     common.claim_out(p, args.out, args.overwrite)
@@ -173,6 +194,11 @@ def main(argv=None):
     device = common.device_name()
     rows: list[dict] = []
 
+    def profile_dir(who: str, task: str, num_envs: int) -> str | None:
+        if args.profile is None:
+            return None
+        return str(Path(args.profile) / f"{who}_{task.replace(':', '_')}_{num_envs}")
+
     def record(row: dict) -> None:
         row.setdefault("device", device)
         rows.append(row)
@@ -188,20 +214,27 @@ def main(argv=None):
                 print(f"[ceiling] {task} envs={num_envs}: {c['raw_sps']:,.0f} steps/s "
                       f"(compile {c['raw_compile_s']:.1f}s)", flush=True)
             for algo in algos:
-                m = common.measure_train_rate(algo, task, num_envs, args.chunks, configs[algo], seed=args.seed)
+                m = common.measure_train_rate(algo, task, num_envs, args.chunks, configs[algo], seed=args.seed,
+                                              profile_dir=profile_dir(algo, task, num_envs))
                 record({**base, **m, "kind": "ours", "algo": algo, "num_envs": num_envs,
                         "peak_bytes_in_use": common.peak_device_memory(),
                         "config": config_to_dict(configs[algo]), "overrides": sets[algo],
                         "preset": args.preset})
                 print(f"[{algo}] {task} envs={num_envs}: {m['train_sps']:,.0f} env steps/s, "
                       f"compile {m['compile_s']:.1f}s, init+prefill {m['init_prefill_s']:.1f}s", flush=True)
+                if "profile" in m:
+                    profile.print_summary(algo, m["profile"], per=m["profiled_updates"])
             for q in peers:
                 over = {**peer_overrides(q, num_envs, args.peer_num_envs, args.peer_evals), **peer_sets[q]}
-                r = common.run_brax_peer(q, task, peer_steps[q], seed=args.seed, **over)
+                r = common.run_brax_peer(q, task, peer_steps[q], seed=args.seed,
+                                         profile_dir=profile_dir(f"brax_{q}", task, num_envs), **over)
                 record({**base, **r, "kind": "peer", "budget_steps": peer_steps[q], "peer_overrides": over})
                 print(f"[brax_{q}] {task} envs={r['num_envs']}: {r['train_sps']:,.0f} env steps/s over "
                       f"{r['timed_epochs']} epochs after the first (first epoch callback at "
                       f"{r['first_epoch_wall_s']:.1f}s)", flush=True)
+                if "profile" in r:
+                    updates = peer_updates(q, r)
+                    profile.print_summary(f"brax_{q}", r["profile"], per=updates)
 
     print()
     print(format_table(rows))
