@@ -15,8 +15,9 @@ reached. ``algo`` is ``mbrl``.
 (:func:`mpo_jax.control.model_based_rl.distill`): a policy network fitted to the planner's actions acts, the
 planner labels the states it visits. Those rows have ``algo`` ``mbrl_policy`` and count the policy's episodes
 after the rounds' env steps. ``--distill-episodes`` and ``--distill-window`` take comma-separated variants
-(episodes per iteration, newest labels fitted); with more than one pair each variant distils from the same
-rounds and its rows have ``algo`` ``mbrl_policy_e<episodes>_w<window>``.
+(episodes per iteration, newest labels fitted), ``--distill-cold-labels`` 0 and/or 1 (labels from cold plans);
+with more than one variant each distils from the same rounds and its rows have ``algo``
+``mbrl_policy_e<episodes>_w<window>`` (``_cold`` appended for cold labels).
 """
 
 from __future__ import annotations
@@ -85,6 +86,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="the policy's episodes per DAgger iteration, comma-separated variants (0: --num-envs)")
     p.add_argument("--distill-window", default="0",
                    help="fit on the newest N labels, comma-separated variants (0: all labels)")
+    p.add_argument("--distill-cold-labels", default="0",
+                   help="1: the planner labels the policy's states from cold starts (DistillConfig.cold_labels); "
+                        "comma-separated variants, e.g. 0,1")
     p.add_argument("--distill-sgd-steps", type=int, default=None,
                    help="Adam steps of each policy fit (default: DistillConfig's)")
     p.add_argument("--card", default=None, help="the card column (default: from the JAX device)")
@@ -110,14 +114,17 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"mbrl: {e}")
     variants = []  # (algo column, DistillConfig): one per --distill-episodes x --distill-window pair
     if args.distill:
-        pairs = [(e, w) for e in _ints(args.distill_episodes, "--distill-episodes")
-                 for w in _ints(args.distill_window, "--distill-window")]
+        colds = _ints(args.distill_cold_labels, "--distill-cold-labels")
+        if any(c not in (0, 1) for c in colds):
+            raise SystemExit(f"mbrl: --distill-cold-labels takes 0 and/or 1, got {args.distill_cold_labels!r}")
+        pairs = [(e, w, c) for e in _ints(args.distill_episodes, "--distill-episodes")
+                 for w in _ints(args.distill_window, "--distill-window") for c in colds]
         try:
-            for e, w in pairs:
-                name = "mbrl_policy" if len(pairs) == 1 else f"mbrl_policy_e{e}_w{w}"
+            for e, w, c in pairs:
+                name = "mbrl_policy" if len(pairs) == 1 else f"mbrl_policy_e{e}_w{w}" + ("_cold" if c else "")
                 steps = {} if args.distill_sgd_steps is None else {"sgd_steps": args.distill_sgd_steps}
                 variants.append((name, mbrl.DistillConfig(iterations=args.distill, episodes=e, label_window=w,
-                                                          **steps)))
+                                                          cold_labels=bool(c), **steps)))
         except ValueError as e:
             raise SystemExit(f"mbrl: {e}")
     card, commit = args.card or _card(), args.commit or _commit()

@@ -24,7 +24,9 @@ import sys
 import time
 
 
-def label_noise(records, task, low, high, config, states: int, keys: int) -> dict:
+def label_noise(records, task, low, high, config, states: int, keys: int, episodes=None) -> dict:
+    """Label noise at ``states`` states of ``episodes`` (default: the last round's), planned on the
+    last round's model."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -45,15 +47,16 @@ def label_noise(records, task, low, high, config, states: int, keys: int) -> dic
         u, _, _ = controller.step(controller.init(x, jnp.zeros((H, A), jnp.float32), k_init), x, k_step)
         return jnp.clip(u, lo, hi)
 
-    idx = np.random.default_rng(0).choice(last.episodes.obs.shape[0], size=min(states, last.episodes.obs.shape[0]),
+    episodes = last.episodes if episodes is None else episodes
+    idx = np.random.default_rng(0).choice(episodes.obs.shape[0], size=min(states, episodes.obs.shape[0]),
                                           replace=False)
-    obs = jnp.asarray(last.episodes.obs[idx])
+    obs = jnp.asarray(episodes.obs[idx])
     actions = np.stack([np.asarray(jax.vmap(cold)(obs, jax.random.split(jax.random.PRNGKey(100 + k), len(idx))))
                         for k in range(keys)])  # [K, N, A]
     return {"states": int(len(idx)), "keys": keys,
             "label_var_at_a_state": float(np.mean(np.var(actions, axis=0))),
             "label_var_over_states": float(np.var(actions.reshape(-1, A))),
-            "warm_label_gap_to_cold_mean": float(np.mean((last.episodes.labels[idx] - actions.mean(0)) ** 2))}
+            "warm_label_gap_to_cold_mean": float(np.mean((episodes.labels[idx] - actions.mean(0)) ** 2))}
 
 
 def fit_curve(records, low, high, sizes: list[int]) -> dict:
@@ -95,6 +98,9 @@ def main(argv=None) -> int:
     p.add_argument("--states", type=int, default=128, help="last-round states planned from cold starts")
     p.add_argument("--keys", type=int, default=8, help="independent cold plans per state")
     p.add_argument("--sizes", default="200,400,800,1600,3200", help="labelled rows of the learning curve")
+    p.add_argument("--policy-states", action="store_true",
+                   help="also one DAgger iteration (DistillConfig's defaults, the last two planned rounds) and the "
+                        "label noise at the states its policy visits, where the planner labels in the policy's shadow")
     p.add_argument("--out", default=None, help="JSON file of the results")
     args = p.parse_args(argv)
     import dataclasses
@@ -116,13 +122,24 @@ def main(argv=None) -> int:
     except ValueError as e:
         p.error(str(e))
     start = time.perf_counter()
-    task, _, _, low, high = mbrl._task(args.env, config, {})  # the env the rounds build, built once more here
+    task, episode_length, P, low, high = mbrl._task(args.env, config, {})  # the env the rounds build, built once more here
     records = mbrl.run(args.env, config, seed=args.seed, on_round=lambda r: print(
         f"{args.env} seed {args.seed} round {r.round}: return {float(r.returns.mean()):.1f}", flush=True))
     out = {"env": args.env, "seed": args.seed, "rounds": args.rounds,
            "round_returns": [float(r.returns.mean()) for r in records],
            "noise": label_noise(records, task, low, high, config, args.states, args.keys),
            "fit": fit_curve(records, low, high, sorted(set(sizes)))}
+    if args.policy_states:
+        planned = [r.episodes for r in records if r.model is not None][-2:]
+        first = next(mbrl.distill(args.env, config, mbrl.DistillConfig(iterations=1), records[-1].model, planned,
+                                  seed=args.seed))
+        import jax
+
+        shadow = mbrl._collect(mbrl.make_episodes(task, config, episode_length, low, high, "policy"),
+                               records[-1].model, jax.random.PRNGKey(11), config, P, first.policy)
+        out["policy_states"] = {"policy_return": float(first.returns.mean()),
+                                "noise": label_noise(records, task, low, high, config, args.states, args.keys,
+                                                     shadow)}
     out["wall_s"] = time.perf_counter() - start
     print(json.dumps(out, indent=1))
     if args.out:

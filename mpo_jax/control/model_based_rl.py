@@ -178,7 +178,7 @@ ACTORS = ("random", "plan", "policy")
 
 
 def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np.ndarray, high: np.ndarray,
-                  actor: str) -> Callable:
+                  actor: str, cold_labels: bool = False) -> Callable:
     """Builds the jitted ``episodes(model, key, policy=None) -> (obs, actions, next_obs, rewards, valid,
     returns, plan_cost, labels)`` of ``E`` envs (leading axes ``[E, P]`` on the transitions).
 
@@ -187,9 +187,15 @@ def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np
     policy ``policy`` (a :class:`Policy`) acts while MPPI plans in its shadow from every state
     visited (warm-started from its own shifted plan), its actions the ``labels`` (DAgger's expert).
     ``labels`` are the planner's actions (equal to ``actions`` with ``"plan"``; NaN for random).
+    ``cold_labels`` (``"policy"`` only): label every visited state with a plan of its own from a
+    cold start (``planner.initial_iterations`` + ``planner.iterations`` updates from zero
+    controls) instead of the shadow plan's warm start, which was made for a trajectory the
+    policy did not follow.
     """
     if actor not in ACTORS:
         raise ValueError(f"make_episodes: actor={actor!r} is invalid; allowed: {', '.join(ACTORS)}")
+    if cold_labels and actor != "policy":
+        raise ValueError(f"make_episodes: cold_labels is for actor='policy', not {actor!r}")
     plans = actor != "random"
     E, R = config.num_envs, config.action_repeat
     P = episode_length // R
@@ -230,7 +236,11 @@ def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np
             state, obs, done, plan_state = carry
             if plans:
                 x = jnp.concatenate([obs, jnp.zeros((1,), jnp.float32)])
-                u, plan_state, info = controller.step(plan_state, x, k)
+                if cold_labels:  # a fresh plan at this state; nothing carried
+                    k_cold, k = jax.random.split(k)
+                    u, _, info = controller.step(controller.init(x, jnp.zeros((H, A), jnp.float32), k_cold), x, k)
+                else:
+                    u, plan_state, info = controller.step(plan_state, x, k)
                 label = jnp.clip(u, low_j, high_j)
                 a = policy_action(policy, obs, low_j, high_j) if actor == "policy" else label
                 cost = info.plan_cost
@@ -391,6 +401,9 @@ class DistillConfig:
         per planning step it visits.
       label_window: fit on the newest ``label_window`` labels only (0: all of them). Labels of
         earlier rounds came from earlier models, which planned otherwise.
+      cold_labels: the planner labels each state the policy visits with a plan from a cold start
+        (``make_episodes``' ``cold_labels``; ~``1 + initial_iterations / iterations`` times the
+        planning per label) instead of its warm-started shadow plan.
       hidden_sizes: the policy's hidden layers.
       sgd_steps: Adam steps of each fit (minibatches drawn with replacement).
       batch_size: rows per minibatch.
@@ -400,6 +413,7 @@ class DistillConfig:
     iterations: int = 4
     episodes: int = 0
     label_window: int = 0
+    cold_labels: bool = False
     hidden_sizes: tuple[int, ...] = (64, 64)
     sgd_steps: int = 2000
     batch_size: int = 256
@@ -414,6 +428,8 @@ class DistillConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"DistillConfig.{name}={value!r} is invalid; allowed: an integer >= 0 (0: default)")
+        if not isinstance(self.cold_labels, bool):
+            raise ValueError(f"DistillConfig.cold_labels={self.cold_labels!r} is invalid; allowed: True or False")
         if not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in self.hidden_sizes):
             raise ValueError(f"DistillConfig.hidden_sizes={self.hidden_sizes!r} is invalid; allowed: integers >= 1")
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -508,7 +524,8 @@ def distill(task_name: str, config: ModelBasedRLConfig, distill_config: DistillC
     task, episode_length, P, low, high = _task(task_name, config, task_kwargs)
     if distill_config.episodes:
         config = dataclasses.replace(config, num_envs=distill_config.episodes)
-    policy_episodes = make_episodes(task, config, episode_length, low, high, "policy")
+    policy_episodes = make_episodes(task, config, episode_length, low, high, "policy",
+                                    cold_labels=distill_config.cold_labels)
     start = time.perf_counter()
     key = jax.random.PRNGKey(seed)
     env_steps = 0

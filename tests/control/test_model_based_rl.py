@@ -234,3 +234,39 @@ def test_distill_runs_its_own_episode_count_and_fits_the_newest_labels(monkeypat
     assert not any(np.any(np.all(f == planned.obs[-1], axis=1)) for f in fitted[1:])  # the planner's rows left
     with pytest.raises(ValueError, match="DistillConfig.label_window=-1 is invalid; allowed: an integer >= 0"):
         mbrl.DistillConfig(label_window=-1)
+
+
+def test_cold_labels_are_fresh_plans_at_each_visited_state():
+    """With ``cold_labels`` a label depends on the state and its key only: a cold plan made at
+    that state by hand with the same key gives the same action; the shadow plan's warm start
+    gives other labels on the same trajectory."""
+    task = builtin.Pendulum(episode_length=10)
+    low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
+    obs, actions, next_obs, rewards, _, _, _, _ = jax.device_get(
+        mbrl.make_episodes(task, SMALL, 10, low, high, actor="random")(None, jax.random.PRNGKey(0)))
+    flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
+    model, _ = mbrl.fit_model(jax.random.PRNGKey(1), flat(obs), flat(actions), flat(next_obs), flat(rewards),
+                              dm.ModelConfig(hidden_sizes=(8,), epochs=2))
+    policy = mbrl.Policy(params=[(jnp.array([[0.5], [-1.0], [0.3]]), jnp.array([0.1]))], obs_mean=jnp.zeros(3),
+                         obs_std=jnp.ones(3))
+    key = jax.random.PRNGKey(2)
+    cold = mbrl.make_episodes(task, SMALL, 10, low, high, actor="policy", cold_labels=True)
+    obs, actions, _, _, _, _, _, labels = jax.device_get(cold(model, key, policy))
+    shadow = mbrl.make_episodes(task, SMALL, 10, low, high, actor="policy")
+    obs_s, actions_s, _, _, _, _, _, labels_s = jax.device_get(shadow(model, key, policy))
+    np.testing.assert_allclose(actions_s, actions, rtol=1e-6)  # the policy acts the same in both
+    H, A = SMALL.planner.horizon, 1
+    controller = mpc.make_mppi(mbrl.model_problem(model, 3, A, jnp.asarray(low), jnp.asarray(high), H,
+                                                  SMALL.disagreement_penalty), SMALL.planner)
+    for e, k_env in enumerate(jax.random.split(key, SMALL.num_envs)):
+        _, _, k_steps = jax.random.split(k_env, 3)
+        for p, k in enumerate(jax.random.split(k_steps, 5)):
+            k_cold, k_step = jax.random.split(k)
+            x = jnp.concatenate([jnp.asarray(obs[e, p]), jnp.zeros((1,), jnp.float32)])
+            u, _, _ = controller.step(controller.init(x, jnp.zeros((H, A), jnp.float32), k_cold), x, k_step)
+            np.testing.assert_allclose(labels[e, p], np.clip(np.asarray(u), low, high), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(labels[:, 1:], labels_s[:, 1:])  # warm starts label otherwise
+    with pytest.raises(ValueError, match="cold_labels is for actor='policy', not 'plan'"):
+        mbrl.make_episodes(task, SMALL, 10, low, high, actor="plan", cold_labels=True)
+    with pytest.raises(ValueError, match="DistillConfig.cold_labels=1 is invalid; allowed: True or False"):
+        mbrl.DistillConfig(cold_labels=1)
