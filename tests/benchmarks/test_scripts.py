@@ -470,14 +470,17 @@ def test_mbrl_writes_a_csv_row_per_round_and_seed(tmp_path, capsys):
     assert mbrl.main(["--env", "builtin:pendulum", "--seeds", "0,1", "--rounds", "2", "--num-envs", "2",
                       "--action-repeat", "4", "--horizon", "5", "--samples", "8", "--iterations", "1",
                       "--ensemble", "2", "--hidden", "16", "--epochs", "1", "--min-sgd-steps", "10",
-                      "--distill", "1", "--card", "CPU", "--commit", "abc1234", "--out", str(out)]) == 0
+                      "--distill", "1", "--distill-cold-labels", "0,1", "--card", "CPU", "--commit", "abc1234",
+                      "--out", str(out)]) == 0
     with open(out) as f:
         rows = list(csv.DictReader(f))
     assert tuple(rows[0]) == COLUMNS
-    # 2 episodes of 200 env steps a round, then one distillation iteration of 2 policy episodes
+    # 2 episodes of 200 env steps a round, then per variant (shadow, cold labels) one distillation iteration of
+    # 2 policy episodes
+    shadow, cold = "mbrl_policy_e0_w0", "mbrl_policy_e0_w0_cold"
     assert [(r["algo"], r["seed"], r["env_steps"]) for r in rows] == [
-        ("mbrl", "0", "400"), ("mbrl", "0", "800"), ("mbrl_policy", "0", "1200"),
-        ("mbrl", "1", "400"), ("mbrl", "1", "800"), ("mbrl_policy", "1", "1200")]
+        ("mbrl", "0", "400"), ("mbrl", "0", "800"), (shadow, "0", "1200"), (cold, "0", "1200"),
+        ("mbrl", "1", "400"), ("mbrl", "1", "800"), (shadow, "1", "1200"), (cold, "1", "1200")]
     assert {r["card"] for r in rows} == {"CPU"}
     assert all(0.0 <= float(r["return"]) <= 200.0 for r in rows)  # the pendulum's reward is in [0, 1]
     assert "seed 1 round 1: 800 env steps" in capsys.readouterr().out
@@ -493,7 +496,7 @@ def test_mbrl_labels_measures_label_noise_and_a_fit_curve(tmp_path):
     out = tmp_path / "labels.json"
     assert mbrl_labels.main(["--env", "builtin:pendulum", "--rounds", "3", "--num-envs", "2", "--horizon", "5",
                              "--samples", "8", "--min-sgd-steps", "10", "--states", "6", "--keys", "3",
-                             "--sizes", "20", "--out", str(out)]) == 0
+                             "--sizes", "20", "--policy-states", "--out", str(out)]) == 0
     r = json.loads(out.read_text())
     assert len(r["round_returns"]) == 3
     noise = r["noise"]
@@ -504,3 +507,6 @@ def test_mbrl_labels_measures_label_noise_and_a_fit_curve(tmp_path):
     fit = r["fit"]
     assert fit["heldout_rows"] == 100 and [c["rows"] for c in fit["curve"]] == [20, 100]
     assert all(c["fit_mse"] >= 0 and c["heldout_mse"] >= 0 for c in fit["curve"])
+    shadow = r["policy_states"]["noise"]  # the same measures at the states a distilled policy visits
+    assert shadow["states"] == 6 and 0.0 <= shadow["label_var_at_a_state"] <= shadow["label_var_over_states"] + 1e-9
+    assert shadow["warm_label_gap_to_cold_mean"] >= 0.0
