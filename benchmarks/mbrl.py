@@ -86,9 +86,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="the policy's episodes per DAgger iteration, comma-separated variants (0: --num-envs)")
     p.add_argument("--distill-window", default="0",
                    help="fit on the newest N labels, comma-separated variants (0: all labels)")
-    p.add_argument("--distill-cold-labels", default="0",
-                   help="1: the planner labels the policy's states from cold starts (DistillConfig.cold_labels); "
-                        "comma-separated variants, e.g. 0,1")
+    p.add_argument("--distill-cold-labels", default="1",
+                   help="1 (default, as DistillConfig): the planner labels the policy's states from cold starts; 0: "
+                        "from its warm-started shadow plan; comma-separated variants, e.g. 0,1")
     p.add_argument("--distill-sgd-steps", type=int, default=None,
                    help="Adam steps of each policy fit (default: DistillConfig's)")
     p.add_argument("--card", default=None, help="the card column (default: from the JAX device)")

@@ -403,7 +403,8 @@ class DistillConfig:
         earlier rounds came from earlier models, which planned otherwise.
       cold_labels: the planner labels each state the policy visits with a plan from a cold start
         (``make_episodes``' ``cold_labels``; ~``1 + initial_iterations / iterations`` times the
-        planning per label) instead of its warm-started shadow plan.
+        planning per label) instead of its warm-started shadow plan, whose labels depend on the
+        path to the state (benchmarks/RESULTS.md, "Why: the shadow plan's warm start").
       hidden_sizes: the policy's hidden layers.
       sgd_steps: Adam steps of each fit (minibatches drawn with replacement).
       batch_size: rows per minibatch.
@@ -413,7 +414,7 @@ class DistillConfig:
     iterations: int = 4
     episodes: int = 0
     label_window: int = 0
-    cold_labels: bool = False
+    cold_labels: bool = True
     hidden_sizes: tuple[int, ...] = (64, 64)
     sgd_steps: int = 2000
     batch_size: int = 256
