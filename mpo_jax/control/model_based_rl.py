@@ -185,7 +185,8 @@ def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np
     ``actor``: who acts. ``"random"``: uniform random actions in the box (``model`` is
     ignored; pass None). ``"plan"``: MPPI on ``model``. ``"policy"``: the deterministic
     policy ``policy`` (a :class:`Policy`) acts while MPPI plans in its shadow from every state
-    visited (warm-started from its own shifted plan), its actions the ``labels`` (DAgger's expert).
+    visited (warm-started from its own shifted plan, or cold: see ``cold_labels``), its actions
+    the ``labels`` (DAgger's expert).
     ``labels`` are the planner's actions (equal to ``actions`` with ``"plan"``; NaN for random).
     ``cold_labels`` (``"policy"`` only): label every visited state with a plan of its own from a
     cold start (``planner.initial_iterations`` + ``planner.iterations`` updates from zero
@@ -511,8 +512,9 @@ def distill(task_name: str, config: ModelBasedRLConfig, distill_config: DistillC
     and the actions the planner took), then for ``distill_config.iterations`` iterations fits a
     fresh :class:`Policy` on every (state, planner action) so far (the newest
     ``distill_config.label_window`` where set), runs ``distill_config.episodes`` (default
-    ``config.num_envs``) episodes with the policy acting while MPPI on ``model`` (the last round's) plans in its shadow
-    from every state visited, and adds those states with the planner's actions. The learner sees
+    ``config.num_envs``) episodes with the policy acting while MPPI on ``model`` (the last
+    round's) labels every state visited (from a cold start, or with ``cold_labels=False`` from
+    its warm-started shadow plan), and adds those states with the planner's actions. The learner sees
     the observation; the planner the same observation through its model.
 
     Yields a :class:`DistillRecord` per iteration.
