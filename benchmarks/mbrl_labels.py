@@ -122,7 +122,8 @@ def main(argv=None) -> int:
     except ValueError as e:
         p.error(str(e))
     start = time.perf_counter()
-    task, episode_length, P, low, high = mbrl._task(args.env, config, {})  # the env the rounds build, built once more here
+    # The env the rounds build, built once more here.
+    task, episode_length, P, low, high = mbrl._task(args.env, config, {})
     records = mbrl.run(args.env, config, seed=args.seed, on_round=lambda r: print(
         f"{args.env} seed {args.seed} round {r.round}: return {float(r.returns.mean()):.1f}", flush=True))
     out = {"env": args.env, "seed": args.seed, "rounds": args.rounds,
