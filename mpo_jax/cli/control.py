@@ -51,8 +51,8 @@ a policy network fitted to the planner's actions on the last two planned rounds'
 MPPI on the last round's model labels the states it visits (each with a plan from a cold start),
 and the policy is refitted on all labels. Records ``--iterations + 1`` on are those iterations:
 ``eval/policy_return_mean`` (min, max) of the policy's episodes, ``control/cost`` its negative,
-``control/distill_labels``, ``_fit_loss`` and ``_label_error`` (the policy's squared distance to the planner's actions on
-its own states).
+``control/distill_labels``, ``_fit_loss`` and ``_label_error`` (the policy's squared distance to
+the planner's actions on its own states).
 """
 
 from __future__ import annotations
