@@ -268,6 +268,8 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
         extra = {}
         if "summary" in profiling:
             extra = {"profile": profiling["summary"], "profiled_steps": profiling["steps"]}
+        if "error" in profiling:
+            extra["profile_error"] = profiling["error"]
         return {
             **extra,
             "algo": f"brax_{algo}",
@@ -298,12 +300,16 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
         if profile_dir is not None:
             from benchmarks import profile
 
-            if timed_epochs == 1 and not profiling:
-                profile.start(profile_dir)
-                profiling.update(on=True, steps=int(step))
-            elif profiling.get("on") and timed_epochs == 2:
-                profile.stop()
-                profiling.update(on=False, steps=int(step) - profiling["steps"], summary=profile.summarise(profile_dir))
+            try:  # a profiler that fails costs the profile, not the run
+                if timed_epochs == 1 and not profiling:
+                    profiling.update(on=True, steps=int(step))
+                    profile.start(profile_dir)
+                elif profiling.get("on") and timed_epochs == 2:
+                    profiling["on"] = False
+                    profile.stop()
+                    profiling.update(steps=int(step) - profiling["steps"], summary=profile.summarise(profile_dir))
+            except Exception as e:
+                profiling.update(on=False, error=f"{type(e).__name__}: {e}")
         if on_update is not None:
             on_update(result())
         check_sigterm()
@@ -331,7 +337,10 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
         if profiling.get("on"):  # the run ended inside the traced epoch
             from benchmarks import profile
 
-            profile.stop()
+            try:
+                profile.stop()
+            except Exception:
+                pass
     return result()
 
 
@@ -778,21 +787,24 @@ def measure_train_rate(algo: str, task: str, num_envs: int, chunks: int, config,
         state, metrics = compiled(state)
     jax.block_until_ready((state, metrics))
     dt = time.perf_counter() - t0
+    extra: dict[str, Any] = {}
     if profile_dir is not None:  # after the timing, so the rate is the tracer's-free one
         from benchmarks import profile
 
-        with profile.capture(profile_dir):
-            for _ in range(chunks):
-                state, _ = compiled(state)
-            jax.block_until_ready(state)
+        try:  # a profiler that fails (no CUPTI, a full disk) costs the profile, not the rate
+            with profile.capture(profile_dir):
+                for _ in range(chunks):
+                    state, _ = compiled(state)
+                jax.block_until_ready(state)
+            extra["profile"] = profile.summarise(profile_dir)
+        except Exception as e:
+            extra["profile_error"] = f"{type(e).__name__}: {e}"
     bad = first_non_finite(jax.device_get(metrics))
     if bad is not None:
         raise FloatingPointError(f"{algo} on {task}: non-finite metric {bad[0]!r} ({bad[1]})")
     upi = updates_per_iteration(algo, config)
     iters = getattr(config, "iterations_per_chunk", None)
-    extra = {}
-    if profile_dir is not None:
-        extra["profile"] = profile.summarise(profile_dir)
+    if "profile" in extra:
         extra["profiled_updates"] = None if upi is None or iters is None else chunks * iters * upi
     return {
         **extra,

@@ -224,6 +224,8 @@ def main(argv=None):
                       f"compile {m['compile_s']:.1f}s, init+prefill {m['init_prefill_s']:.1f}s", flush=True)
                 if "profile" in m:
                     profile.print_summary(algo, m["profile"], per=m["profiled_updates"])
+                if "profile_error" in m:
+                    print(f"[{algo}] profile failed: {m['profile_error']}", flush=True)
             for q in peers:
                 over = {**peer_overrides(q, num_envs, args.peer_num_envs, args.peer_evals), **peer_sets[q]}
                 r = common.run_brax_peer(q, task, peer_steps[q], seed=args.seed,
@@ -233,8 +235,9 @@ def main(argv=None):
                       f"{r['timed_epochs']} epochs after the first (first epoch callback at "
                       f"{r['first_epoch_wall_s']:.1f}s)", flush=True)
                 if "profile" in r:
-                    updates = peer_updates(q, r)
-                    profile.print_summary(f"brax_{q}", r["profile"], per=updates)
+                    profile.print_summary(f"brax_{q}", r["profile"], per=peer_updates(q, r))
+                if "profile_error" in r:
+                    print(f"[brax_{q}] profile failed: {r['profile_error']}", flush=True)
 
     print()
     print(format_table(rows))

@@ -58,3 +58,15 @@ def test_the_timing_harness_traces_extra_chunks_after_timing(tmp_path):
     assert r["profile"] == {}  # a CPU trace holds no device kernels
     assert profile.newest_trace(tmp_path / "p").is_file()
     assert r["train_sps"] > 0
+
+
+def test_a_failing_profiler_costs_the_profile_not_the_rate(tmp_path, monkeypatch):
+    def broken(directory):
+        raise RuntimeError("no profiler here")
+
+    monkeypatch.setattr(profile, "start", broken)
+    config = common.make_config("trpo", ["policy_hidden_sizes=(8,)", "value_hidden_sizes=(8,)", "unroll_length=8",
+                                         "iterations_per_chunk=2"])
+    r = common.measure_train_rate("trpo", "builtin:pendulum", 4, 1, config, profile_dir=str(tmp_path / "p"))
+    assert r["profile_error"] == "RuntimeError: no profiler here" and "profile" not in r
+    assert r["train_sps"] > 0
