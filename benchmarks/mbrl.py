@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             min_sgd_steps=args.min_sgd_steps, disagreement_penalty=args.disagreement_penalty)
     except ValueError as e:
         raise SystemExit(f"mbrl: {e}")
-    variants = []  # (algo column, DistillConfig): one per --distill-episodes x --distill-window pair
+    variants = []  # (algo column, DistillConfig): one per (--distill-episodes, --distill-window, --distill-cold-labels)
     if args.distill:
         colds = _ints(args.distill_cold_labels, "--distill-cold-labels")
         if any(c not in (0, 1) for c in colds):

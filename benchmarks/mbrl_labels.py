@@ -99,8 +99,8 @@ def main(argv=None) -> int:
     p.add_argument("--keys", type=int, default=8, help="independent cold plans per state")
     p.add_argument("--sizes", default="200,400,800,1600,3200", help="labelled rows of the learning curve")
     p.add_argument("--policy-states", action="store_true",
-                   help="also one DAgger iteration (DistillConfig's defaults, the last two planned rounds) and the "
-                        "label noise at the states its policy visits, where the planner labels in the policy's shadow")
+                   help="also one DAgger iteration (fitted on the last two planned rounds) and the label noise at "
+                        "the states its policy visits, against the labels of the planner's warm-started shadow plan")
     p.add_argument("--out", default=None, help="JSON file of the results")
     args = p.parse_args(argv)
     import dataclasses
@@ -132,8 +132,10 @@ def main(argv=None) -> int:
            "fit": fit_curve(records, low, high, sorted(set(sizes)))}
     if args.policy_states:
         planned = [r.episodes for r in records if r.model is not None][-2:]
-        first = next(mbrl.distill(args.env, config, mbrl.DistillConfig(iterations=1), records[-1].model, planned,
-                                  seed=args.seed))
+        # The first iteration's policy is fitted on the planned rounds only, so its labels' kind does
+        # not matter to it; the shadow labels are the cheaper ones.
+        first = next(mbrl.distill(args.env, config, mbrl.DistillConfig(iterations=1, cold_labels=False),
+                                  records[-1].model, planned, seed=args.seed))
         import jax
 
         shadow = mbrl._collect(mbrl.make_episodes(task, config, episode_length, low, high, "policy"),
