@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import profile
+
 
 def device_name() -> str:
     d = jax.devices()[0]
@@ -298,8 +300,6 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
         print(f"[brax_{algo} {task}] step={step} return={ret:.1f} wall={wall:.0f}s", flush=True)
         timed_epochs = sum(p["sps"] is not None for p in progress)
         if profile_dir is not None:
-            from benchmarks import profile
-
             try:  # a profiler that fails costs the profile, not the run
                 if timed_epochs == 1 and not profiling:
                     profiling.update(on=True, steps=int(step))
@@ -335,8 +335,6 @@ def run_brax_peer(algo: str, task: str, num_timesteps: int, seed: int = 0, max_w
               flush=True)
     finally:
         if profiling.get("on"):  # the run ended inside the traced epoch
-            from benchmarks import profile
-
             try:
                 profile.stop()
             except Exception:
@@ -789,8 +787,6 @@ def measure_train_rate(algo: str, task: str, num_envs: int, chunks: int, config,
     dt = time.perf_counter() - t0
     extra: dict[str, Any] = {}
     if profile_dir is not None:  # after the timing, so the rate is the tracer's-free one
-        from benchmarks import profile
-
         try:  # a profiler that fails (no CUPTI, a full disk) costs the profile, not the rate
             with profile.capture(profile_dir):
                 for _ in range(chunks):

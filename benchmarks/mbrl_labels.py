@@ -43,8 +43,7 @@ def label_noise(records, task, low, high, config, states: int, keys: int, episod
     @jax.jit
     def cold(obs, key):
         x = jnp.concatenate([obs, jnp.zeros((1,), jnp.float32)])
-        k_init, k_step = jax.random.split(key)
-        u, _, _ = controller.step(controller.init(x, jnp.zeros((H, A), jnp.float32), k_init), x, k_step)
+        u, _, _ = mbrl.cold_plan(controller, x, key, H, A)
         return jnp.clip(u, lo, hi)
 
     episodes = last.episodes if episodes is None else episodes

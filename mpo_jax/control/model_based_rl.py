@@ -177,6 +177,14 @@ def model_problem(model: dm.DynamicsModel, obs_size: int, action_size: int, low:
 ACTORS = ("random", "plan", "policy")
 
 
+def cold_plan(controller: mpc.Controller, x: jax.Array, key: jax.Array, horizon: int, action_size: int):
+    """``controller.step``'s ``(u, state, info)`` for a plan made at ``x`` from zero controls:
+    ``controller.init``'s cold start (``initial_iterations`` updates), then one step."""
+    k_init, k_step = jax.random.split(key)
+    state = controller.init(x, jnp.zeros((horizon, action_size), jnp.float32), k_init)
+    return controller.step(state, x, k_step)
+
+
 def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np.ndarray, high: np.ndarray,
                   actor: str, cold_labels: bool = False) -> Callable:
     """Builds the jitted ``episodes(model, key, policy=None) -> (obs, actions, next_obs, rewards, valid,
@@ -238,8 +246,7 @@ def make_episodes(task, config: ModelBasedRLConfig, episode_length: int, low: np
             if plans:
                 x = jnp.concatenate([obs, jnp.zeros((1,), jnp.float32)])
                 if cold_labels:  # a fresh plan at this state; nothing carried
-                    k_cold, k = jax.random.split(k)
-                    u, _, info = controller.step(controller.init(x, jnp.zeros((H, A), jnp.float32), k_cold), x, k)
+                    u, _, info = cold_plan(controller, x, k, H, A)
                 else:
                     u, plan_state, info = controller.step(plan_state, x, k)
                 label = jnp.clip(u, low_j, high_j)

@@ -185,7 +185,8 @@ def test_fit_policy_recovers_a_policy_from_its_own_actions():
     assert np.max(np.abs(act(policy, obs[500:]) - labels[500:])) < 0.1  # held-out states
 
 
-def test_the_policy_acts_while_the_planner_labels_in_its_shadow():
+def _pendulum_model_and_policy():
+    """A 10-step pendulum, a small model fitted to random episodes of it, and a fixed linear policy."""
     task = builtin.Pendulum(episode_length=10)
     low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
     obs, actions, next_obs, rewards, _, _, _, _ = jax.device_get(
@@ -195,6 +196,11 @@ def test_the_policy_acts_while_the_planner_labels_in_its_shadow():
                               dm.ModelConfig(hidden_sizes=(8,), epochs=2))
     policy = mbrl.Policy(params=[(jnp.array([[0.5], [-1.0], [0.3]]), jnp.array([0.1]))], obs_mean=jnp.zeros(3),
                          obs_std=jnp.ones(3))
+    return task, low, high, model, policy
+
+
+def test_the_policy_acts_while_the_planner_labels_in_its_shadow():
+    task, low, high, model, policy = _pendulum_model_and_policy()
     run = mbrl.make_episodes(task, SMALL, 10, low, high, actor="policy")
     obs, actions, _, _, valid, _, _, labels = jax.device_get(run(model, jax.random.PRNGKey(2), policy))
     expected = jax.vmap(jax.vmap(lambda o: mbrl.policy_action(policy, o, jnp.asarray(low), jnp.asarray(high))))(obs)
@@ -240,15 +246,7 @@ def test_cold_labels_are_fresh_plans_at_each_visited_state():
     """With ``cold_labels`` a label depends on the state and its key only: a cold plan made at
     that state by hand with the same key gives the same action; the shadow plan's warm start
     gives other labels on the same trajectory."""
-    task = builtin.Pendulum(episode_length=10)
-    low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
-    obs, actions, next_obs, rewards, _, _, _, _ = jax.device_get(
-        mbrl.make_episodes(task, SMALL, 10, low, high, actor="random")(None, jax.random.PRNGKey(0)))
-    flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
-    model, _ = mbrl.fit_model(jax.random.PRNGKey(1), flat(obs), flat(actions), flat(next_obs), flat(rewards),
-                              dm.ModelConfig(hidden_sizes=(8,), epochs=2))
-    policy = mbrl.Policy(params=[(jnp.array([[0.5], [-1.0], [0.3]]), jnp.array([0.1]))], obs_mean=jnp.zeros(3),
-                         obs_std=jnp.ones(3))
+    task, low, high, model, policy = _pendulum_model_and_policy()
     key = jax.random.PRNGKey(2)
     cold = mbrl.make_episodes(task, SMALL, 10, low, high, actor="policy", cold_labels=True)
     obs, actions, _, _, _, _, _, labels = jax.device_get(cold(model, key, policy))
