@@ -289,7 +289,8 @@ case "${1:-}" in
     fi
     # WARM=1: the same sweep again into a fresh directory once the first ends, its programs now in the caches
     # (rows ${stem}_warm_{variant}.csv). Each run's summary.json and metrics.jsonl come back under runs_<sweep>/.
-    for pass in cold ${WARM:+warm}; do
+    passes="cold ${WARM:+warm}"; [ "$file" = none ] && passes=""
+    for pass in $passes; do
       sweep=$stem; [ "$pass" = warm ] && sweep="${stem}_warm"
       timeout --foreground "${WALL:-200}" python3 -m mpo_jax sweep "$file" --out "/tmp/sweep_$sweep" >"/tmp/log_$sweep.txt" 2>&1
       quiet "/tmp/log_$sweep.txt" 4
@@ -302,11 +303,16 @@ case "${1:-}" in
       echo "== $pass sweep done at $(($(date +%s) - t0)) s"
     done
     if [ "$sac_seed" != none ]; then
-      rm -f "/tmp/sac_wc_s$sac_seed.json"
-      timeout --foreground "${SAC_WALL:-300}" python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun \
-        --seeds "$sac_seed" --steps 1000000 --evals 10 --out "/tmp/sac_wc_s$sac_seed.json" >"/tmp/log_sac_wc.txt" 2>&1
-      quiet /tmp/log_sac_wc.txt 3
-      to_csv "/tmp/sac_wc_s$sac_seed.json" "sac_cheetahrun_alone_s$sac_seed.csv"
+      # SAC's programs go to JAX's persistent cache in $SAC_CACHE (default /tmp/sac_jax_cache), as ours do in
+      # theirs: a second SAC run on the same machine (SAC_TAG=_warm, rows sac_cheetahrun_alone_s<seed>_warm.csv)
+      # starts warm. FILE=none: SAC alone, no sweep.
+      tag=${SAC_TAG:-}; rm -f "/tmp/sac_wc_s$sac_seed$tag.json"
+      JAX_COMPILATION_CACHE_DIR=${SAC_CACHE:-/tmp/sac_jax_cache} timeout --foreground "${SAC_WALL:-300}" \
+        python3 -m benchmarks.learn run --algos none --peers sac --envs dmc:CheetahRun --seeds "$sac_seed" \
+        --steps 1000000 --evals 10 --out "/tmp/sac_wc_s$sac_seed$tag.json" >"/tmp/log_sac_wc$tag.txt" 2>&1
+      quiet "/tmp/log_sac_wc$tag.txt" 3
+      to_csv "/tmp/sac_wc_s$sac_seed$tag.json" "sac_cheetahrun_alone_s$sac_seed$tag.csv"
+      echo "== SAC$tag done at $(($(date +%s) - t0)) s"
     fi
     ;;
   startup)
