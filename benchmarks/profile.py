@@ -6,7 +6,10 @@ compiled program they belong to (the ``hlo_module`` XLA names them with): kernel
 time (the union of the kernels' intervals), the span from the first kernel's start to the last
 one's end, and the kernels that took most of the time. Busy time far below the span says the
 program waits between kernels (launch- or host-bound); busy time close to it says the kernels
-themselves are the cost.
+themselves are the cost. Each program's kernel time is also split by the source scope of the
+JAX operation each kernel runs (the ``tf_op`` name XLA keeps, e.g.
+``jit(train_chunk)/while/body/transpose(jvp(critic))/dot_general`` -> ``critic (grad)``): the
+``jax.named_scope`` labels of the training step say which part of an update costs what.
 
 ``python -m benchmarks.sps ... --profile DIR`` traces our timed chunks and one epoch of each
 Brax peer (after its first, which compiles) and stores the summaries in the JSON.
@@ -19,10 +22,11 @@ import glob
 import gzip
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Iterator
 
-__all__ = ["capture", "start", "stop", "summarise", "newest_trace"]
+__all__ = ["capture", "start", "stop", "summarise", "newest_trace", "scope_of", "print_summary"]
 
 
 def start(directory: str | os.PathLike) -> None:
@@ -71,14 +75,44 @@ def _union_length(intervals: list[tuple[float, float]]) -> float:
     return total
 
 
-def summarise(directory_or_file: str | os.PathLike, top: int = 12) -> dict[str, Any]:
+_LOOP_PARTS = {"while", "body", "cond", "closed_call", "checkpoint", "remat", "core_call", "custom_jvp_call",
+               "custom_vjp_call", "custom_vjp_call_jaxpr"}
+_WRAPPER = re.compile(r"^([A-Za-z_]+)\((.*)\)$")
+
+
+def scope_of(op_name: str | None, depth: int = 2) -> str:
+    """The source scope of a JAX operation's name, ``depth`` labels deep.
+
+    ``op_name`` is the name path XLA keeps for an operation (``jit(program)/while/body/jvp(critic)/
+    dot_general``): the program (first part) and the primitive (last part) are dropped, loop and call
+    parts left out, ``jit(f)`` read as ``f``, and ``jvp(...)`` / ``vmap(...)`` / ``transpose(...)``
+    unwrapped; a name under ``transpose`` (the backward pass of a gradient) gets `` (grad)``.
+    No name: ``"(no op name)"``; no scope left: ``"(top)"``.
+    """
+    if not op_name:
+        return "(no op name)"
+    parts = str(op_name).split("/")[1:-1]
+    labels, grad = [], False
+    for part in parts:
+        while (m := _WRAPPER.match(part)) is not None:
+            grad = grad or m.group(1) == "transpose"
+            part = m.group(2)
+        if part and part not in _LOOP_PARTS and not part.startswith("branch_"):
+            labels.append(part)
+    label = "/".join(labels[:depth]) or "(top)"
+    return label + (" (grad)" if grad else "")
+
+
+def summarise(directory_or_file: str | os.PathLike, top: int = 12, scope_depth: int = 2) -> dict[str, Any]:
     """Per device and per compiled program: kernels, busy and span microseconds, top kernels.
 
     Returns ``{device name: {program: {"kernels", "busy_us", "span_us", "top": [[name, count,
     total_us], ...]}}}`` with the devices' processes as the trace names them (``/device:GPU:0``;
     a CPU-only trace has none, so the result is empty), the busiest program first after
     ``"(all)"``, every kernel of the device (with ``arg_keys``, the argument names its events
-    carry). Kernels without a program name are grouped under ``"?"``.
+    carry). Kernels without a program name are grouped under ``"?"``. Each program also has
+    ``"scopes": [[scope, count, total_us], ...]``, its kernel time by :func:`scope_of` of the
+    kernels' ``tf_op`` (``scope_depth`` labels deep), the largest first, at most ``2 * top``.
     """
     path = Path(directory_or_file)
     if not path.is_file():
@@ -97,11 +131,13 @@ def summarise(directory_or_file: str | os.PathLike, top: int = 12) -> dict[str, 
         args = e.get("args") or {}
         arg_keys.setdefault(devices[e["pid"]], set()).update(args)
         program = str(args.get("hlo_module") or "?")
-        g = groups.setdefault(devices[e["pid"]], {}).setdefault(program, {"intervals": [], "by_name": {}})
+        g = groups.setdefault(devices[e["pid"]], {}).setdefault(program, {"intervals": [], "by_name": {},
+                                                                          "by_scope": {}})
         t0, dur = float(e["ts"]), float(e["dur"])
         g["intervals"].append((t0, t0 + dur))
-        count, total = g["by_name"].get(e["name"], (0, 0.0))
-        g["by_name"][e["name"]] = (count + 1, total + dur)
+        for table, key in ((g["by_name"], e["name"]), (g["by_scope"], scope_of(args.get("tf_op"), scope_depth))):
+            count, total = table.get(key, (0, 0.0))
+            table[key] = (count + 1, total + dur)
     out: dict[str, Any] = {}
     for device, programs in groups.items():
         out[device] = {}
@@ -112,11 +148,13 @@ def summarise(directory_or_file: str | os.PathLike, top: int = 12) -> dict[str, 
         for program, g in sorted(programs.items(), key=lambda kv: -_union_length(kv[1]["intervals"])):
             iv = g["intervals"]
             ranked = sorted(g["by_name"].items(), key=lambda kv: -kv[1][1])[:top]
+            scopes = sorted(g["by_scope"].items(), key=lambda kv: -kv[1][1])[:2 * top]
             out[device][program] = {
                 "kernels": len(iv),
                 "busy_us": round(_union_length(iv), 3),
                 "span_us": round(max(e for _, e in iv) - min(s for s, _ in iv), 3),
                 "top": [[name, count, round(total, 3)] for name, (count, total) in ranked],
+                "scopes": [[scope, count, round(total, 3)] for scope, (count, total) in scopes],
             }
     return out
 
@@ -134,3 +172,6 @@ def print_summary(label: str, summary: dict[str, Any], per: int | None = None, p
                   f"{s['span_us'] / 1e3:.1f} ms{unit}")
             for name, count, total in s.get("top", [])[:6]:
                 print(f"[{label}]     {total / 1e3:8.2f} ms  x{count:<6d} {name[:90]}")
+            for scope, count, total in s.get("scopes", [])[:12]:
+                unit = "" if not per else f"  ({count / per:.0f} kernels, {total / per:.1f} us per update)"
+                print(f"[{label}]   scope {scope[:60]:<60s} {total / 1e3:8.2f} ms{unit}")

@@ -250,32 +250,34 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         # at the states x'_t (their Q'(x', a~pi_old) samples also gave the bootstrap
         # above). A terminal x' is left out of the E- and M-step: the critic never
         # trains on a terminal state (episodes reset there), so its Q' is arbitrary.
-        q_nb = q_sampled.reshape(num_samples, -1)  # [N, L*B]
-        temperature = project(raw_duals.temperature)
-        temperature_loss, e_extras = mpo_losses.temperature_loss(
-            q_nb, temperature, config.epsilon, live, axis_name=dp.axis_name)
-        m_weights = e_extras.normalized_weights
-        sampled_nbd = sampled.reshape((num_samples, -1, action_size))
-        e_metrics = {"dual/temperature": temperature, "kl/q_pi": e_extras.kl_q_pi}
-        if config.action_penalization:
-            # A second objective, the out-of-box cost, with its own E-step; the M-step fits the sum
-            # of both objectives' weights (MO-MPO: the sum of the two weighted likelihoods).
-            temperature_penalty = project(raw_duals.temperature_penalty)
-            penalty_loss, p_extras = mpo_losses.temperature_loss(
-                mpo_losses.action_penalty(sampled_nbd), temperature_penalty, config.epsilon_penalty, live,
-                axis_name=dp.axis_name)
-            temperature_loss = temperature_loss + penalty_loss
-            m_weights = m_weights + p_extras.normalized_weights
-            e_metrics.update({"dual/temperature_penalty": temperature_penalty, "kl/q_pi_penalty": p_extras.kl_q_pi})
+        with jax.named_scope("e_step"):
+            q_nb = q_sampled.reshape(num_samples, -1)  # [N, L*B]
+            temperature = project(raw_duals.temperature)
+            temperature_loss, e_extras = mpo_losses.temperature_loss(
+                q_nb, temperature, config.epsilon, live, axis_name=dp.axis_name)
+            m_weights = e_extras.normalized_weights
+            sampled_nbd = sampled.reshape((num_samples, -1, action_size))
+            e_metrics = {"dual/temperature": temperature, "kl/q_pi": e_extras.kl_q_pi}
+            if config.action_penalization:
+                # A second objective, the out-of-box cost, with its own E-step; the M-step fits the sum
+                # of both objectives' weights (MO-MPO: the sum of the two weighted likelihoods).
+                temperature_penalty = project(raw_duals.temperature_penalty)
+                penalty_loss, p_extras = mpo_losses.temperature_loss(
+                    mpo_losses.action_penalty(sampled_nbd), temperature_penalty, config.epsilon_penalty, live,
+                    axis_name=dp.axis_name)
+                temperature_loss = temperature_loss + penalty_loss
+                m_weights = m_weights + p_extras.normalized_weights
+                e_metrics.update({"dual/temperature_penalty": temperature_penalty, "kl/q_pi_penalty": p_extras.kl_q_pi})
 
-        # M-step: fit the online policy to the weighted samples under KL(pi_old || pi) bounds.
-        m_loss, m_extras = mpo_losses.decoupled_gaussian_m_step(
-            m_weights,
-            sampled_nbd,
-            flat(online_mean), flat(online_std),
-            jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_std)),
-            *trust_region(raw_duals), live, axis_name=dp.axis_name,
-        )
+        with jax.named_scope("m_step"):
+            # M-step: fit the online policy to the weighted samples under KL(pi_old || pi) bounds.
+            m_loss, m_extras = mpo_losses.decoupled_gaussian_m_step(
+                m_weights,
+                sampled_nbd,
+                flat(online_mean), flat(online_std),
+                jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_std)),
+                *trust_region(raw_duals), live, axis_name=dp.axis_name,
+            )
         return m_loss, m_extras, temperature_loss, e_metrics
 
     use_n_step = config.critic_targets == "n_step"
@@ -301,62 +303,65 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         # obs and next_obs go through each target network in ONE call (stacked on a
         # leading axis): half the kernel launches, the same numbers. At 512 rows per SGD
         # step the step is small enough that launches, not FLOPs, should set its time.
-        seq_len = obs.shape[0]
-        both_mean, both_std = policy_apply(target_params.policy, jnp.concatenate([obs, next_obs], 0))
-        target_mean_t, target_std_t = both_mean[:seq_len], both_std[:seq_len]  # pi_old(.|x_t)
-        target_mean, target_std = both_mean[seq_len:], both_std[seq_len:]  # pi_old(.|x'_t), [L, B, D]
-        log_rhos = gaussian_log_prob(batch.action, target_mean_t, target_std_t) - batch.behaviour_log_prob
-        if parametric:  # its own noise; the non-parametric E-step keeps the key stream it always had
-            key, e_key = jax.random.split(key)
-        sample = lambda k, m, s: gaussian_sample(k, m, s, (num_samples,))
-        sampled = dp.sample_global(sample, key, target_mean, target_std, in_axis=1, out_axis=2)  # [N, L, B, D]
-        # Q'(x_t, a_t) and Q'(x'_t, a~pi_old) for the N samples: rows [1 + N, L, B].
-        q_obs = jnp.concatenate([obs[None], jnp.broadcast_to(next_obs, (num_samples,) + next_obs.shape)], 0)
-        q_act = jnp.concatenate([batch.action[None], sampled], 0)
-        if distributional:
-            # One-step categorical targets: Z'(x'_t, .) is the mixture over the N samples of pi_old.
-            probs = jax.lax.stop_gradient(jax.nn.softmax(critic_logits(target_params.critic, q_obs, q_act)))
-            q_all = jnp.sum(probs * support, axis=-1)  # [1 + N, L, B]: the means the E-step reads
-            q_sampled = q_all[1:]
-            next_probs = jnp.mean(probs[1:], axis=0)  # [L, B, K]
-            if use_n_step:  # Phi(R_t + gamma^m d_k Z'(x'_k)) at each window's last step k
-                reward_sum, bootstrap, last = n_step_windows(batch)
-                target_probs = categorical.categorical_td_targets(
-                    reward_sum, bootstrap, jnp.take_along_axis(next_probs, last[..., None], axis=0), support, 1.0)
+        with jax.named_scope("target_policy"):
+            seq_len = obs.shape[0]
+            both_mean, both_std = policy_apply(target_params.policy, jnp.concatenate([obs, next_obs], 0))
+            target_mean_t, target_std_t = both_mean[:seq_len], both_std[:seq_len]  # pi_old(.|x_t)
+            target_mean, target_std = both_mean[seq_len:], both_std[seq_len:]  # pi_old(.|x'_t), [L, B, D]
+            log_rhos = gaussian_log_prob(batch.action, target_mean_t, target_std_t) - batch.behaviour_log_prob
+            if parametric:  # its own noise; the non-parametric E-step keeps the key stream it always had
+                key, e_key = jax.random.split(key)
+            sample = lambda k, m, s: gaussian_sample(k, m, s, (num_samples,))
+            sampled = dp.sample_global(sample, key, target_mean, target_std, in_axis=1, out_axis=2)  # [N, L, B, D]
+        with jax.named_scope("critic"):
+            # Q'(x_t, a_t) and Q'(x'_t, a~pi_old) for the N samples: rows [1 + N, L, B].
+            q_obs = jnp.concatenate([obs[None], jnp.broadcast_to(next_obs, (num_samples,) + next_obs.shape)], 0)
+            q_act = jnp.concatenate([batch.action[None], sampled], 0)
+            if distributional:
+                # One-step categorical targets: Z'(x'_t, .) is the mixture over the N samples of pi_old.
+                probs = jax.lax.stop_gradient(jax.nn.softmax(critic_logits(target_params.critic, q_obs, q_act)))
+                q_all = jnp.sum(probs * support, axis=-1)  # [1 + N, L, B]: the means the E-step reads
+                q_sampled = q_all[1:]
+                next_probs = jnp.mean(probs[1:], axis=0)  # [L, B, K]
+                if use_n_step:  # Phi(R_t + gamma^m d_k Z'(x'_k)) at each window's last step k
+                    reward_sum, bootstrap, last = n_step_windows(batch)
+                    target_probs = categorical.categorical_td_targets(
+                        reward_sum, bootstrap, jnp.take_along_axis(next_probs, last[..., None], axis=0), support, 1.0)
+                else:
+                    target_probs = categorical.categorical_td_targets(
+                        batch.reward * config.reward_scale, batch.discount, next_probs, support,
+                        config.discount)  # [L, B, K]
+                targets = jnp.sum(target_probs * support, axis=-1)
+                online_logits = critic_logits(params.critic, obs, batch.action)
+                q_online = categorical.categorical_mean(online_logits, support)
+                critic_loss = jnp.mean(categorical.categorical_cross_entropy(online_logits, target_probs))
+                # Target mass on the outer atoms: the projection puts every return beyond the support
+                # there, so a value well above 0 says [v_min, v_max] is too narrow for this env's returns.
+                support_edge_mass = jnp.mean(target_probs[..., 0] + target_probs[..., -1])
             else:
-                target_probs = categorical.categorical_td_targets(
-                    batch.reward * config.reward_scale, batch.discount, next_probs, support,
-                    config.discount)  # [L, B, K]
-            targets = jnp.sum(target_probs * support, axis=-1)
-            online_logits = critic_logits(params.critic, obs, batch.action)
-            q_online = categorical.categorical_mean(online_logits, support)
-            critic_loss = jnp.mean(categorical.categorical_cross_entropy(online_logits, target_probs))
-            # Target mass on the outer atoms: the projection puts every return beyond the support
-            # there, so a value well above 0 says [v_min, v_max] is too narrow for this env's returns.
-            support_edge_mass = jnp.mean(target_probs[..., 0] + target_probs[..., -1])
-        else:
-            q_all = jax.lax.stop_gradient(critic_apply(target_params.critic, q_obs, q_act))
-            q_target_t, q_sampled = q_all[0], q_all[1:]  # [L, B], [N, L, B]
-            v_tp1 = jnp.mean(q_sampled, axis=0)  # E_{a~pi_old} Q'(x'_t, a)
+                q_all = jax.lax.stop_gradient(critic_apply(target_params.critic, q_obs, q_act))
+                q_target_t, q_sampled = q_all[0], q_all[1:]  # [L, B], [N, L, B]
+                v_tp1 = jnp.mean(q_sampled, axis=0)  # E_{a~pi_old} Q'(x'_t, a)
 
-            # Critic: regress every Q_k(x_t, a_t) on the same targets (from min_k Q'_k).
-            if use_n_step:
-                reward_sum, bootstrap, last = n_step_windows(batch)
-                targets = reward_sum + bootstrap * jnp.take_along_axis(v_tp1, last, axis=0)
-            else:
-                targets = returns_lib.retrace_targets(
-                    batch.reward * config.reward_scale, batch.discount, batch.done,
-                    q_target_t, v_tp1, log_rhos, config.discount, config.retrace_lambda,
-                )
-            q_online_k = critics_apply(params.critic, obs, batch.action)  # [K, L, B]
-            q_online = q_online_k[0]
-            critic_loss = 0.5 * jnp.sum(jnp.mean(jnp.square(q_online_k - targets), axis=(1, 2)))
+                # Critic: regress every Q_k(x_t, a_t) on the same targets (from min_k Q'_k).
+                if use_n_step:
+                    reward_sum, bootstrap, last = n_step_windows(batch)
+                    targets = reward_sum + bootstrap * jnp.take_along_axis(v_tp1, last, axis=0)
+                else:
+                    targets = returns_lib.retrace_targets(
+                        batch.reward * config.reward_scale, batch.discount, batch.done,
+                        q_target_t, v_tp1, log_rhos, config.discount, config.retrace_lambda,
+                    )
+                q_online_k = critics_apply(params.critic, obs, batch.action)  # [K, L, B]
+                q_online = q_online_k[0]
+                critic_loss = 0.5 * jnp.sum(jnp.mean(jnp.square(q_online_k - targets), axis=(1, 2)))
 
         flat = lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # [L, B, ...] -> [L*B, ...]
         # With devices > 1 each device holds a different number of live states, so the
         # masked means sum values and counts over devices (axis_name) before dividing.
         live = flat(batch.discount > 0)  # [L*B]
-        online_mean, online_std = policy_apply(params.policy, next_obs)
+        with jax.named_scope("online_policy"):
+            online_mean, online_std = policy_apply(params.policy, next_obs)
         if parametric:
             # Parametric E-step: E_pi[Q'(x', a)] by reparameterised samples of the online policy
             # (decoupled: the mean half moves the mean, the std half the std), under the same
@@ -381,28 +386,29 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
             m_loss, m_extras, temperature_loss, e_metrics = nonparametric_e_and_m_step(
                 raw_duals, q_sampled, sampled, online_mean, online_std, target_mean, target_std, live, flat)
         total = critic_loss + temperature_loss + m_loss
-        metrics = {
-            "loss/critic": critic_loss,
-            "loss/temperature": jnp.asarray(temperature_loss, jnp.float32),
-            "loss/policy_mean": m_extras.loss_policy_mean,
-            "loss/policy_std": m_extras.loss_policy_std,
-            "loss/alpha_mean": m_extras.mean.loss_alpha,
-            "loss/alpha_std": m_extras.std.loss_alpha,
-            "dual/alpha_mean": jnp.mean(project(raw_duals.alpha_mean)),
-            "dual/alpha_std": jnp.mean(project(raw_duals.alpha_std)),
-            "kl/mean": m_extras.mean.kl,
-            "kl/std": m_extras.std.kl,
-            "critic/q_mean": jnp.mean(q_online),
-            "critic/target_mean": jnp.mean(targets),
-            "policy/std_mean": jnp.mean(online_std),
-            "policy/log_rho_mean": jnp.mean(log_rhos),
-            # Mean components at (or, with a linear mean, beyond) the box edge: a tanh mean's
-            # gradient there is < 2% of its peak, a linear one acts as the edge.
-            "policy/mean_saturated": jnp.mean((jnp.abs(to_box(online_mean)) >= 0.99).astype(jnp.float32)),
-            **e_metrics,
-        }
-        if distributional:
-            metrics["critic/support_edge_mass"] = support_edge_mass
+        with jax.named_scope("metrics"):
+            metrics = {
+                "loss/critic": critic_loss,
+                "loss/temperature": jnp.asarray(temperature_loss, jnp.float32),
+                "loss/policy_mean": m_extras.loss_policy_mean,
+                "loss/policy_std": m_extras.loss_policy_std,
+                "loss/alpha_mean": m_extras.mean.loss_alpha,
+                "loss/alpha_std": m_extras.std.loss_alpha,
+                "dual/alpha_mean": jnp.mean(project(raw_duals.alpha_mean)),
+                "dual/alpha_std": jnp.mean(project(raw_duals.alpha_std)),
+                "kl/mean": m_extras.mean.kl,
+                "kl/std": m_extras.std.kl,
+                "critic/q_mean": jnp.mean(q_online),
+                "critic/target_mean": jnp.mean(targets),
+                "policy/std_mean": jnp.mean(online_std),
+                "policy/log_rho_mean": jnp.mean(log_rhos),
+                # Mean components at (or, with a linear mean, beyond) the box edge: a tanh mean's
+                # gradient there is < 2% of its peak, a linear one acts as the edge.
+                "policy/mean_saturated": jnp.mean((jnp.abs(to_box(online_mean)) >= 0.99).astype(jnp.float32)),
+                **e_metrics,
+            }
+            if distributional:
+                metrics["critic/support_edge_mass"] = support_edge_mass
         if with_targets:
             return total, metrics, {"targets": targets, "log_rhos": log_rhos}
         # Means over this device's B / N sequences -> means over the global batch
@@ -426,34 +432,39 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
         )
 
     def sgd_step(state: TrainState, key) -> tuple[TrainState, dict]:
+        # The named scopes label this step's parts in a profiler trace (benchmarks/profile.py).
         sample_key, loss_key = jax.random.split(key)
-        if dp.sharded:
-            batch = replay_lib.sample_sequences_sharded(
-                state.replay, sample_key, config.batch_sequences, config.sequence_length,
-                dp.axis_name, dp.num_devices,
-            )
-        else:
-            batch = replay_lib.sample_sequences(
-                state.replay, sample_key, config.batch_sequences, config.sequence_length
-            )
+        with jax.named_scope("replay_sample"):
+            if dp.sharded:
+                batch = replay_lib.sample_sequences_sharded(
+                    state.replay, sample_key, config.batch_sequences, config.sequence_length,
+                    dp.axis_name, dp.num_devices,
+                )
+            else:
+                batch = replay_lib.sample_sequences(
+                    state.replay, sample_key, config.batch_sequences, config.sequence_length
+                )
         grad_fn = jax.grad(losses, argnums=(0, 1), has_aux=True)
         (param_grads, dual_grads), metrics = grad_fn(
             state.params, state.duals, state.target_params, batch, state.env_state.obs_stats, loss_key
         )
-        # Each device's gradient of the global loss -> the global gradient (mpo_jax.parallel).
-        param_grads, dual_grads = dp.pmean((param_grads, dual_grads))
-        p_updates, p_opt = policy_opt.update(param_grads.policy, state.opt_states.policy, state.params.policy)
-        c_updates, c_opt = critic_opt.update(param_grads.critic, state.opt_states.critic, state.params.critic)
-        d_updates, d_opt = dual_opt.update(dual_grads, state.opt_states.duals, state.duals)
-        params = Params(
-            optax.apply_updates(state.params.policy, p_updates),
-            optax.apply_updates(state.params.critic, c_updates),
-        )
-        duals = optax.apply_updates(state.duals, d_updates)
+        with jax.named_scope("optimizer"):
+            # Each device's gradient of the global loss -> the global gradient (mpo_jax.parallel).
+            param_grads, dual_grads = dp.pmean((param_grads, dual_grads))
+            p_updates, p_opt = policy_opt.update(param_grads.policy, state.opt_states.policy, state.params.policy)
+            c_updates, c_opt = critic_opt.update(param_grads.critic, state.opt_states.critic, state.params.critic)
+            d_updates, d_opt = dual_opt.update(dual_grads, state.opt_states.duals, state.duals)
+            params = Params(
+                optax.apply_updates(state.params.policy, p_updates),
+                optax.apply_updates(state.params.critic, c_updates),
+            )
+            duals = optax.apply_updates(state.duals, d_updates)
         sgd_steps = state.sgd_steps + 1
-        target_params = update_targets(state.target_params, params, sgd_steps)
-        metrics["grad/policy_norm"] = optax.tree.norm(param_grads.policy)
-        metrics["grad/critic_norm"] = optax.tree.norm(param_grads.critic)
+        with jax.named_scope("target_update"):
+            target_params = update_targets(state.target_params, params, sgd_steps)
+        with jax.named_scope("metrics"):
+            metrics["grad/policy_norm"] = optax.tree.norm(param_grads.policy)
+            metrics["grad/critic_norm"] = optax.tree.norm(param_grads.critic)
         state = state._replace(
             params=params, target_params=target_params, duals=duals,
             opt_states=OptStates(p_opt, c_opt, d_opt), sgd_steps=sgd_steps,
@@ -462,13 +473,16 @@ def make_trainer(config: MPOConfig, env: VecEnv, eval_env: VecEnv, devices: int 
 
     def iteration(state: TrainState, _) -> tuple[TrainState, dict]:
         key, rollout_key, sgd_key = jax.random.split(state.key, 3)
-        env_state, rows, episodes = rollout(
-            state.params.policy, state.env_state, rollout_key, config.unroll_length
-        )
+        with jax.named_scope("rollout"):
+            env_state, rows, episodes = rollout(
+                state.params.policy, state.env_state, rollout_key, config.unroll_length
+            )
+        with jax.named_scope("replay_insert"):
+            replay = replay_lib.insert(state.replay, rows)
         state = state._replace(
             key=key,
             env_state=env_state,
-            replay=replay_lib.insert(state.replay, rows),
+            replay=replay,
             env_steps=state.env_steps + config.unroll_length * num_envs,
             iteration=state.iteration + 1,
         )
