@@ -260,9 +260,10 @@ case "${1:-}" in
     csvs
     python3 -m benchmarks.summarize_runs "/tmp/sweep_$stem" | tee "$out/summary_$stem.txt"
     ;;
-  profile)  # where MPO's and Brax SAC's learner time goes: kernels per update, busy against span
-    # (benchmarks/profile.py), the gpu preset at SAC's batch shape; ~6 min on a cold card (SAC's compiles)
-    timeout 420 $MPO_SPS --preset gpu --peers sac --skip-ceiling --chunks 1 --profile /tmp/prof \
+  profile)  # where MPO's and Brax SAC's learner time goes: kernels per update, busy against span, kernel
+    # time per named scope (benchmarks/profile.py), the gpu preset at SAC's batch shape. With SAC > 7 min on a
+    # cold H200 (its traced second epoch did not come within 420 s); PEERS=none: MPO alone (~2 min).
+    timeout "${PROFILE_WALL:-540}" $MPO_SPS --preset gpu --peers "${PEERS:-sac}" --skip-ceiling --chunks 1 --profile /tmp/prof \
       --out "$out/profile_mpo_gpu_sac.json" >"$out/log_profile.txt" 2>&1
     grep -E '^\[(mpo|brax_sac)\] ' "$out/log_profile.txt" | grep -v 'step=' || quiet "$out/log_profile.txt" 8
     ;;
