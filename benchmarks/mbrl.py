@@ -15,9 +15,10 @@ reached. ``algo`` is ``mbrl``.
 (:func:`mpo_jax.control.model_based_rl.distill`): a policy network fitted to the planner's actions acts, the
 planner labels the states it visits. Those rows have ``algo`` ``mbrl_policy`` and count the policy's episodes
 after the rounds' env steps. ``--distill-episodes`` and ``--distill-window`` take comma-separated variants
-(episodes per iteration, newest labels fitted), ``--distill-cold-labels`` 0 and/or 1 (labels from cold plans);
-with more than one variant each distils from the same rounds and its rows have ``algo``
-``mbrl_policy_e<episodes>_w<window>`` (``_cold`` appended for cold labels).
+(episodes per iteration, newest labels fitted), ``--distill-cold-labels`` 0 and/or 1 (labels from cold
+plans), ``--distill-warm-start`` 0 and/or 1 (each fit from the last policy); with more than one variant
+each distils from the same rounds and its rows have ``algo`` ``mbrl_policy_e<episodes>_w<window>``
+(``_cold`` appended for cold labels, ``_warm`` for warm-started fits).
 """
 
 from __future__ import annotations
@@ -89,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--distill-cold-labels", default="1",
                    help="1 (default, as DistillConfig): the planner labels the policy's states from cold starts; 0: "
                         "from its warm-started shadow plan; comma-separated variants, e.g. 0,1")
+    p.add_argument("--distill-warm-start", default="0",
+                   help="1: each policy fit starts from the previous iteration's policy; 0 (default, as "
+                        "DistillConfig): from a fresh one; comma-separated variants, e.g. 0,1")
     p.add_argument("--distill-sgd-steps", type=int, default=None,
                    help="Adam steps of each policy fit (default: DistillConfig's)")
     p.add_argument("--card", default=None, help="the card column (default: from the JAX device)")
@@ -115,16 +119,19 @@ def main(argv: list[str] | None = None) -> int:
     variants = []  # (algo column, DistillConfig): one per (--distill-episodes, --distill-window, --distill-cold-labels)
     if args.distill:
         colds = _ints(args.distill_cold_labels, "--distill-cold-labels")
-        if any(c not in (0, 1) for c in colds):
-            raise SystemExit(f"mbrl: --distill-cold-labels takes 0 and/or 1, got {args.distill_cold_labels!r}")
-        pairs = [(e, w, c) for e in _ints(args.distill_episodes, "--distill-episodes")
-                 for w in _ints(args.distill_window, "--distill-window") for c in colds]
+        warms = _ints(args.distill_warm_start, "--distill-warm-start")
+        if any(c not in (0, 1) for c in colds + warms):
+            raise SystemExit(f"mbrl: --distill-cold-labels and --distill-warm-start take 0 and/or 1, got "
+                             f"{args.distill_cold_labels!r}, {args.distill_warm_start!r}")
+        pairs = [(e, w, c, ws) for e in _ints(args.distill_episodes, "--distill-episodes")
+                 for w in _ints(args.distill_window, "--distill-window") for c in colds for ws in warms]
         try:
-            for e, w, c in pairs:
-                name = "mbrl_policy" if len(pairs) == 1 else f"mbrl_policy_e{e}_w{w}" + ("_cold" if c else "")
+            for e, w, c, ws in pairs:
+                name = "mbrl_policy" if len(pairs) == 1 else (f"mbrl_policy_e{e}_w{w}" + ("_cold" if c else "")
+                                                              + ("_warm" if ws else ""))
                 steps = {} if args.distill_sgd_steps is None else {"sgd_steps": args.distill_sgd_steps}
                 variants.append((name, mbrl.DistillConfig(iterations=args.distill, episodes=e, label_window=w,
-                                                          cold_labels=bool(c), **steps)))
+                                                          cold_labels=bool(c), warm_start=bool(ws), **steps)))
         except ValueError as e:
             raise SystemExit(f"mbrl: {e}")
     card, commit = args.card or _card(), args.commit or _commit()

@@ -403,7 +403,7 @@ class DistillConfig:
     """Settings of :func:`distill` (all static).
 
     Attributes:
-      iterations: DAgger iterations; each fits the policy afresh on the labels so far, then runs
+      iterations: DAgger iterations; each fits the policy on the labels so far, then runs
         ``episodes`` episodes with the policy acting and the planner labelling the states it visits.
       episodes: the policy's episodes per iteration (0: the run's ``num_envs``); each adds one label
         per planning step it visits.
@@ -413,6 +413,9 @@ class DistillConfig:
         (``make_episodes``' ``cold_labels``; ~``1 + initial_iterations / iterations`` times the
         planning per label) instead of its warm-started shadow plan, whose labels depend on the
         path to the state (benchmarks/RESULTS.md, "Why: the shadow plan's warm start").
+      warm_start: each fit after the first starts from the previous iteration's policy (its
+        weights and its input normalisation; a fresh Adam state) instead of a fresh initialisation,
+        so that one iteration's policy differs from the last by what the new labels ask for.
       hidden_sizes: the policy's hidden layers.
       sgd_steps: Adam steps of each fit (minibatches drawn with replacement).
       batch_size: rows per minibatch.
@@ -423,6 +426,7 @@ class DistillConfig:
     episodes: int = 0
     label_window: int = 0
     cold_labels: bool = True
+    warm_start: bool = False
     hidden_sizes: tuple[int, ...] = (64, 64)
     sgd_steps: int = 2000
     batch_size: int = 256
@@ -437,8 +441,9 @@ class DistillConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"DistillConfig.{name}={value!r} is invalid; allowed: an integer >= 0 (0: default)")
-        if not isinstance(self.cold_labels, bool):
-            raise ValueError(f"DistillConfig.cold_labels={self.cold_labels!r} is invalid; allowed: True or False")
+        for name in ("cold_labels", "warm_start"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"DistillConfig.{name}={getattr(self, name)!r} is invalid; allowed: True or False")
         if not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in self.hidden_sizes):
             raise ValueError(f"DistillConfig.hidden_sizes={self.hidden_sizes!r} is invalid; allowed: integers >= 1")
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -490,9 +495,14 @@ def _policy_fit(config: DistillConfig, rows: int):
 
 
 def fit_policy(key: jax.Array, obs: np.ndarray, labels: np.ndarray, low: np.ndarray, high: np.ndarray,
-               config: DistillConfig = DistillConfig()) -> tuple[Policy, float]:
-    """Fits a fresh :class:`Policy` to ``labels [M, A]`` at ``obs [M, O]`` (squared error);
-    returns it and the last minibatch loss."""
+               config: DistillConfig = DistillConfig(), init: Policy | None = None,
+               return_losses: bool = False):
+    """Fits a :class:`Policy` to ``labels [M, A]`` at ``obs [M, O]`` (squared error); returns it
+    and the last minibatch loss (with ``return_losses``, every minibatch's loss ``[sgd_steps]``).
+
+    ``init``: start from this policy (its weights and input normalisation) instead of a fresh
+    one; its layer sizes must be ``config.hidden_sizes`` between ``O`` and ``A``.
+    """
     obs, labels = np.asarray(obs, np.float32), np.asarray(labels, np.float32)
     M, O = obs.shape
     A = labels.shape[1]
@@ -500,15 +510,22 @@ def fit_policy(key: jax.Array, obs: np.ndarray, labels: np.ndarray, low: np.ndar
     x = np.zeros((rows, O), np.float32)
     y = np.zeros((rows, A), np.float32)
     x[:M], y[:M] = obs, labels
-    mean, std = obs.mean(axis=0), obs.std(axis=0) + 1e-6
     sizes = [O, *config.hidden_sizes, A]
     k_init, k_fit = jax.random.split(key)
-    params = [(jax.random.normal(k, (n_in, n_out), jnp.float32) * jnp.sqrt(1.0 / n_in), jnp.zeros((n_out,)))
-              for k, (n_in, n_out) in zip(jax.random.split(k_init, len(sizes) - 1), zip(sizes[:-1], sizes[1:]))]
+    if init is None:
+        mean, std = jnp.asarray(obs.mean(axis=0)), jnp.asarray(obs.std(axis=0) + 1e-6)
+        params = [(jax.random.normal(k, (n_in, n_out), jnp.float32) * jnp.sqrt(1.0 / n_in), jnp.zeros((n_out,)))
+                  for k, (n_in, n_out) in zip(jax.random.split(k_init, len(sizes) - 1), zip(sizes[:-1], sizes[1:]))]
+    else:
+        have = [int(w.shape[0]) for w, _ in init.params] + [int(init.params[-1][0].shape[1])]
+        if have != sizes:
+            raise ValueError(f"fit_policy: init has layer sizes {have}; allowed: {sizes} (obs, hidden_sizes, actions)")
+        mean, std, params = init.obs_mean, init.obs_std, init.params
     fit = _policy_fit(config, rows)
-    params, losses = fit(params, k_fit, jnp.asarray(M, jnp.int32), jnp.asarray(x), jnp.asarray(y), jnp.asarray(mean),
-                         jnp.asarray(std), jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32))
-    return Policy(params, jnp.asarray(mean), jnp.asarray(std)), float(losses[-1])
+    params, losses = fit(params, k_fit, jnp.asarray(M, jnp.int32), jnp.asarray(x), jnp.asarray(y), mean, std,
+                         jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32))
+    policy = Policy(params, mean, std)
+    return (policy, np.asarray(losses)) if return_losses else (policy, float(losses[-1]))
 
 
 def distill(task_name: str, config: ModelBasedRLConfig, distill_config: DistillConfig, model: dm.DynamicsModel,
@@ -517,7 +534,8 @@ def distill(task_name: str, config: ModelBasedRLConfig, distill_config: DistillC
 
     Starts from the planner's own transitions in ``data`` (the rounds that planned: their states
     and the actions the planner took), then for ``distill_config.iterations`` iterations fits a
-    fresh :class:`Policy` on every (state, planner action) so far (the newest
+    :class:`Policy` (a fresh one; with ``warm_start`` the last one refitted) on every (state, planner
+    action) so far (the newest
     ``distill_config.label_window`` where set), runs ``distill_config.episodes`` (default
     ``config.num_envs``) episodes with the policy acting while MPPI on ``model`` (the last
     round's) labels every state visited (from a cold start, or with ``cold_labels=False`` from
@@ -539,13 +557,15 @@ def distill(task_name: str, config: ModelBasedRLConfig, distill_config: DistillC
     start = time.perf_counter()
     key = jax.random.PRNGKey(seed)
     env_steps = 0
+    policy = None
     for i in range(distill_config.iterations):
         key, k_fit, k_run = jax.random.split(key, 3)
         obs = np.concatenate([o for o, _ in labelled])
         labels = np.concatenate([y for _, y in labelled])
         if distill_config.label_window:
             obs, labels = obs[-distill_config.label_window:], labels[-distill_config.label_window:]
-        policy, fit_loss = fit_policy(k_fit, obs, labels, low, high, distill_config)
+        policy, fit_loss = fit_policy(k_fit, obs, labels, low, high, distill_config,
+                                      init=policy if distill_config.warm_start else None)
         if not np.isfinite(fit_loss):
             raise FloatingPointError(f"distill: the policy's fit loss is {fit_loss} in iteration {i}")
         episodes = _collect(policy_episodes, model, k_run, config, P, policy)
