@@ -185,6 +185,56 @@ def test_fit_policy_recovers_a_policy_from_its_own_actions():
     assert np.max(np.abs(act(policy, obs[500:]) - labels[500:])) < 0.1  # held-out states
 
 
+def test_a_warm_started_fit_continues_from_its_initial_policy():
+    low, high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
+    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(0), (300, 3)))
+    labels = np.tanh(obs @ np.array([[0.5], [-0.3], [0.2]], np.float32))
+    config = mbrl.DistillConfig(hidden_sizes=(16,), sgd_steps=400, learning_rate=3e-3)
+    first, first_losses = mbrl.fit_policy(jax.random.PRNGKey(1), obs, labels, low, high, config, return_losses=True)
+    # Data from elsewhere: a warm start keeps the first fit's input normalisation, a fresh fit its own.
+    shifted = obs + 5.0
+    warm, warm_losses = mbrl.fit_policy(jax.random.PRNGKey(2), shifted, labels, low, high, config, init=first,
+                                        return_losses=True)
+    fresh, fresh_losses = mbrl.fit_policy(jax.random.PRNGKey(2), shifted, labels, low, high, config,
+                                          return_losses=True)
+    np.testing.assert_array_equal(warm.obs_mean, first.obs_mean)
+    np.testing.assert_allclose(fresh.obs_mean, shifted.mean(axis=0), rtol=1e-5)
+    # One step at a negligible rate: the weights are the initial policy's.
+    still, _ = mbrl.fit_policy(jax.random.PRNGKey(3), obs, labels, low, high,
+                               dataclasses.replace(config, sgd_steps=1, learning_rate=1e-9), init=first)
+    for (w, b), (w0, b0) in zip(still.params, first.params):
+        np.testing.assert_allclose(w, w0, atol=1e-7)
+        np.testing.assert_allclose(b, b0, atol=1e-7)
+    # On the same data a warm start begins where the first fit ended, a fresh one where it began.
+    again, again_losses = mbrl.fit_policy(jax.random.PRNGKey(4), obs, labels, low, high, config, init=first,
+                                          return_losses=True)
+    assert again_losses.shape == (400,)
+    assert np.mean(again_losses[:10]) < 3 * np.mean(first_losses[-10:]) < 0.1 * np.mean(first_losses[:10])
+    assert np.isfinite(warm_losses).all() and np.isfinite(fresh_losses).all()
+    with pytest.raises(ValueError, match=r"init has layer sizes \[3, 16, 1\]; allowed: \[3, 8, 1\]"):
+        mbrl.fit_policy(jax.random.PRNGKey(5), obs, labels, low, high,
+                        dataclasses.replace(config, hidden_sizes=(8,)), init=first)
+    with pytest.raises(ValueError, match="DistillConfig.warm_start=1 is invalid; allowed: True or False"):
+        mbrl.DistillConfig(warm_start=1)
+
+
+def test_distill_with_warm_start_refits_the_last_policy(monkeypatch):
+    small = dataclasses.replace(SMALL, episode_length=20)
+    records = mbrl.run("builtin:pendulum", small, seed=0)
+    inits = []
+    real_fit = mbrl.fit_policy
+
+    def spy(key, obs, labels, low, high, config, init=None):
+        inits.append(init)
+        return real_fit(key, obs, labels, low, high, config, init=init)
+
+    monkeypatch.setattr(mbrl, "fit_policy", spy)
+    config = mbrl.DistillConfig(iterations=3, hidden_sizes=(8,), sgd_steps=10, warm_start=True)
+    out = list(mbrl.distill("builtin:pendulum", small, config, records[-1].model, [records[-1].episodes]))
+    assert inits[0] is None
+    assert inits[1] is out[0].policy and inits[2] is out[1].policy
+
+
 def _pendulum_model_and_policy():
     """A 10-step pendulum, a small model fitted to random episodes of it, and a fixed linear policy."""
     task = builtin.Pendulum(episode_length=10)
@@ -226,9 +276,9 @@ def test_distill_runs_its_own_episode_count_and_fits_the_newest_labels(monkeypat
     fitted = []
     real_fit = mbrl.fit_policy
 
-    def spy(key, obs, labels, low, high, config):
+    def spy(key, obs, labels, low, high, config, **kw):
         fitted.append(np.array(obs))
-        return real_fit(key, obs, labels, low, high, config)
+        return real_fit(key, obs, labels, low, high, config, **kw)
 
     monkeypatch.setattr(mbrl, "fit_policy", spy)
     config = mbrl.DistillConfig(iterations=3, episodes=3, label_window=25, hidden_sizes=(8,), sgd_steps=10)
