@@ -335,15 +335,19 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
             norm_targets = (targets - pop_mean) / pop_std
         else:
             norm_targets = targets
-        value_loss, _ = vmpo_losses.value_loss(value, norm_targets, axis_name=axis)
+        # The named scopes label the step's parts in a profiler trace (benchmarks/profile.py).
+        with jax.named_scope("value"):
+            value_loss, _ = vmpo_losses.value_loss(value, norm_targets, axis_name=axis)
 
-        temperature = project(raw_duals["temperature"])
-        temp_loss, e = vmpo_losses.temperature_loss(
-            adv, temperature, config.epsilon_eta, config.top_fraction, axis_name=axis
-        )
-        policy_loss, _ = vmpo_losses.weighted_log_likelihood_loss(
-            e.weights, log_prob(policy_out, action), axis_name=axis
-        )
+        with jax.named_scope("e_step"):
+            temperature = project(raw_duals["temperature"])
+            temp_loss, e = vmpo_losses.temperature_loss(
+                adv, temperature, config.epsilon_eta, config.top_fraction, axis_name=axis
+            )
+        with jax.named_scope("m_step"):
+            policy_loss, _ = vmpo_losses.weighted_log_likelihood_loss(
+                e.weights, log_prob(policy_out, action), axis_name=axis
+            )
         metrics = {}
         if discrete:
             kl_loss, k = vmpo_losses.categorical_kl_constraint(
@@ -386,15 +390,17 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
     def sgd_step(state: TrainState, mb):
         grad_fn = jax.grad(losses, argnums=(0, 1), has_aux=True)
         (grads, dual_grads), metrics = grad_fn(state.params, state.duals, state.target_params, state.popart, mb)
-        # Each device's gradient of the global loss -> the global gradient (mpo_jax.parallel).
-        grads, dual_grads = dp.pmean((grads, dual_grads))
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        d_updates, dual_opt_state = dual_optimizer.update(dual_grads, state.dual_opt_state, state.duals)
-        duals = optax.apply_updates(state.duals, d_updates)
+        with jax.named_scope("optimizer"):
+            # Each device's gradient of the global loss -> the global gradient (mpo_jax.parallel).
+            grads, dual_grads = dp.pmean((grads, dual_grads))
+            updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+            params = optax.apply_updates(state.params, updates)
+            d_updates, dual_opt_state = dual_optimizer.update(dual_grads, state.dual_opt_state, state.duals)
+            duals = optax.apply_updates(state.duals, d_updates)
         sgd_steps = state.sgd_steps + 1
-        refresh = (sgd_steps % config.target_update_period) == 0
-        target_params = jax.tree.map(lambda t, o: jnp.where(refresh, o, t), state.target_params, params)
+        with jax.named_scope("target_update"):
+            refresh = (sgd_steps % config.target_update_period) == 0
+            target_params = jax.tree.map(lambda t, o: jnp.where(refresh, o, t), state.target_params, params)
         metrics["grad/norm"] = optax.tree.norm(grads)
         return state._replace(params=params, duals=duals, opt_state=opt_state, dual_opt_state=dual_opt_state,
                               target_params=target_params, sgd_steps=sgd_steps), metrics
@@ -403,7 +409,8 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         """One rollout and its SGD steps: ``state -> (state, (metrics, obs))``, ``obs`` the rollout's
         normalised observations ``[T, E / N, O]`` (this device's envs)."""
         key, rollout_key, perm_key = jax.random.split(state.key, 3)
-        env_state, data, episodes = rollout(state, rollout_key)
+        with jax.named_scope("rollout"):
+            env_state, data, episodes = rollout(state, rollout_key)
         obs_stats = env_state.obs_stats
         obs = normalize(obs_stats, data.obs)
         next_obs = normalize(obs_stats, data.next_obs)
@@ -464,7 +471,8 @@ def make_trainer(config: VMPOConfig, env: VecEnv, eval_env: VecEnv, devices: int
         segment))``, ``segment`` what :func:`drift_generic` needs of the rollout."""
         key, rollout_key, perm_key = jax.random.split(state.key, 3)
         core0 = state.core_state  # the state the segment starts from: the learner reruns from it
-        env_state, core, data, (return_sum, episodes, diverged) = rollout_generic(state, rollout_key)
+        with jax.named_scope("rollout"):
+            env_state, core, data, (return_sum, episodes, diverged) = rollout_generic(state, rollout_key)
         obs = obs_fn(env_state, data.obs)
         next_obs = obs_fn(env_state, data.next_obs)
         ids = env_ids(data.done.shape)  # [T, E]
