@@ -95,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                         "DistillConfig): from a fresh one; comma-separated variants, e.g. 0,1")
     p.add_argument("--distill-sgd-steps", type=int, default=None,
                    help="Adam steps of each policy fit (default: DistillConfig's)")
+    p.add_argument("--distill-hidden", default=None,
+                   help="the policy's hidden layer sizes, comma-separated (default: DistillConfig's 64,64)")
     p.add_argument("--card", default=None, help="the card column (default: from the JAX device)")
     p.add_argument("--commit", default=None, help="the commit column (default: git rev-parse --short HEAD)")
     p.add_argument("--out", default=None, help="CSV file of the rows (rewritten after every round)")
@@ -129,9 +131,11 @@ def main(argv: list[str] | None = None) -> int:
             for e, w, c, ws in pairs:
                 name = "mbrl_policy" if len(pairs) == 1 else (f"mbrl_policy_e{e}_w{w}" + ("_cold" if c else "")
                                                               + ("_warm" if ws else ""))
-                steps = {} if args.distill_sgd_steps is None else {"sgd_steps": args.distill_sgd_steps}
+                fit = {} if args.distill_sgd_steps is None else {"sgd_steps": args.distill_sgd_steps}
+                if args.distill_hidden is not None:
+                    fit["hidden_sizes"] = _ints(args.distill_hidden, "--distill-hidden")
                 variants.append((name, mbrl.DistillConfig(iterations=args.distill, episodes=e, label_window=w,
-                                                          cold_labels=bool(c), warm_start=bool(ws), **steps)))
+                                                          cold_labels=bool(c), warm_start=bool(ws), **fit)))
         except ValueError as e:
             raise SystemExit(f"mbrl: {e}")
     card, commit = args.card or _card(), args.commit or _commit()
