@@ -1,5 +1,6 @@
 """MPO trainer: one-program chunks, no recompilation, bad config, learning on a builtin task."""
 
+import functools
 
 import jax
 import numpy as np
@@ -20,6 +21,14 @@ TINY = dict(
     replay_capacity=1024,
     min_replay_size=64,
 )
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compilation_cache(tmp_path_factory, persistent_xla_cache):
+    """One persistent XLA cache for the module: tests that build a trainer of the same config
+    (fresh closures, the same programs) compile each program once."""
+    with persistent_xla_cache(tmp_path_factory.mktemp("xla_cache")):
+        yield
 
 
 def _trainer(config, task="builtin:point_mass", num_envs=4):
@@ -50,6 +59,7 @@ def test_chunk_advances_counters_and_second_chunk_does_not_recompile(compile_cou
         assert key in m2 and np.isfinite(float(m2[key])), key
 
 
+@functools.partial(jax.jit, static_argnames="scale")
 def _perturbed(tree, key, scale=0.3):
     leaves, treedef = jax.tree.flatten(tree)
     keys = jax.random.split(key, len(leaves))
@@ -68,9 +78,9 @@ def test_learner_wiring_targets_ratios_and_e_step_use_the_right_networks():
     from mpo_jax.distributions import gaussian_log_prob
     from mpo_jax.running_stats import normalize
 
-    config = MPOConfig(**{**TINY, "sequence_length": 6})
+    config = MPOConfig(**TINY)
     trainer = _trainer(config)
-    losses = trainer.internals["losses"]
+    losses = jax.jit(trainer.internals["losses"], static_argnames="with_targets")  # one program for every call
     policy_apply = trainer.internals["policy_apply"]
     state = trainer.init(jax.random.PRNGKey(0))
     state, _ = trainer.train_chunk(state)  # replay: uniform prefill rows and policy rows
@@ -107,6 +117,7 @@ def test_learner_wiring_targets_ratios_and_e_step_use_the_right_networks():
     # Episode ends. At t = 2 of every sequence: a termination makes the target the scaled reward;
     # after any end (termination or truncation) a change of the next reward does not reach back.
     t = 2
+    assert t + 1 < config.sequence_length  # a later step inside the sequence
     set_t = lambda x, v: x.at[t].set(v)
     for discount in (0.0, 1.0):
         ended = batch._replace(done=set_t(batch.done, 1.0), discount=set_t(batch.discount, discount))

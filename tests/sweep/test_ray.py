@@ -17,11 +17,20 @@ def test_ray_launcher_runs_one_trial_per_batch_and_collects_results(tmp_path, mo
     # Ray workers import mpo_jax the way this process does.
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in [os.path.dirname(os.path.dirname(
         os.path.dirname(os.path.abspath(__file__)))), os.environ.get("PYTHONPATH", "")] if p))
+    # What runs in the trials is beside the point here: the workers compile without XLA's
+    # backend optimisation (faster to compile), and the value update is one pass of one minibatch.
+    # This process's backend starts first, so it keeps its own flags.
+    import jax
+
+    jax.devices()
+    monkeypatch.setenv("XLA_FLAGS", " ".join(
+        [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]).strip())
     sweep = parse_sweep({
         "algo": "trpo", "preset": "none", "tasks": ["builtin:point_mass"], "steps": 64, "seeds": 1,
         "run": {"num_envs": 4, "eval_num_envs": 2, "log_every_env_steps": 32, "eval_every_env_steps": 64,
                 "checkpoint_every_env_steps": 1000},
-        "config": {"value_hidden_sizes": [8], "unroll_length": 8, "iterations_per_chunk": 1},
+        "config": {"value_hidden_sizes": [8], "unroll_length": 8, "iterations_per_chunk": 1, "value_epochs": 1,
+                   "value_minibatches": 1},
         # Hidden sizes change shapes: two batches, hence two Ray trials.
         "grid": {"policy_hidden_sizes": [[8], [4, 4]]},
     }, name="ray")
