@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             min_sgd_steps=args.min_sgd_steps, disagreement_penalty=args.disagreement_penalty)
     except ValueError as e:
         raise SystemExit(f"mbrl: {e}")
-    variants = []  # (algo column, DistillConfig): one per (--distill-episodes, --distill-window, --distill-cold-labels)
+    variants = []  # (algo column, DistillConfig): one per (episodes, window, cold labels, warm start) variant
     if args.distill:
         colds = _ints(args.distill_cold_labels, "--distill-cold-labels")
         warms = _ints(args.distill_warm_start, "--distill-warm-start")
