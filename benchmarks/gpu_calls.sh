@@ -284,8 +284,11 @@ case "${1:-}" in
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | grep -oE 'H100|H200' || echo unknown)
     commit=${COMMIT:-unknown}; sac_seed=${SAC_SEED:-1}
     file=${FILE:-experiments/mpo_cheetah_wallclock_nstep.toml}; stem=$(basename "$file" .toml)
-    if [ -n "${SEEDS:-}" ]; then
-      stem="${stem}_seeds$SEEDS"
+    if [ -n "${SEEDS:-}" ]; then  # SEEDS=N: seeds 0..N-1 (stem _seedsN); SEEDS="[1]" or "[1,2]": those (_seed1, _seed1_2)
+      case "$SEEDS" in
+        \[*) stem="${stem}_seed$(echo "$SEEDS" | tr -cd '0-9,' | tr ',' '_')" ;;
+        *) stem="${stem}_seeds$SEEDS" ;;
+      esac
       sed "s/^seeds = .*/seeds = $SEEDS/" "$file" >"/tmp/$stem.toml"; file="/tmp/$stem.toml"
     fi
     # WARM=1: the same sweep again into a fresh directory once the first ends, its programs now in the caches
