@@ -173,5 +173,5 @@ def print_summary(label: str, summary: dict[str, Any], per: int | None = None, p
             for name, count, total in s.get("top", [])[:6]:
                 print(f"[{label}]     {total / 1e3:8.2f} ms  x{count:<6d} {name[:90]}")
             for scope, count, total in s.get("scopes", [])[:12]:
-                unit = "" if not per else f"  ({count / per:.0f} kernels, {total / per:.1f} us per update)"
-                print(f"[{label}]   scope {scope[:60]:<60s} {total / 1e3:8.2f} ms{unit}")
+                per_update = "" if not per else f"  ({count / per:.0f} kernels, {total / per:.1f} us per update)"
+                print(f"[{label}]   scope {scope[:60]:<60s} {total / 1e3:8.2f} ms{per_update}")
